@@ -53,19 +53,35 @@ def facing_rotation(pelvis_global: np.ndarray) -> np.ndarray:
     return R
 
 
-def body_features(motion: Motion) -> np.ndarray:
-    """(T, 22, 12) raw body state (see module docstring)."""
+def backward_velocity(pos: np.ndarray, fps: float, previous: np.ndarray | None = None) -> np.ndarray:
+    """(T, J, 3) -> (T, J, 3) velocity from the previous frame only, so a stream
+    can compute it frame by frame. ``previous`` is the frame before ``pos[0]``;
+    without it the first frame repeats the second's velocity."""
+    if previous is None:
+        if len(pos) < 2:
+            return np.zeros_like(pos)
+        previous = pos[0] - (pos[1] - pos[0])
+    return np.diff(pos, axis=0, prepend=previous[None]) * fps
+
+
+def body_features(motion: Motion, previous: np.ndarray | None = None) -> np.ndarray:
+    """(T, 22, 12) raw body state (see module docstring). ``previous``: world
+    positions (22, 3) of the body joints one frame before the clip, for streams."""
     g_rot, g_pos = motion.fk()
     face = facing_rotation(g_rot[:, PELVIS])
     face_t = rot.transpose(face)
     origin = g_pos[:, PELVIS] * np.array([1.0, 0.0, 1.0])
     pos = np.einsum("tij,tkj->tki", face_t, g_pos[:, _BODY_IDX] - origin[:, None])
-    vel_world = np.gradient(g_pos[:, _BODY_IDX], axis=0) * motion.fps if motion.num_frames > 1 else np.zeros_like(pos)
-    vel = np.einsum("tij,tkj->tki", face_t, vel_world)
+    vel = np.einsum("tij,tkj->tki", face_t, backward_velocity(g_pos[:, _BODY_IDX], motion.fps, previous))
     local = motion.rotations[:, _BODY_IDX].copy()
     local[:, PELVIS] = face_t @ g_rot[:, PELVIS]
     local[:, _WRIST_BODY] = np.eye(3)
     return np.concatenate([pos, vel, rot.matrix_to_r6d(local)], axis=-1).astype(np.float32)
+
+
+def body_world_positions(motion: Motion) -> np.ndarray:
+    """(T, 22, 3) world positions of the body joints (what ``previous`` wants)."""
+    return motion.fk()[1][:, _BODY_IDX]
 
 
 def hand_state(motion: Motion) -> np.ndarray:

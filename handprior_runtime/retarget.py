@@ -357,14 +357,18 @@ def _template_child(t_name: str) -> str | None:
     return TEMPLATE.names[kids[0]] if kids else None
 
 
-def build_retargeter(source: Motion, rig: RigMap | None = None) -> Retargeter:
+def build_retargeter(source: Motion, rig: RigMap | None = None, up_axis: np.ndarray | None = None) -> Retargeter:
+    """``source`` supplies the skeleton and, unless ``up_axis`` is given, frames
+    from which the world's up axis is inferred (a rest pose works for rigs whose
+    zero pose stands upright)."""
     names = source.skeleton.names
     rig = rig or detect_rig(names)
     mapping = resolve_map(rig, names)
     missing = [t for t in _BODY_REQUIRED if t not in mapping]
     if missing:
         raise RetargetError(f"rig {rig.name!r}: the clip has no joint for {', '.join(missing)}")
-    world = rot.rotation_between(_up_axis(source, mapping), np.array([0.0, 1.0, 0.0]))
+    up = _up_axis(source, mapping) if up_axis is None else np.asarray(up_axis, dtype=np.float64)
+    world = rot.rotation_between(up, np.array([0.0, 1.0, 0.0]))
     has_fingers = all(finger_joint_name(s, f, 1) in mapping for s in ("left", "right") for f in FINGERS)
     return Retargeter(
         source=source.skeleton,
