@@ -392,9 +392,12 @@ def _train(
 
     start_step, best_val, records = 0, None, []
     if resume and has_state:
+        saved_cfg = json.loads((state_dir / "trainer.json").read_text())["config"]
+        if saved_cfg != cfg.to_dict():
+            raise ValueError(
+                f"{state_dir}: the saved run used another model config ({saved_cfg}); cannot resume with {cfg_label!r}"
+            )
         info = _load_state(state_dir, model, ema, opt, scaler, dev)
-        if info["config"] != cfg.to_dict():
-            raise ValueError(f"{state_dir}: the saved run used another model config; cannot resume with {cfg_label!r}")
         start_step, best_val = int(info["step"]), info.get("best_val_loss")
         if is_main:
             records = _truncate_log(log_path, start_step)

@@ -30,3 +30,20 @@ def shared_data() -> Path:
 @pytest.fixture(scope="session")
 def real_bvh(shared_data: Path) -> Path:
     return shared_data / "dataset-1" / "data" / "dataset-1_bow_active_001.bvh"
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory) -> Path:
+    """A real HandPrior in the 'tiny' configuration with seeded random weights,
+    saved and checksummed like a trained one (engine mechanics need no training)."""
+    import numpy as np
+
+    from handprior_runtime.checkpoint import save_checkpoint
+    from handprior_runtime.model import HandPrior
+
+    torch.manual_seed(0)
+    model = HandPrior("tiny")
+    stats = {"body_mean": np.zeros((22, 12), np.float32), "body_std": np.full((22, 12), 30.0, np.float32)}
+    out = tmp_path_factory.mktemp("ckpt") / "tiny"
+    save_checkpoint(out, model, stats, {"licence": "test only", "attribution": "random weights"})
+    return out

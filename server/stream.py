@@ -1,0 +1,548 @@
+"""The ``/v1/stream`` websocket: one connection, any number of character sessions.
+
+Per connection there are three tasks on the event loop:
+
+* the receive loop decodes each message, validates it and acts on it in arrival
+  order (body frames go to the engine through a single worker thread, so the
+  loop never blocks on the numpy work of retargeting);
+* the sender writes every outgoing message, in the order it was queued, so a
+  session's replies and hand frames can never overtake each other;
+* the reaper closes sessions idle for longer than ``idle_timeout_s``.
+
+The engine calls ``on_frames`` from its own thread; the callback only hops onto
+the loop (``call_soon_threadsafe``), where the frames are checked for order and
+queued for sending.
+
+Backpressure counts frames *in flight*: accepted from the client but not yet
+written back to its socket (in the engine, or queued because the client reads
+slowly). Past ``max_pending`` a frames message is refused whole with a
+``backpressure`` error; nothing accepted before is lost.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import logging
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from fastapi import APIRouter, WebSocket
+from starlette.responses import JSONResponse
+from starlette.websockets import WebSocketDisconnect
+
+from handprior_runtime.session import HandFrames, RigSpec, SessionError, SessionOptions
+
+from . import protocol as P
+from .deps import key_matches, presented_key
+from .metrics import Metrics
+from .settings import Settings
+
+log = logging.getLogger("handprior.server")
+
+router = APIRouter()
+
+_SENTINEL_CLOSE = object()
+
+
+@dataclass(eq=False)
+class _Session:
+    """Server-side state of one session (the engine's StreamSession is ``engine``)."""
+
+    sid: str
+    binary: bool  # encoding of its 'open' message: async replies use it
+    f32: bool  # hands rotations as float32 bin
+    max_pending: int
+    engine: Any = None  # handprior_runtime.session.StreamSession
+    accepted: int = 0  # frames accepted (== engine next_frame)
+    delivered: int = 0  # frames the engine has handed back
+    sent: int = 0  # frames written to the socket
+    last_activity: float = field(default_factory=time.monotonic)
+    closing: str | None = None  # close reason once a close has begun
+    closing_since: float = 0.0
+    flush_targets: list[tuple[int, bool]] = field(default_factory=list)  # (frame target, binary)
+    done: bool = False  # finished: no more messages for it
+
+    @property
+    def in_flight(self) -> int:
+        return self.accepted - self.sent
+
+
+class Hub:
+    """App-wide state of the websocket side: connections, the session count, draining."""
+
+    def __init__(self, settings: Settings, metrics: Metrics) -> None:
+        self.settings = settings
+        self.metrics = metrics
+        self.engine: Any = None
+        self.connections: set[Connection] = set()
+        self.sessions = 0
+        self.draining = False
+        self.worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="handprior-ws")
+        self._ids = itertools.count(1)
+
+    def new_id(self) -> str:
+        return f"s{next(self._ids)}"
+
+    def reserve(self) -> bool:
+        if self.sessions >= self.settings.max_sessions:
+            return False
+        self.sessions += 1
+        self.metrics.sessions.set(self.sessions)
+        return True
+
+    def release(self) -> None:
+        self.sessions = max(0, self.sessions - 1)
+        self.metrics.sessions.set(self.sessions)
+
+    async def drain(self, reason: str = "server_shutdown", timeout: float | None = None) -> None:
+        """Flush and close every session (with ``reason``), then close the sockets."""
+        self.draining = True
+        timeout = self.settings.shutdown_timeout_s if timeout is None else timeout
+        conns = list(self.connections)
+        if conns:
+            await asyncio.gather(*(c.drain(reason, timeout) for c in conns), return_exceptions=True)
+
+    def close(self) -> None:
+        self.worker.shutdown(wait=True, cancel_futures=False)
+
+
+@router.websocket("/v1/stream")
+async def stream(websocket: WebSocket) -> None:
+    hub: Hub = websocket.app.state.hub
+    settings = hub.settings
+    expected = settings.key
+    if expected is not None and not key_matches(expected, presented_key(websocket, query=True)):
+        hub.metrics.error("unauthorized")
+        if "websocket.http.response" in websocket.scope.get("extensions", {}):
+            await websocket.send_denial_response(JSONResponse(
+                {"error": "unauthorized", "message": "a valid API key is required: 'Authorization: Bearer KEY', "
+                                                     "'X-API-Key: KEY' or '?api_key=KEY'"},
+                status_code=401, headers={"WWW-Authenticate": "Bearer"}))
+        else:
+            await websocket.close(code=1008, reason="a valid API key is required")
+        return
+    if hub.draining or hub.engine is None:
+        await websocket.close(code=1013, reason="the server is not ready or is shutting down")
+        return
+    conn = Connection(websocket, hub)
+    await conn.run()
+
+
+class Connection:
+    def __init__(self, ws: WebSocket, hub: Hub) -> None:
+        self.ws = ws
+        self.hub = hub
+        self.settings = hub.settings
+        self.metrics = hub.metrics
+        self.loop = asyncio.get_running_loop()
+        self.out: asyncio.Queue = asyncio.Queue()
+        self.sessions: dict[str, _Session] = {}
+        self.closed_ids: dict[str, None] = {}  # recently closed ids (insertion-ordered, bounded)
+        self.alive = True
+        self._sessions_gone = asyncio.Event()
+        self._sessions_gone.set()
+        self._sender: asyncio.Task | None = None
+
+    # --- lifecycle ------------------------------------------------------------------
+
+    async def run(self) -> None:
+        await self.ws.accept()
+        self.hub.connections.add(self)
+        self.metrics.connections.inc()
+        self._sender = asyncio.create_task(self._send_loop())
+        reaper = asyncio.create_task(self._reap_loop())
+        try:
+            await self._receive_loop()
+        finally:
+            self.alive = False
+            reaper.cancel()
+            self.hub.connections.discard(self)
+            self.metrics.connections.dec()
+            for st in list(self.sessions.values()):
+                self._finish(st, "disconnected", notify=False)
+            if self._sender is not None and not self._sender.done():
+                self.out.put_nowait(_SENTINEL_CLOSE)
+                try:
+                    await asyncio.wait_for(self._sender, timeout=1.0)
+                except (asyncio.TimeoutError, asyncio.CancelledError):
+                    self._sender.cancel()
+            try:
+                await reaper
+            except asyncio.CancelledError:
+                pass
+
+    async def drain(self, reason: str, timeout: float) -> None:
+        for st in list(self.sessions.values()):
+            if st.closing is None:
+                self._begin_close(st, reason, flush=True)
+        try:
+            await asyncio.wait_for(self._sessions_gone.wait(), timeout=timeout)
+        except asyncio.TimeoutError:
+            for st in list(self.sessions.values()):
+                self._finish(st, reason)
+        self.out.put_nowait(_SENTINEL_CLOSE)
+        if self._sender is not None:
+            try:
+                await asyncio.wait_for(asyncio.shield(self._sender), timeout=max(1.0, timeout))
+            except (asyncio.TimeoutError, asyncio.CancelledError):
+                pass
+
+    async def _receive_loop(self) -> None:
+        limit = self.settings.max_message_bytes
+        while True:
+            try:
+                message = await self.ws.receive()
+            except (WebSocketDisconnect, RuntimeError):
+                return
+            if message["type"] == "websocket.disconnect":
+                return
+            data = message.get("bytes")
+            binary = data is not None
+            if not binary:
+                data = message.get("text")
+                if data is None:
+                    continue
+            size = len(data) if binary else len(data.encode("utf-8", "surrogatepass"))
+            if size > limit:
+                self._error(binary, "message_too_large",
+                            f"the message has {size} bytes; this server takes at most {limit} per message "
+                            "(split frames across several messages)")
+                continue
+            try:
+                msg = P.parse(P.decode(data))
+                await self._dispatch(msg, binary)
+            except P.ProtocolError as exc:
+                self._error(binary, exc.code, exc.message, **exc.extra)
+            except Exception:  # a bug must not take the connection (or the server) down
+                log.exception("internal error handling a websocket message")
+                self._error(binary, "internal", "internal server error while handling the message "
+                                                "(logged); the connection stays open")
+
+    async def _send_loop(self) -> None:
+        ws = self.ws
+        try:
+            while True:
+                item = await self.out.get()
+                if item is _SENTINEL_CLOSE:
+                    try:
+                        await ws.close(code=1001 if self.hub.draining else 1000,
+                                       reason="server shutting down" if self.hub.draining else "")
+                    except Exception:
+                        pass
+                    return
+                payload, st, count = item
+                if isinstance(payload, bytes):
+                    await ws.send_bytes(payload)
+                else:
+                    await ws.send_text(payload)
+                if count:
+                    st.sent += count
+                    self.metrics.frames_sent.inc(count)
+        except Exception:
+            # The peer went away; the receive loop sees the disconnect and cleans up.
+            self.alive = False
+
+    async def _reap_loop(self) -> None:
+        idle = self.settings.idle_timeout_s
+        period = max(0.05, min(1.0, idle / 4))
+        close_grace = max(30.0, self.settings.shutdown_timeout_s)
+        while True:
+            await asyncio.sleep(period)
+            now = time.monotonic()
+            for st in list(self.sessions.values()):
+                if st.closing is None and now - st.last_activity > idle:
+                    self._begin_close(st, "idle_timeout", flush=True)
+                elif st.closing is not None and now - st.closing_since > close_grace:
+                    self._finish(st, st.closing)  # the engine never finished flushing: give up
+
+    # --- outgoing -----------------------------------------------------------------------
+
+    def _queue(self, msg: dict, binary: bool, st: _Session | None = None, count: int = 0) -> None:
+        if not self.alive:
+            return
+        self.out.put_nowait((P.encode(msg, binary), st, count))
+
+    def _error(self, binary: bool, code: str, message: str, **extra: Any) -> None:
+        self.metrics.error(code)
+        msg = {"type": "error", "code": code, "message": message}
+        msg.update({k: v for k, v in extra.items() if v is not None})
+        self._queue(msg, binary)
+
+    # --- dispatch ---------------------------------------------------------------------------
+
+    async def _dispatch(self, msg: Any, binary: bool) -> None:
+        if isinstance(msg, P.OpenMsg):
+            await self._open(msg, binary)
+            return
+        if isinstance(msg, P.PingMsg):
+            self._queue({"type": "pong", "id": msg.id, "server_time": time.time()}, binary)
+            return
+        if isinstance(msg, P.HelloMsg):
+            self._queue(self._hello(), binary)
+            return
+        st = self._resolve(msg, binary)
+        if st is None:
+            return
+        st.last_activity = time.monotonic()
+        if isinstance(msg, P.FramesMsg):
+            await self._frames(st, msg, binary)
+        elif isinstance(msg, P.FlushMsg):
+            self._flush(st, binary)
+        elif isinstance(msg, P.CloseMsg):
+            self._begin_close(st, "client", flush=msg.flush)
+        elif isinstance(msg, P.SetControlsMsg):
+            self._error(binary, "control_unavailable",
+                        "attribute and text control are not available in this version of handprior: the "
+                        "control adapters are not trained yet; the session continues unchanged",
+                        session=st.sid, request="set_controls")
+
+    def _hello(self) -> dict:
+        s = self.settings
+        info = getattr(self.hub.engine, "model_info", {}) or {}
+        from handprior_runtime import __version__
+
+        return {"type": "hello", "protocol": P.PROTOCOL_VERSION, "server": f"handprior {__version__}",
+                "model": str(info.get("name", "")),
+                "limits": {"max_sessions": s.max_sessions, "max_message_bytes": s.max_message_bytes,
+                           "max_pending_frames": s.max_pending_frames, "idle_timeout_s": s.idle_timeout_s},
+                "sessions": list(self.sessions)}
+
+    def _resolve(self, msg: Any, binary: bool) -> _Session | None:
+        kind = msg.type
+        sid = msg.session
+        if sid is None:
+            live = [s for s in self.sessions.values()]
+            if len(live) == 1:
+                return live[0]
+            if not live:
+                self._error(binary, "not_open", f"{kind!r} before any 'open': open a session first", request=kind)
+            else:
+                self._error(binary, "malformed", f"{kind!r} needs a 'session' id: {len(live)} sessions are open "
+                                                 f"on this connection ({', '.join(self.sessions)})", request=kind)
+            return None
+        st = self.sessions.get(sid)
+        if st is not None and st.closing is not None and kind != "close":
+            self._error(binary, "closed", f"session {sid!r} is closing ({st.closing}); it takes no more messages",
+                        session=sid, request=kind)
+            return None
+        if st is None:
+            if sid in self.closed_ids:
+                self._error(binary, "closed", f"session {sid!r} is closed", session=sid, request=kind)
+            elif not self.sessions:
+                self._error(binary, "not_open", f"{kind!r} for session {sid!r} before any 'open' on this "
+                                                "connection: open it first", session=sid, request=kind)
+            else:
+                self._error(binary, "unknown_session", f"no session {sid!r} is open on this connection; open "
+                                                       f"ones: {', '.join(self.sessions)}", session=sid,
+                            request=kind)
+        return st
+
+    # --- open ---------------------------------------------------------------------------------
+
+    async def _open(self, msg: P.OpenMsg, binary: bool) -> None:
+        if self.hub.draining:
+            self._error(binary, "server_shutdown", "the server is shutting down and opens no new sessions",
+                        request="open", session=msg.session)
+            return
+        sid = msg.session
+        if sid is not None and sid in self.sessions:
+            self._error(binary, "duplicate_session", f"session {sid!r} is already open on this connection",
+                        session=sid, request="open")
+            return
+        if msg.arrays == "f32" and not binary:
+            self._error(binary, "bad_options", "arrays='f32' (binary float32 arrays) needs msgpack messages; "
+                                               "JSON sessions use nested lists", session=sid, request="open")
+            return
+        limit = self.settings.max_pending_frames
+        options = SessionOptions(commit=msg.commit, steps=msg.steps, sampler=msg.sampler, guidance=msg.guidance,
+                                 seed=msg.seed, fps=msg.fps,
+                                 max_pending=min(limit, msg.max_pending) if msg.max_pending else limit)
+        try:
+            options.validate()
+        except SessionError as exc:
+            self._error(binary, exc.code, exc.message, session=sid, request="open")
+            return
+        rig = msg.rig
+        spec = RigSpec(preset=rig.preset, joint_map=rig.joint_map, hierarchy=rig.hierarchy,
+                       joints=None if rig.joints is None else [j.model_dump() for j in rig.joints])
+        if not self.hub.reserve():
+            self._error(binary, "too_many_sessions", f"the server already holds {self.hub.sessions} sessions, "
+                                                     f"its limit (max_sessions={self.settings.max_sessions}); "
+                                                     "close one or retry later", session=sid, request="open")
+            return
+        st = _Session(sid=sid or "", binary=binary, f32=msg.arrays == "f32", max_pending=options.max_pending)
+        callback = self._frames_callback(st)
+        try:
+            engine_session = await self.loop.run_in_executor(
+                self.hub.worker, self.hub.engine.open_session, spec, options, callback)
+        except SessionError as exc:
+            self.hub.release()
+            self._error(binary, exc.code, exc.message, session=sid, request="open")
+            return
+        except Exception:
+            self.hub.release()
+            raise
+        if not self.alive:
+            self.hub.engine.close_session(engine_session.id)
+            self.hub.release()
+            return
+        if sid is None:
+            sid = engine_session.id
+            while sid in self.sessions:
+                sid = self.hub.new_id()
+        st.sid = sid
+        st.engine = engine_session
+        self.sessions[sid] = st
+        self.closed_ids.pop(sid, None)
+        self._sessions_gone.clear()
+        self.metrics.sessions_opened.inc()
+        body = set(engine_session.joint_names)
+        hand_joints = [dict(h, added=h["name"] not in body) for h in engine_session.hand_joints]
+        layout = [[name, list(ch)] for name, ch in engine_session.channel_layout]
+        self._queue({
+            "type": "opened", "session": sid,
+            "joints": list(engine_session.joint_names),
+            "channels": layout,
+            "num_channels": sum(len(ch) for _, ch in layout),
+            "hand_joints": hand_joints,
+            "options": {"fps": options.fps, "commit": options.commit, "steps": options.steps,
+                        "sampler": options.sampler, "guidance": options.guidance, "seed": options.seed,
+                        "arrays": msg.arrays},
+            "max_pending": options.max_pending,
+            "controls_available": False,
+        }, binary)
+        if msg.controls is not None and (msg.controls.attributes or msg.controls.text):
+            self._error(binary, "control_unavailable",
+                        "the session is open, but its initial controls were ignored: attribute and text control "
+                        "are not available in this version of handprior (the control adapters are not trained "
+                        "yet)", session=sid, request="open")
+
+    def _frames_callback(self, st: _Session) -> Callable[[HandFrames], None]:
+        loop = self.loop
+
+        def on_frames(hf: HandFrames) -> None:  # engine thread
+            try:
+                loop.call_soon_threadsafe(self._on_hands, st, hf)
+            except RuntimeError:  # the loop is closed: the server is gone
+                pass
+
+        return on_frames
+
+    # --- frames ---------------------------------------------------------------------------------
+
+    async def _frames(self, st: _Session, msg: P.FramesMsg, binary: bool) -> None:
+        es = st.engine
+        num_channels = sum(len(ch) for _, ch in es.channel_layout)
+        try:
+            form, arrays = P.frames_from_message(msg, len(es.joint_names), num_channels)
+        except P.ProtocolError as exc:
+            self._error(binary, exc.code, exc.message, session=st.sid, request="frames", first_frame=msg.first_frame)
+            return
+        T = int(arrays[0].shape[0])
+        if msg.first_frame is not None and msg.first_frame != st.accepted:
+            self._error(binary, "out_of_order", f"session {st.sid!r} expects frame {st.accepted} next, the message "
+                                                f"starts at {msg.first_frame}; frames must be sent in order, once "
+                                                "each (nothing was accepted)",
+                        session=st.sid, request="frames", first_frame=msg.first_frame, count=T,
+                        expected_frame=st.accepted)
+            return
+        if st.in_flight + T > st.max_pending:
+            self._backpressure(st, binary, T, msg.first_frame)
+            return
+        push = es.push_quaternions if form == "quaternions" else es.push_channels
+        try:
+            await self.loop.run_in_executor(self.hub.worker, push, *arrays, msg.first_frame)
+        except SessionError as exc:
+            if exc.code == "backpressure":
+                self._backpressure(st, binary, T, msg.first_frame)
+            else:
+                extra = {"expected_frame": st.accepted} if exc.code == "out_of_order" else {}
+                self._error(binary, exc.code, exc.message, session=st.sid, request="frames",
+                            first_frame=msg.first_frame if msg.first_frame is not None else st.accepted,
+                            count=T, **extra)
+            return
+        st.accepted += T
+        self.metrics.frames_received.inc(T)
+
+    def _backpressure(self, st: _Session, binary: bool, T: int, first: int | None) -> None:
+        self._error(binary, "backpressure",
+                    f"session {st.sid!r} has {st.in_flight} frames in flight (accepted, not yet sent back) and "
+                    f"{T} more would pass its limit of {st.max_pending}; these {T} frames were refused (none "
+                    "accepted): wait for hand frames to arrive, then resend them",
+                    session=st.sid, request="frames", first_frame=st.accepted if first is None else first,
+                    count=T, pending=st.in_flight, max_pending=st.max_pending)
+
+    def _on_hands(self, st: _Session, hf: HandFrames) -> None:  # loop thread
+        if st.done:
+            return
+        T = int(hf.rotations.shape[0])
+        if hf.first_frame != st.delivered:
+            # The engine promises order; say so loudly if that ever breaks.
+            log.error("session %s: engine delivered frame %d, expected %d", st.sid, hf.first_frame, st.delivered)
+            self.metrics.error("internal")
+        st.delivered = hf.first_frame + T
+        if st.f32:
+            rotations: Any = hf.rotations.astype("<f4", copy=False).tobytes()
+        else:
+            rotations = hf.rotations.tolist()
+        self._queue({"type": "hands", "session": st.sid, "first_frame": int(hf.first_frame), "count": T,
+                     "rotations": rotations}, st.binary, st, T)
+        self._check_flushes(st)
+
+    # --- flush and close ----------------------------------------------------------------------------
+
+    def _flush(self, st: _Session, binary: bool) -> None:
+        try:
+            st.engine.flush()
+        except SessionError as exc:
+            self._error(binary, exc.code, exc.message, session=st.sid, request="flush")
+            return
+        st.flush_targets.append((st.accepted, binary))
+        self._check_flushes(st)
+
+    def _check_flushes(self, st: _Session) -> None:
+        while st.flush_targets and st.delivered >= st.flush_targets[0][0]:
+            target, binary = st.flush_targets.pop(0)
+            self._queue({"type": "flushed", "session": st.sid, "next_frame": target}, binary)
+        if st.closing is not None and st.delivered >= st.accepted:
+            self._finish(st, st.closing)
+
+    def _begin_close(self, st: _Session, reason: str, flush: bool) -> None:
+        if st.closing is not None:
+            return
+        st.closing = reason
+        st.closing_since = time.monotonic()
+        if flush and st.delivered < st.accepted:
+            try:
+                st.engine.flush()
+            except SessionError:
+                self._finish(st, reason)
+                return
+            st.flush_targets.append((st.accepted, st.binary))
+            self._check_flushes(st)
+        else:
+            self._finish(st, reason)
+
+    def _finish(self, st: _Session, reason: str, notify: bool = True) -> None:
+        if st.done:
+            return
+        st.done = True
+        try:
+            self.hub.engine.close_session(st.engine.id)
+        except Exception:
+            log.exception("closing engine session %s", st.sid)
+        if self.sessions.get(st.sid) is st:
+            del self.sessions[st.sid]
+        self.closed_ids[st.sid] = None
+        while len(self.closed_ids) > 1024:
+            self.closed_ids.pop(next(iter(self.closed_ids)))
+        self.hub.release()
+        self.metrics.sessions_closed.labels(reason=reason).inc()
+        if notify:
+            self._queue({"type": "closed", "session": st.sid, "reason": reason if reason in P.CLOSE_REASONS
+                         else "error", "frames_received": st.accepted, "frames_sent": st.delivered}, st.binary)
+        if not self.sessions:
+            self._sessions_gone.set()
