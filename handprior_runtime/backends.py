@@ -97,8 +97,15 @@ COND_BATCH_AXIS = {"hand_cond": 0, "history_tokens": 0, "cross_k": 1, "cross_v":
 
 def export_onnx(model: HandPrior, out_dir: str | Path, opset: int = 17) -> tuple[Path, Path]:
     """Export the condition encoder and the denoise step with a dynamic batch.
-    Returns the two file paths (``encoder.onnx``, ``denoiser.onnx``)."""
+    ``out_dir`` is a directory (-> ``encoder.onnx``, ``denoiser.onnx``) or a
+    ``NAME.onnx`` path for the denoiser (the encoder goes to ``NAME.encoder.onnx``).
+    Returns the two file paths."""
     out = Path(out_dir)
+    if out.suffix == ".onnx":
+        enc_path, den_path = out.with_suffix(".encoder.onnx"), out
+        out = out.parent
+    else:
+        enc_path, den_path = out / "encoder.onnx", out / "denoiser.onnx"
     out.mkdir(parents=True, exist_ok=True)
     model = model.eval().float()
     cfg = model.config
@@ -106,7 +113,6 @@ def export_onnx(model: HandPrior, out_dir: str | Path, opset: int = 17) -> tuple
     body = torch.randn(B, cfg.window_frames, cfg.num_body_joints, cfg.body_feat_dim)
     hist = torch.randn(B, cfg.history_frames, cfg.hand_dim)
     mask = torch.ones(B, dtype=torch.bool)
-    enc_path, den_path = out / "encoder.onnx", out / "denoiser.onnx"
     batch = {"body": {0: "batch"}, "history": {0: "batch"}, "cond_mask": {0: "batch"}, "history_mask": {0: "batch"}}
     for name, ax in COND_BATCH_AXIS.items():
         batch[name] = {ax: "batch"}

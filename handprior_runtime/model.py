@@ -494,8 +494,9 @@ class HandPrior(nn.Module):
         """The unconditional (CFG null) condition for ``batch`` streams."""
         cfg = self.config
         device = device if device is not None else self.pos_emb.device
-        body = torch.zeros(batch, self.L, cfg.num_body_joints, cfg.body_feat_dim, device=device)
-        hist = torch.zeros(batch, self.P, cfg.hand_dim, device=device)
+        dtype = self.in_proj.weight.dtype
+        body = torch.zeros(batch, self.L, cfg.num_body_joints, cfg.body_feat_dim, device=device, dtype=dtype)
+        hist = torch.zeros(batch, self.P, cfg.hand_dim, device=device, dtype=dtype)
         return self.encode_condition(body, hist, keep=torch.zeros(batch, dtype=torch.bool, device=device))
 
     # ------------------------------------------------------------------ denoiser
@@ -510,8 +511,9 @@ class HandPrior(nn.Module):
         """
         cfg = self.config
         B = x_t.shape[0]
-        args = t.to(torch.float32)[:, None] * self.t_freqs
-        temb = F.silu(self.t_mlp(torch.cat([torch.sin(args), torch.cos(args)], -1)))
+        args = t.to(torch.float32)[:, None] * self.t_freqs.float()  # float32 even in a half-precision model
+        temb = torch.cat([torch.sin(args), torch.cos(args)], -1).to(self.in_proj.weight.dtype)
+        temb = F.silu(self.t_mlp(temb))
         mod = self.modulation(temb).view(B, cfg.num_layers * Block.NUM_MOD + 2, cfg.latent_dim)
 
         h = torch.cat([cond.history_tokens, self.in_proj(x_t) + cond.hand_cond], dim=1)  # (B, P+L, d)
@@ -543,6 +545,7 @@ class ConditionEncoder(nn.Module):
     def __init__(self, prior: HandPrior):
         super().__init__()
         self.prior = prior
+        self.train(prior.training)
 
     def forward(
         self,
@@ -562,6 +565,7 @@ class DenoiseStep(nn.Module):
     def __init__(self, prior: HandPrior):
         super().__init__()
         self.prior = prior
+        self.train(prior.training)
 
     def forward(
         self,

@@ -57,6 +57,11 @@ class TrainResult:
     train_loss: float | None  # last logged train loss
     best_val_loss: float | None
 
+    @property
+    def checkpoint(self) -> Path:
+        """Alias of ``checkpoint_dir``."""
+        return self.checkpoint_dir
+
 
 # --------------------------------------------------------------------------- helpers
 
@@ -334,7 +339,15 @@ def train_prior(
         torch.set_num_threads(num_threads or max(1, (os.cpu_count() or 1) // max(1, local_world)))
     prev_rng = torch.get_rng_state()
     try:
-        return _train(**locals())
+        return _train(
+            data_dir=data_dir, out_dir=out_dir, config_name=config_name, steps=steps, batch_size=batch_size, lr=lr,
+            seed=seed, resume=resume, val_every=val_every, ckpt_every=ckpt_every, amp=amp, weight_decay=weight_decay,
+            warmup_steps=warmup_steps, min_lr_ratio=min_lr_ratio, grad_clip=grad_clip, ema_decay=ema_decay,
+            val_batches=val_batches, sample_eval_windows=sample_eval_windows, cfg_scale=cfg_scale,
+            log_every=log_every, config_overrides=config_overrides, extra=extra, stop_at=stop_at,
+            overwrite=overwrite, progress=progress, world=world, rank=rank, distributed=distributed, dev=dev,
+            is_main=is_main,
+        )
     finally:
         torch.set_rng_state(prev_rng)
         torch.set_num_threads(prev_threads)
@@ -347,7 +360,7 @@ def train_prior(
 def _train(
     *, data_dir, out_dir, config_name, steps, batch_size, lr, seed, resume, val_every, ckpt_every, amp, weight_decay,
     warmup_steps, min_lr_ratio, grad_clip, ema_decay, val_batches, sample_eval_windows, cfg_scale, log_every,
-    config_overrides, extra, stop_at, overwrite, progress, world, rank, distributed, dev, is_main, **_unused,
+    config_overrides, extra, stop_at, overwrite, progress, world, rank, distributed, dev, is_main,
 ) -> TrainResult:
     from tqdm import tqdm
 
@@ -467,14 +480,14 @@ def _train(
     end_step = steps if stop_at is None else min(steps, stop_at)
     bar = tqdm(total=steps, initial=start_step, disable=not (is_main and progress), dynamic_ncols=True, mininterval=0.5, desc="prior")
     autocast = (lambda: torch.autocast("cuda", dtype=amp_dtype)) if amp_dtype is not None else contextlib.nullcontext
-    acc: dict[str, float] = {}
-    acc_n, busy, last_loss, wps = 0, 0.0, None, 0.0  # busy: training seconds since the last log
+    acc = torch.zeros(4, device=dev)  # summed (loss, rec, geo, sym) since the last log; synced only when logging
+    acc_n, last_loss, wps = 0, None, 0.0
+    t_log, paused = time.perf_counter(), 0.0  # paused: validation / checkpoint seconds since the last log
     step = start_step
     val_loss = None
     try:
         while step < end_step:
             s = step
-            t_step = time.perf_counter()
             for group in opt.param_groups:
                 group["lr"] = lr_at(s, lr, steps, warmup_steps, min_lr_ratio)
             idx = batch_indices(len(train_ds), batch_size, s, seed, rank, world)
@@ -509,32 +522,35 @@ def _train(
                     for pe, pm in zip(ema.parameters(), model.parameters()):
                         pe.lerp_(pm, 1.0 - decay)
 
-            vals = torch.stack([loss.detach(), terms["rec"], terms["geo"], terms["sym"]])
-            for k, v in zip(("loss", "rec", "geo", "sym"), vals.tolist()):
-                acc[k] = acc.get(k, 0.0) + v
+            acc += torch.stack([loss.detach(), terms["rec"], terms["geo"], terms["sym"]])
             acc_n += 1
-            busy += time.perf_counter() - t_step
             if step % log_every == 0 or step == end_step:
-                mean = torch.tensor([acc[k] / acc_n for k in ("loss", "rec", "geo", "sym")], device=dev)
+                mean = acc / acc_n
                 if distributed:
                     import torch.distributed as dist
 
                     dist.all_reduce(mean)
                     mean /= world
-                wps = acc_n * B * world / max(busy, 1e-9)
-                busy, acc, acc_n = 0.0, {}, 0
-                mean = mean.tolist()
+                mean = mean.tolist()  # syncs the device
+                now = time.perf_counter()
+                wps = acc_n * B * world / max(now - t_log - paused, 1e-9)
+                t_log, paused, acc_n = now, 0.0, 0
+                acc.zero_()
                 last_loss = mean[0]
+                if not math.isfinite(last_loss):
+                    raise FloatingPointError(f"non-finite training loss {last_loss} at step {step}; lower lr or check the data")
                 if is_main:
                     log({"kind": "train", "step": step, "loss": mean[0], "rec": mean[1], "geo": mean[2], "sym": mean[3],
                          "lr": opt.param_groups[0]["lr"], "windows_per_s": wps})
             bar.update(1)
             if is_main:
                 bar.set_postfix(loss=f"{last_loss:.4f}" if last_loss is not None else "-", wps=f"{wps:.0f}", refresh=False)
+                t_pause = time.perf_counter()
                 if step % val_every == 0 or step == steps:
                     val_loss = validate(step)
                 if step % ckpt_every == 0 or step == end_step:
                     save_all(step, val_loss)
+                paused += time.perf_counter() - t_pause
     except KeyboardInterrupt:
         if is_main and step > start_step:
             save_all(step, val_loss)

@@ -290,3 +290,17 @@ def test_tiny_model_overfits_one_batch():
         loss.backward()
         opt.step()
     assert loss.item() < first / 10, (first, loss.item())
+
+
+def test_half_precision_model_runs():
+    """The engine may cast the whole model to half precision (on CUDA); bf16 on CPU checks the dtype plumbing."""
+    m = _model()
+    body, hist, x_t, t = _inputs()
+    with torch.no_grad():
+        ref = m(x_t, t, body, hist, torch.ones(3, dtype=torch.bool))
+        h = m.to(torch.bfloat16)
+        cond = h.encode_condition(body.bfloat16(), hist.bfloat16())
+        out = h.denoise(x_t.bfloat16(), t, cond)
+        null = h.null_condition(3)
+        assert out.dtype == torch.bfloat16 and null.hand_cond.dtype == torch.bfloat16
+        assert (out.float() - ref).abs().max() < 0.1 * ref.abs().max()

@@ -25,7 +25,7 @@ from handprior_runtime.dataset import (
 from handprior_runtime.train import lr_at, train_prior
 
 REPO = Path(__file__).resolve().parents[1]
-FAST = dict(val_batches=1, sample_eval_windows=2, log_every=1, progress=False)
+FAST = dict(val_batches=1, sample_eval_windows=0, log_every=1, progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +87,7 @@ def _log(run: Path, kind="train"):
 def test_train_prior_writes_loadable_checkpoint_and_curve(data_dir, tmp_path):
     run = tmp_path / "run"
     res = train_prior(data_dir, run, "tiny", steps=6, batch_size=4, val_every=3, ckpt_every=3,
-                      extra={"licence": "test licence"}, **FAST)
+                      extra={"licence": "test licence"}, **{**FAST, "sample_eval_windows": 2})
     assert res.step == 6 and res.checkpoint_dir == run / "checkpoint" and res.best_dir == run / "best"
     assert (run / "loss_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     train, val = _log(run), _log(run, "val")
@@ -130,7 +130,7 @@ def test_ddp_two_gloo_processes(data_dir, tmp_path):
     code = (
         "import sys; from handprior_runtime.train import train_prior; "
         "r = train_prior(sys.argv[1], sys.argv[2], 'tiny', steps=4, batch_size=4, val_every=2, ckpt_every=2, "
-        "device='cpu', val_batches=1, sample_eval_windows=2, log_every=1, progress=False); "
+        "device='cpu', val_batches=1, sample_eval_windows=0, log_every=1, progress=False); "
         "print('RANK_DONE', r.step)"
     )
     script = tmp_path / "ddp_main.py"
@@ -147,3 +147,22 @@ def test_ddp_two_gloo_processes(data_dir, tmp_path):
     assert [r["step"] for r in train] == [1, 2, 3, 4]  # rank 0 alone writes
     loaded = load_checkpoint(run / "checkpoint")
     assert loaded.meta["training"]["world_size"] == 2
+
+
+def test_amp_is_cuda_only():
+    from handprior_runtime.train import _resolve_amp
+
+    cpu = torch.device("cpu")
+    assert _resolve_amp("auto", cpu) is None and _resolve_amp("off", cpu) is None
+    with pytest.raises(ValueError, match="CUDA"):
+        _resolve_amp("bf16", cpu)
+
+
+@pytest.mark.requires_cuda
+@pytest.mark.parametrize("amp", ["auto", "fp16"])
+def test_train_prior_on_cuda_with_amp(data_dir, tmp_path, amp):
+    res = train_prior(data_dir, tmp_path / amp, "tiny", steps=3, batch_size=4, val_every=3, ckpt_every=3,
+                      device="cuda", amp=amp, **FAST)
+    assert res.step == 3 and np.isfinite(res.train_loss)
+    loaded = load_checkpoint(res.checkpoint_dir)
+    assert next(loaded.model.parameters()).device.type == "cpu"
