@@ -168,16 +168,39 @@ def hand_angles(side: str, local_rots: np.ndarray) -> np.ndarray:
     return np.stack([-e[..., 0], e[..., 1], e[..., 2]], axis=-1)
 
 
+def _zyx(ez: np.ndarray, ey: np.ndarray, ex: np.ndarray) -> np.ndarray:
+    """Rz(ez) @ Ry(ey) @ Rx(ex) (radians), written out."""
+    cz, sz, cy, sy, cx, sx = np.cos(ez), np.sin(ez), np.cos(ey), np.sin(ey), np.cos(ex), np.sin(ex)
+    R = np.empty(ez.shape + (3, 3))
+    R[..., 0, 0] = cz * cy
+    R[..., 0, 1] = cz * sy * sx - sz * cx
+    R[..., 0, 2] = cz * sy * cx + sz * sx
+    R[..., 1, 0] = sz * cy
+    R[..., 1, 1] = sz * sy * sx + cz * cx
+    R[..., 1, 2] = sz * sy * cx - cz * sx
+    R[..., 2, 0] = -sy
+    R[..., 2, 1] = cy * sx
+    R[..., 2, 2] = cy * cx
+    return R
+
+
+_THUMB_ROWS = np.array([1, 2, 3])  # joints whose anatomical frame is not the identity
+
+
 def hand_rotations(side: str, angles: np.ndarray) -> np.ndarray:
     """Inverse of :func:`hand_angles`: ``(..., N, 3)`` degrees -> ``(..., N, 3, 3)``."""
     _check_side(side)
     ang = np.radians(np.asarray(angles, dtype=np.float64))
     sl = _joint_slice(ang.shape[-2])
-    e = np.stack([-ang[..., 0], ang[..., 1], ang[..., 2]], axis=-1)
-    A = ANATOMICAL_FRAMES[sl]
-    R = A @ rot.euler_to_matrix(e, "ZYX") @ np.swapaxes(A, -1, -2)
+    R = _zyx(-ang[..., 0], ang[..., 1], ang[..., 2])
+    rows = _THUMB_ROWS[(_THUMB_ROWS >= sl.start) & (_THUMB_ROWS < sl.stop)]
+    if len(rows):
+        A = ANATOMICAL_FRAMES[rows]
+        k = rows - sl.start
+        R[..., k, :, :] = A @ R[..., k, :, :] @ np.swapaxes(A, -1, -2)
     if side == "right":
-        R = _M @ R @ _M
+        R[..., :, 1:3, 0] *= -1.0  # M R M with M = diag(-1, 1, 1)
+        R[..., :, 0, 1:3] *= -1.0
     return R
 
 
