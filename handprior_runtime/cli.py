@@ -47,7 +47,7 @@ def _train_prior(args: argparse.Namespace) -> int:
     result = train_prior(
         args.data, args.out, config_name=args.config, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
         seed=args.seed, resume=args.resume, val_every=args.val_every, ckpt_every=args.ckpt_every, device=args.device,
-        overwrite=args.overwrite, extra=model_metadata(args.data),
+        overwrite=args.overwrite, extra=model_metadata(args.data), num_threads=args.threads,
     )
     print(f"trained to step {result.step}; checkpoint {result.checkpoint}")
     return 0
@@ -122,6 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--val-every", type=int, default=500)
     tp.add_argument("--ckpt-every", type=int, default=1000)
     tp.add_argument("--device", default="auto", help="auto, cpu, cuda")
+    tp.add_argument("--threads", type=int, default=None, help="CPU threads (default: cores / processes)")
     tp.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     tp.add_argument("--overwrite", action="store_true", help="start over in an --out that holds a run")
     tp.set_defaults(func=_train_prior)
