@@ -161,4 +161,5 @@ def load_checkpoint(directory: str | Path, device: str | torch.device = "cpu") -
     model.to(device).eval()
     meta = dict(doc.get("meta", {}))
     meta.setdefault("skeleton", doc.get("skeleton"))
+    meta["checksum"] = actual  # verified above; keys caches (ONNX graphs) to these exact weights
     return LoadedModel(model=model, config=config, stats=stats, meta=meta)

@@ -70,7 +70,7 @@ def _complete(args: argparse.Namespace) -> int:
     opts = SessionOptions(commit=args.commit, steps=args.steps, sampler=args.sampler, guidance=args.guidance, seed=args.seed)
     opts.validate()
     t0 = time.perf_counter()
-    n = complete_file(engine, args.input, args.output, args.rig_map or args.rig, opts, progress=not args.quiet)
+    n = complete_file(engine, args.input, args.output, args.rig, opts, progress=not args.quiet, rig_map=args.rig_map)
     dt = time.perf_counter() - t0
     print(f"wrote {args.output}: {n} frames in {dt:.2f} s ({n / dt:.0f} frames/s, {engine.backend.name} on {engine.backend.device})")
     return 0

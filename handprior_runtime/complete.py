@@ -24,13 +24,13 @@ from .session import HandFrames, RigSpec, SessionOptions
 BATCH_COMMIT = 45  # whole clips: the paper's non-overlapping 45-frame windows
 
 
-def _rig_spec(rig: str | None, text: str) -> RigSpec:
-    if rig and rig.endswith(".json"):
-        try:
-            return RigSpec(joint_map=json.loads(Path(rig).read_text()), hierarchy=text)
-        except (OSError, json.JSONDecodeError) as exc:
-            raise ValueError(f"{rig}: cannot read the rig map: {exc}") from None
-    return RigSpec(preset=rig or "auto", hierarchy=text)
+def read_rig_map(path: str | Path) -> dict:
+    """A user's JSON joint map, read on the user's own machine (the CLI) only:
+    a server never opens paths its clients name."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read the rig map: {exc}") from None
 
 
 def write_hands(clip: BvhData, ext: BvhData, hand_indices: list[int], quats: np.ndarray) -> BvhData:
@@ -58,7 +58,8 @@ def write_hands(clip: BvhData, ext: BvhData, hand_indices: list[int], quats: np.
 
 
 def complete_bvh_text(engine, text: str, rig: str | None, options: SessionOptions, progress: bool | None = None,
-                      path: str = "<upload>") -> str:
+                      path: str = "<upload>", joint_map: dict | None = None) -> str:
+    """``rig``: a preset name or 'auto'; ``joint_map``: a template -> rig joint map instead."""
     clip = parse_bvh(text, path)
     if clip.num_frames == 0:
         raise ValueError(f"{path}: the clip has no frames")
@@ -70,7 +71,8 @@ def complete_bvh_text(engine, text: str, rig: str | None, options: SessionOption
         chunks.append(f)
         bar.update(len(f.rotations))
 
-    session = engine.open_session(_rig_spec(rig, text), options, on_frames)
+    spec = RigSpec(joint_map=joint_map, hierarchy=text) if joint_map is not None else RigSpec(preset=rig or "auto", hierarchy=text)
+    session = engine.open_session(spec, options, on_frames)
     try:
         session.push_channels(clip.motion)
         session.flush()
@@ -91,8 +93,9 @@ def complete_bvh_text(engine, text: str, rig: str | None, options: SessionOption
 
 
 def complete_file(engine, src: str | Path, dst: str | Path, rig: str | None, options: SessionOptions,
-                  progress: bool = True) -> int:
+                  progress: bool = True, rig_map: str | Path | None = None) -> int:
     text = Path(src).read_text(encoding="utf-8-sig", errors="strict")
-    result = complete_bvh_text(engine, text, rig, options, progress=progress, path=str(src))
+    joint_map = read_rig_map(rig_map) if rig_map else None
+    result = complete_bvh_text(engine, text, rig, options, progress=progress, path=str(src), joint_map=joint_map)
     Path(dst).write_text(result)
     return parse_bvh(result).num_frames

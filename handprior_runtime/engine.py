@@ -312,12 +312,12 @@ class Engine:
     # --- whole clips ------------------------------------------------------------------
 
     def complete_clip(self, bvh_text: str, rig: str | None, options: SessionOptions, progress=None,
-                      path: str = "<upload>") -> str:
+                      path: str = "<upload>", joint_map: dict | None = None) -> str:
         """Complete the hands of a whole BVH clip; returns the BVH text of the
         clip's own skeleton with hand joints added or replaced."""
         from .complete import complete_bvh_text
 
-        return complete_bvh_text(self, bvh_text, rig, options, progress=progress, path=path)
+        return complete_bvh_text(self, bvh_text, rig, options, progress=progress, path=path, joint_map=joint_map)
 
 
 def load_engine(model_dir: str | Path | None = None, config: EngineConfig = EngineConfig()) -> Engine:

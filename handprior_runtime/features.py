@@ -56,11 +56,10 @@ def facing_rotation(pelvis_global: np.ndarray) -> np.ndarray:
 def backward_velocity(pos: np.ndarray, fps: float, previous: np.ndarray | None = None) -> np.ndarray:
     """(T, J, 3) -> (T, J, 3) velocity from the previous frame only, so a stream
     can compute it frame by frame. ``previous`` is the frame before ``pos[0]``;
-    without it the first frame repeats the second's velocity."""
+    without it the first frame's velocity is zero, so a stream's first frame
+    gets the same features whatever size its first chunk has."""
     if previous is None:
-        if len(pos) < 2:
-            return np.zeros_like(pos)
-        previous = pos[0] - (pos[1] - pos[0])
+        previous = pos[0] if len(pos) else np.zeros(pos.shape[1:])
     return np.diff(pos, axis=0, prepend=previous[None]) * fps
 
 

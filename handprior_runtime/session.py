@@ -408,6 +408,8 @@ class StreamSession:
             self._hands_local = np.concatenate([self._hands_local, local])
             self._m_done += emit
             self._emit_output()
+            if self._flush and self.pending == 0:
+                self._flush = False  # a flush ends with the stream drained; later frames stream as usual
             self._trim()
             self._maybe_submit()
 

@@ -14,7 +14,6 @@ float32 values in C order (see docs/protocol.md, "Binary arrays").
 from __future__ import annotations
 
 import json
-import math
 from typing import Annotated, Any, Literal, Union
 
 import msgpack
@@ -246,7 +245,7 @@ def decode(data: bytes | str) -> dict[str, Any]:
     except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError,
             RecursionError) as exc:
         kind = "JSON" if isinstance(data, str) else "msgpack"
-        raise ProtocolError("malformed", f"not a valid {kind} message: {exc}") from None
+        raise ProtocolError("malformed", f"not a valid {kind} message: {type(exc).__name__}: {exc}".rstrip(": ")) from None
     if not isinstance(obj, dict):
         raise ProtocolError("malformed", f"a message must be a map with a 'type' field, got {type(obj).__name__}")
     return obj
@@ -366,7 +365,3 @@ def frames_from_message(msg: FramesMsg, num_joints: int, num_channels: int) -> t
     if rots.shape[0] != T:
         raise ProtocolError("bad_frame", f"root has {T} frames but rotations has {rots.shape[0]}")
     return "quaternions", (root, rots)
-
-
-def finite_or_none(x: float | None) -> float | None:
-    return x if x is None or math.isfinite(x) else None

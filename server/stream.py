@@ -2,9 +2,13 @@
 
 Per connection there are three tasks on the event loop:
 
-* the receive loop decodes each message, validates it and acts on it in arrival
-  order (body frames go to the engine through a single worker thread, so the
-  loop never blocks on the numpy work of retargeting);
+* the receive loop decodes each message, validates it completely and acts on it
+  in arrival order; accepted body frames, flushes and opens go to the engine
+  through one worker thread shared by all connections (the numpy work of
+  retargeting never blocks the loop). Frames that pile up for a session while
+  the worker is busy are handed over as one engine call: under load this keeps
+  the per-call overhead from limiting throughput (a window may then see a few
+  more known future frames than frame-by-frame pushes would give it);
 * the sender writes every outgoing message, in the order it was queued, so a
   session's replies and hand frames can never overtake each other;
 * the reaper closes sessions idle for longer than ``idle_timeout_s``.
@@ -25,10 +29,12 @@ import asyncio
 import itertools
 import logging
 import time
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+import numpy as np
 from fastapi import APIRouter, WebSocket
 from starlette.responses import JSONResponse
 from starlette.websockets import WebSocketDisconnect
@@ -62,8 +68,14 @@ class _Session:
     last_activity: float = field(default_factory=time.monotonic)
     closing: str | None = None  # close reason once a close has begun
     closing_since: float = 0.0
+    last_delivery: float = 0.0  # when the engine last handed back frames
     flush_targets: list[tuple[int, bool]] = field(default_factory=list)  # (frame target, binary)
     done: bool = False  # finished: no more messages for it
+    conn: Any = None  # its Connection
+    num_joints: int = 0
+    num_channels: int = 0
+    inbox: list = field(default_factory=list)  # engine work not yet handed to the worker, in order
+    queued: bool = False  # in the hub's ready queue
 
     @property
     def in_flight(self) -> int:
@@ -80,8 +92,45 @@ class Hub:
         self.connections: set[Connection] = set()
         self.sessions = 0
         self.draining = False
-        self.worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="handprior-ws")
+        self.worker: ThreadPoolExecutor | None = None
         self._ids = itertools.count(1)
+
+    def start(self, engine: Any) -> None:
+        self.engine = engine
+        self.draining = False
+        # One worker: engine calls (rig building, frame pushes) leave the event loop
+        # but keep their arrival order.
+        self.worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="handprior-ws")
+        self._ready: deque[_Session] = deque()
+        self._wake = asyncio.Event()
+        self._pump_task = asyncio.get_running_loop().create_task(self._pump())
+
+    def submit(self, st: _Session, item: tuple) -> None:
+        """Queue engine work for a session: ('frames', form, arrays, first) or ('flush',)."""
+        st.inbox.append(item)
+        if not st.queued:
+            st.queued = True
+            self._ready.append(st)
+            self._wake.set()
+
+    async def _pump(self) -> None:
+        """Hand queued work to the worker. Whatever piles up while the worker is busy
+        goes in the next round, consecutive frames of a session as one engine call
+        (the per-call cost of retargeting dominates single frames)."""
+        loop = asyncio.get_running_loop()
+        while True:
+            await self._wake.wait()
+            self._wake.clear()
+            while self._ready:
+                batch = []
+                while self._ready:
+                    st = self._ready.popleft()
+                    st.queued = False
+                    items, st.inbox = st.inbox, []
+                    if not st.done:
+                        batch.append((st, _coalesce(items)))
+                if batch:
+                    await loop.run_in_executor(self.worker, _run_batch, loop, batch)
 
     def new_id(self) -> str:
         return f"s{next(self._ids)}"
@@ -106,7 +155,45 @@ class Hub:
             await asyncio.gather(*(c.drain(reason, timeout) for c in conns), return_exceptions=True)
 
     def close(self) -> None:
-        self.worker.shutdown(wait=True, cancel_futures=False)
+        task = getattr(self, "_pump_task", None)
+        if task is not None:
+            task.cancel()
+        if self.worker is not None:
+            self.worker.shutdown(wait=True, cancel_futures=False)
+            self.worker = None
+        self.engine = None
+
+
+def _coalesce(items: list[tuple]) -> list[tuple]:
+    out: list[tuple] = []
+    for item in items:
+        prev = out[-1] if out else None
+        if prev is not None and item[0] == "frames" and prev[0] == "frames" and prev[1] == item[1]:
+            arrays = tuple(np.concatenate([a, b]) for a, b in zip(prev[2], item[2]))
+            out[-1] = ("frames", prev[1], arrays, prev[3])
+        else:
+            out.append(item)
+    return out
+
+
+def _run_batch(loop: asyncio.AbstractEventLoop, batch: list[tuple[_Session, list[tuple]]]) -> None:
+    """Worker thread: run each session's queued engine calls in order."""
+    for st, items in batch:
+        for item in items:
+            if st.done:
+                break
+            try:
+                if item[0] == "frames":
+                    _, form, arrays, first = item
+                    push = st.engine.push_quaternions if form == "quaternions" else st.engine.push_channels
+                    push(*arrays, first)
+                else:
+                    st.engine.flush()
+            except Exception as exc:  # noqa: BLE001 - reported to the client, the session ends
+                if not isinstance(exc, SessionError):
+                    log.exception("engine call failed for session %s", st.sid)
+                loop.call_soon_threadsafe(st.conn._engine_failed, st, item, exc)
+                break
 
 
 @router.websocket("/v1/stream")
@@ -255,8 +342,11 @@ class Connection:
             for st in list(self.sessions.values()):
                 if st.closing is None and now - st.last_activity > idle:
                     self._begin_close(st, "idle_timeout", flush=True)
-                elif st.closing is not None and now - st.closing_since > close_grace:
-                    self._finish(st, st.closing)  # the engine never finished flushing: give up
+                elif st.closing is not None and now - max(st.closing_since, st.last_delivery) > close_grace:
+                    # No frame came back for a long time while closing: the engine is stuck; give up.
+                    log.error("session %s: no progress flushing %d frames; closing it", st.sid,
+                              st.accepted - st.delivered)
+                    self._finish(st, st.closing)
 
     # --- outgoing -----------------------------------------------------------------------
 
@@ -316,13 +406,14 @@ class Connection:
         if sid is None:
             live = [s for s in self.sessions.values()]
             if len(live) == 1:
-                return live[0]
-            if not live:
+                sid = live[0].sid
+            elif not live:
                 self._error(binary, "not_open", f"{kind!r} before any 'open': open a session first", request=kind)
+                return None
             else:
                 self._error(binary, "malformed", f"{kind!r} needs a 'session' id: {len(live)} sessions are open "
                                                  f"on this connection ({', '.join(self.sessions)})", request=kind)
-            return None
+                return None
         st = self.sessions.get(sid)
         if st is not None and st.closing is not None and kind != "close":
             self._error(binary, "closed", f"session {sid!r} is closing ({st.closing}); it takes no more messages",
@@ -395,6 +486,9 @@ class Connection:
                 sid = self.hub.new_id()
         st.sid = sid
         st.engine = engine_session
+        st.conn = self
+        st.num_joints = len(engine_session.joint_names)
+        st.num_channels = sum(len(ch) for _, ch in engine_session.channel_layout)
         self.sessions[sid] = st
         self.closed_ids.pop(sid, None)
         self._sessions_gone.clear()
@@ -414,6 +508,9 @@ class Connection:
             "max_pending": options.max_pending,
             "controls_available": False,
         }, binary)
+        if self.hub.draining:  # shutdown began while the rig was being built
+            self._begin_close(st, "server_shutdown", flush=False)
+            return
         if msg.controls is not None and (msg.controls.attributes or msg.controls.text):
             self._error(binary, "control_unavailable",
                         "the session is open, but its initial controls were ignored: attribute and text control "
@@ -434,38 +531,62 @@ class Connection:
     # --- frames ---------------------------------------------------------------------------------
 
     async def _frames(self, st: _Session, msg: P.FramesMsg, binary: bool) -> None:
-        es = st.engine
-        num_channels = sum(len(ch) for _, ch in es.channel_layout)
+        """Validate everything here (so a refused message changes nothing and the reply
+        is immediate), then queue the frames for the engine."""
+        first = msg.first_frame
+
+        def refuse(code: str, message: str, **extra: Any) -> None:
+            self._error(binary, code, message, session=st.sid, request="frames",
+                        first_frame=st.accepted if first is None else first, **extra)
+
         try:
-            form, arrays = P.frames_from_message(msg, len(es.joint_names), num_channels)
+            form, arrays = P.frames_from_message(msg, st.num_joints, st.num_channels)
         except P.ProtocolError as exc:
-            self._error(binary, exc.code, exc.message, session=st.sid, request="frames", first_frame=msg.first_frame)
+            refuse(exc.code, exc.message)
             return
         T = int(arrays[0].shape[0])
-        if msg.first_frame is not None and msg.first_frame != st.accepted:
-            self._error(binary, "out_of_order", f"session {st.sid!r} expects frame {st.accepted} next, the message "
-                                                f"starts at {msg.first_frame}; frames must be sent in order, once "
-                                                "each (nothing was accepted)",
-                        session=st.sid, request="frames", first_frame=msg.first_frame, count=T,
-                        expected_frame=st.accepted)
+        if form == "quaternions":
+            root, rots = arrays
+            if rots.shape[1] != st.num_joints:
+                refuse("wrong_joint_count", f"expected {st.num_joints} joint rotations per frame (the rig's joints, "
+                                            f"in 'opened.joints' order), got {rots.shape[1]}", count=T)
+                return
+        elif arrays[0].shape[1] != st.num_channels:
+            refuse("wrong_joint_count", f"expected {st.num_channels} channel values per frame (the rig's BVH "
+                                        f"channels), got {arrays[0].shape[1]}", count=T)
+            return
+        for a in arrays:
+            if not np.isfinite(a).all():
+                bad = int(np.argwhere(~np.isfinite(a))[0][0])
+                refuse("non_finite", f"non-finite value (NaN or inf) in frame {bad} of the message "
+                                     f"(frame index {st.accepted + bad}); nothing was accepted", count=T)
+                return
+        if form == "quaternions" and (np.linalg.norm(arrays[1], axis=-1) < 1e-6).any():
+            refuse("bad_frame", "a rotation quaternion has zero length", count=T)
+            return
+        if first is not None and first != st.accepted:
+            refuse("out_of_order", f"session {st.sid!r} expects frame {st.accepted} next, the message starts at "
+                                   f"{first}; frames must be sent in order, once each (nothing was accepted)",
+                   count=T, expected_frame=st.accepted)
             return
         if st.in_flight + T > st.max_pending:
-            self._backpressure(st, binary, T, msg.first_frame)
+            self._backpressure(st, binary, T, first)
             return
-        push = es.push_quaternions if form == "quaternions" else es.push_channels
-        try:
-            await self.loop.run_in_executor(self.hub.worker, push, *arrays, msg.first_frame)
-        except SessionError as exc:
-            if exc.code == "backpressure":
-                self._backpressure(st, binary, T, msg.first_frame)
-            else:
-                extra = {"expected_frame": st.accepted} if exc.code == "out_of_order" else {}
-                self._error(binary, exc.code, exc.message, session=st.sid, request="frames",
-                            first_frame=msg.first_frame if msg.first_frame is not None else st.accepted,
-                            count=T, **extra)
-            return
+        self.hub.submit(st, ("frames", form, arrays, st.accepted))
         st.accepted += T
         self.metrics.frames_received.inc(T)
+
+    def _engine_failed(self, st: _Session, item: tuple, exc: Exception) -> None:  # loop thread
+        """An engine call failed after the server had accepted the work: the session's
+        count can no longer be trusted, so it ends (with an error, then 'closed')."""
+        if st.done:
+            return
+        code = exc.code if isinstance(exc, SessionError) else "internal"
+        message = exc.message if isinstance(exc, SessionError) else "internal server error (logged)"
+        extra = {"first_frame": item[3], "count": int(item[2][0].shape[0])} if item[0] == "frames" else {}
+        self._error(st.binary, code, f"{message}; the session is closed", session=st.sid,
+                    request="frames" if item[0] == "frames" else "flush", **extra)
+        self._finish(st, "error")
 
     def _backpressure(self, st: _Session, binary: bool, T: int, first: int | None) -> None:
         self._error(binary, "backpressure",
@@ -484,6 +605,7 @@ class Connection:
             log.error("session %s: engine delivered frame %d, expected %d", st.sid, hf.first_frame, st.delivered)
             self.metrics.error("internal")
         st.delivered = hf.first_frame + T
+        st.last_delivery = time.monotonic()
         if st.f32:
             rotations: Any = hf.rotations.astype("<f4", copy=False).tobytes()
         else:
@@ -495,11 +617,7 @@ class Connection:
     # --- flush and close ----------------------------------------------------------------------------
 
     def _flush(self, st: _Session, binary: bool) -> None:
-        try:
-            st.engine.flush()
-        except SessionError as exc:
-            self._error(binary, exc.code, exc.message, session=st.sid, request="flush")
-            return
+        self.hub.submit(st, ("flush",))
         st.flush_targets.append((st.accepted, binary))
         self._check_flushes(st)
 
@@ -516,13 +634,8 @@ class Connection:
         st.closing = reason
         st.closing_since = time.monotonic()
         if flush and st.delivered < st.accepted:
-            try:
-                st.engine.flush()
-            except SessionError:
-                self._finish(st, reason)
-                return
-            st.flush_targets.append((st.accepted, st.binary))
-            self._check_flushes(st)
+            self.hub.submit(st, ("flush",))
+            self._check_flushes(st)  # finishes once every accepted frame is delivered
         else:
             self._finish(st, reason)
 

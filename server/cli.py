@@ -1,0 +1,106 @@
+"""``handprior serve``: run the service under uvicorn.
+
+``register(subparsers)`` adds the sub-command to the ``handprior`` parser. Every
+flag left out falls back to the environment (``HANDPRIOR_*``) and then to the
+defaults of :class:`server.settings.Settings`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import sys
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "serve", help="run the websocket + REST service",
+        description="Serve hand completion: websocket /v1/stream and REST /v1/complete. Settings not given here "
+                    "come from HANDPRIOR_* environment variables (e.g. HANDPRIOR_API_KEY, HANDPRIOR_MAX_SESSIONS).")
+    p.add_argument("--host", default=None, help="interface to bind (default 127.0.0.1; a public one needs "
+                                                "HANDPRIOR_API_KEY or --insecure-bind)")
+    p.add_argument("--port", type=int, default=None, help="TCP port (default 8000)")
+    p.add_argument("--model", default=None, metavar="DIR", help="model directory (default: the bundled model)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None)
+    p.add_argument("--backend", choices=("auto", "torch", "onnx"), default=None)
+    p.add_argument("--max-sessions", type=int, default=None)
+    p.add_argument("--insecure-bind", action="store_true", default=None,
+                   help="allow a non-loopback host without an API key (HANDPRIOR_ALLOW_PUBLIC=1)")
+    p.add_argument("--log-level", default=None, choices=("critical", "error", "warning", "info", "debug", "trace"))
+    p.set_defaults(func=run_serve)
+    return p
+
+
+def settings_from_args(args: argparse.Namespace):
+    from .settings import Settings
+
+    given = {
+        "host": args.host, "port": args.port, "model": args.model, "device": args.device, "backend": args.backend,
+        "max_sessions": args.max_sessions, "allow_public": args.insecure_bind, "log_level": args.log_level,
+    }
+    return Settings(**{k: v for k, v in given.items() if v is not None})
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    try:
+        settings = settings_from_args(args)
+        settings.check_bind()
+    except ValidationError as exc:
+        print(f"handprior serve: error: invalid settings: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        print(f"handprior serve: error: {exc}", file=sys.stderr)
+        return 2
+    try:  # a missing or broken model: one clear line now, not a traceback from the app's startup
+        from handprior_runtime.checkpoint import CheckpointError, read_checkpoint_config
+        from handprior_runtime.engine import BUNDLED_MODEL
+
+        read_checkpoint_config(settings.model or BUNDLED_MODEL)
+    except CheckpointError as exc:
+        print(f"handprior serve: error: {exc}", file=sys.stderr)
+        return 2
+    serve(settings)
+    return 0
+
+
+def serve(settings) -> None:
+    """Run ``create_app(settings)`` under uvicorn until SIGINT/SIGTERM."""
+    import uvicorn
+
+    from .app import create_app
+
+    logging.basicConfig(level=settings.log_level.upper() if settings.log_level != "trace" else "DEBUG",
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    app = create_app(settings)
+    config = uvicorn.Config(
+        app, host=settings.host, port=settings.port, log_level=settings.log_level, lifespan="on",
+        # Frames between max_message_bytes and ws_max_size get a typed 'message_too_large' error;
+        # only far larger ones make the websocket library drop the connection (close code 1009).
+        ws_max_size=max(4 * settings.max_message_bytes, 1 << 20),
+        timeout_graceful_shutdown=int(settings.shutdown_timeout_s) + 5,
+    )
+    try:
+        _DrainingServer(config, app).run()
+    except KeyboardInterrupt:
+        # uvicorn re-raises the SIGINT it handled once it has shut down cleanly.
+        pass
+
+
+class _DrainingServer:
+    """uvicorn.Server whose shutdown first flushes and closes every websocket
+    session with reason 'server_shutdown' (uvicorn would otherwise drop open
+    websockets with code 1012 before the app's lifespan shutdown runs)."""
+
+    def __new__(cls, config, app):
+        import uvicorn
+
+        class Server(uvicorn.Server):
+            async def shutdown(self, sockets=None) -> None:
+                with contextlib.suppress(Exception):
+                    await app.state.hub.drain("server_shutdown")
+                await super().shutdown(sockets)
+
+        return Server(config)
