@@ -47,7 +47,7 @@ def matmul_peak_gflops(seconds: float = 1.5, n: int = 1024) -> float:
 
 
 def _clip():
-    path = sorted(DATA.glob("dataset-1_dance-long_*.bvh"))[0] if DATA.is_dir() else None
+    path = sorted(DATA.glob("dataset-1_dance-short_*.bvh"))[0] if DATA.is_dir() else None
     if path is None:
         raise SystemExit(f"benchmark bodies not found under {DATA}")
     data = read_bvh(path)

@@ -115,14 +115,27 @@ class Runner:
         cond, uncond = both.chunk(2)
         x0 = uncond + s.view(-1, 1, 1) * (cond - uncond)  # paper eq. 9
         finished: dict[int, np.ndarray] = {}
-        for k, (wid, w) in enumerate(zip(plan.step, ws)):
-            i = torch.tensor([w.index])
-            stochastic = w.index > 0 and (w.opts.kind == "ddpm" or w.opts.eta > 0)
-            noise = torch.randn(w.x.shape, generator=w.generator) if stochastic else torch.zeros_like(w.x)
-            w.x = samplers.step(w.opts, w.schedule, w.x, i, x0[k : k + 1], noise)
-            w.index -= 1
-            if w.index < 0:
-                finished[wid] = w.x[0].reshape(WINDOW_FRAMES, 32, 6).numpy()
+        # One vectorised sampler update per group of windows sharing a sampler;
+        # noise still comes from each window's own generator.
+        groups: dict[tuple, list[int]] = {}
+        for k, w in enumerate(ws):
+            groups.setdefault((w.opts.kind, w.opts.steps, w.opts.eta), []).append(k)
+        for rows in groups.values():
+            opts, sched = ws[rows[0]].opts, ws[rows[0]].schedule
+            idx = torch.tensor([ws[k].index for k in rows])
+            stochastic = opts.kind == "ddpm" or opts.eta > 0
+            noise = torch.cat([
+                torch.randn(ws[k].x.shape, generator=ws[k].generator) if stochastic and ws[k].index > 0
+                else torch.zeros_like(ws[k].x) for k in rows
+            ])
+            sel = torch.tensor(rows)
+            new_x = samplers.step(opts, sched, x.index_select(0, sel), idx, x0.index_select(0, sel), noise)
+            for n, k in enumerate(rows):
+                w = ws[k]
+                w.x = new_x[n : n + 1]
+                w.index -= 1
+                if w.index < 0:
+                    finished[plan.step[k]] = w.x[0].reshape(WINDOW_FRAMES, 32, 6).numpy()
         return finished
 
     def _row(self, cond_and_row):

@@ -18,6 +18,25 @@ from . import rotations as rot
 from .skeleton import Skeleton
 
 
+def _depth_levels(parents) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Joints grouped by depth, each level with its joints' parents: FK then
+    takes one batched matmul per level instead of one per joint."""
+    parents = tuple(int(p) for p in parents)
+    if parents not in _LEVELS:
+        depth = []
+        for p in parents:
+            depth.append(0 if p < 0 else depth[p] + 1)
+        depth_arr = np.array(depth)
+        _LEVELS[parents] = [
+            (np.flatnonzero(depth_arr == d), np.array([parents[j] for j in np.flatnonzero(depth_arr == d)]))
+            for d in range(1, int(depth_arr.max(initial=0)) + 1)
+        ]
+    return _LEVELS[parents]
+
+
+_LEVELS: dict[tuple[int, ...], list[tuple[np.ndarray, np.ndarray]]] = {}
+
+
 def forward_kinematics(parents, local_rot, local_pos):
     """Global orientations and positions from local ones.
 
@@ -25,29 +44,37 @@ def forward_kinematics(parents, local_rot, local_pos):
     local_rot: (..., J, 3, 3); local_pos: (..., J, 3). numpy or torch (then
     differentiable). Returns ``(global_rot (..., J, 3, 3), global_pos (..., J, 3))``.
     """
-    is_torch = isinstance(local_rot, torch.Tensor)
-    g_rot: list = []
-    g_pos: list = []
-    for j, p in enumerate(parents):
-        if p < 0:
-            g_rot.append(local_rot[..., j, :, :])
-            g_pos.append(local_pos[..., j, :])
-        else:
-            g_rot.append(g_rot[p] @ local_rot[..., j, :, :])
-            g_pos.append(g_pos[p] + (g_rot[p] @ local_pos[..., j, :, None])[..., 0])
-    if is_torch:
-        return torch.stack(g_rot, dim=-3), torch.stack(g_pos, dim=-2)
-    return np.stack(g_rot, axis=-3), np.stack(g_pos, axis=-2)
+    if isinstance(local_rot, torch.Tensor):
+        # Out-of-place per level keeps autograd happy.
+        g_rot, g_pos = local_rot.clone(), local_pos.clone()
+        for joints, pars in _depth_levels(parents):
+            j = torch.as_tensor(joints, device=local_rot.device)
+            pr = torch.as_tensor(pars, device=local_rot.device)
+            pg = g_rot.index_select(-3, pr)
+            new_rot = pg @ local_rot.index_select(-3, j)
+            new_pos = g_pos.index_select(-2, pr) + (pg @ local_pos.index_select(-2, j)[..., None])[..., 0]
+            g_rot = g_rot.index_copy(-3, j, new_rot)
+            g_pos = g_pos.index_copy(-2, j, new_pos)
+        return g_rot, g_pos
+    g_rot, g_pos = np.array(local_rot, copy=True), np.array(local_pos, copy=True)
+    for joints, pars in _depth_levels(parents):
+        pg = g_rot[..., pars, :, :]
+        g_rot[..., joints, :, :] = pg @ local_rot[..., joints, :, :]
+        g_pos[..., joints, :] = g_pos[..., pars, :] + (pg @ local_pos[..., joints, :, None])[..., 0]
+    return g_rot, g_pos
 
 
 def global_to_local(parents, global_rot):
     """Inverse of the rotation part of FK: ``R_local[j] = R_global[p]^T R_global[j]``."""
-    is_torch = isinstance(global_rot, torch.Tensor)
-    out = []
-    for j, p in enumerate(parents):
-        g = global_rot[..., j, :, :]
-        out.append(g if p < 0 else rot.transpose(global_rot[..., p, :, :]) @ g)
-    return torch.stack(out, dim=-3) if is_torch else np.stack(out, axis=-3)
+    par = np.asarray(parents)
+    child = np.flatnonzero(par >= 0)
+    if isinstance(global_rot, torch.Tensor):
+        c = torch.as_tensor(child, device=global_rot.device)
+        pg = global_rot.index_select(-3, torch.as_tensor(par[child], device=global_rot.device))
+        return global_rot.index_copy(-3, c, rot.transpose(pg) @ global_rot.index_select(-3, c))
+    out = np.array(global_rot, copy=True)
+    out[..., child, :, :] = rot.transpose(global_rot[..., par[child], :, :]) @ global_rot[..., child, :, :]
+    return out
 
 
 @dataclass
