@@ -12,7 +12,9 @@ in ONNX Runtime.
 
 from __future__ import annotations
 
+import logging
 import os
+import warnings
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -95,7 +97,7 @@ COND_OUTPUTS = ("hand_cond", "history_tokens", "cross_k", "cross_v", "gate_root"
 COND_BATCH_AXIS = {"hand_cond": 0, "history_tokens": 0, "cross_k": 1, "cross_v": 1, "gate_root": 1}
 
 
-def export_onnx(model: HandPrior, out_dir: str | Path, opset: int = 17) -> tuple[Path, Path]:
+def export_onnx(model: HandPrior, out_dir: str | Path, opset: int = 18) -> tuple[Path, Path]:
     """Export the condition encoder and the denoise step with a dynamic batch.
     ``out_dir`` is a directory (-> ``encoder.onnx``, ``denoiser.onnx``) or a
     ``NAME.onnx`` path for the denoiser (the encoder goes to ``NAME.encoder.onnx``).
@@ -113,23 +115,29 @@ def export_onnx(model: HandPrior, out_dir: str | Path, opset: int = 17) -> tuple
     body = torch.randn(B, cfg.window_frames, cfg.num_body_joints, cfg.body_feat_dim)
     hist = torch.randn(B, cfg.history_frames, cfg.hand_dim)
     mask = torch.ones(B, dtype=torch.bool)
-    batch = {"body": {0: "batch"}, "history": {0: "batch"}, "cond_mask": {0: "batch"}, "history_mask": {0: "batch"}}
-    for name, ax in COND_BATCH_AXIS.items():
-        batch[name] = {ax: "batch"}
-    with torch.no_grad():
+    batch = torch.export.Dim("batch", min=1, max=4096)
+    cond = model.encode_condition(body, hist)
+    x = torch.randn(B, cfg.window_frames, cfg.hand_dim)
+    t = torch.tensor([3, 40])
+    onnx_log = logging.getLogger("torch.onnx")
+    level = onnx_log.level
+    onnx_log.setLevel(logging.ERROR)  # "torchvision is not installed" lines are noise here
+    with torch.no_grad(), warnings.catch_warnings():
+        # torch.export's own deprecation chatter; our code raises none.
+        warnings.simplefilter("ignore")
+        # Two distinct mask tensors: torch.export merges an input passed twice,
+        # which would tie history_mask to cond_mask in the graph.
         torch.onnx.export(
-            ConditionEncoder(model), (body, hist, mask, mask), str(enc_path), input_names=list(ENCODER_INPUTS),
-            output_names=list(COND_OUTPUTS), dynamic_axes=batch, opset_version=opset, dynamo=False,
+            ConditionEncoder(model), (body, hist, mask, mask.clone()), str(enc_path), input_names=list(ENCODER_INPUTS),
+            output_names=list(COND_OUTPUTS), dynamic_shapes=({0: batch},) * 4, opset_version=opset, dynamo=True,
+            verbose=False,
         )
-        cond = model.encode_condition(body, hist)
-        x = torch.randn(B, cfg.window_frames, cfg.hand_dim)
-        t = torch.tensor([3, 40])
-        den_axes = {"x_t": {0: "batch"}, "t": {0: "batch"}, "x0_hat": {0: "batch"}}
-        den_axes.update({k: batch[k] for k in COND_OUTPUTS})
         torch.onnx.export(
             DenoiseStep(model), (x, t, *cond), str(den_path), input_names=["x_t", "t", *COND_OUTPUTS],
-            output_names=["x0_hat"], dynamic_axes=den_axes, opset_version=opset, dynamo=False,
+            output_names=["x0_hat"], dynamic_shapes=({0: batch}, {0: batch}, *({COND_BATCH_AXIS[k]: batch} for k in COND_OUTPUTS)),
+            opset_version=opset, dynamo=True, verbose=False,
         )
+    onnx_log.setLevel(level)
     return enc_path, den_path
 
 

@@ -152,7 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
     eo.add_argument("--model", default=None, help="checkpoint directory (default: the bundled model)")
     eo.set_defaults(func=_export_onnx)
 
-    for module in ("server.cli", "handprior_client.cli"):
+    for module in ("handprior_runtime.evaluate", "server.cli", "handprior_client.cli"):
         try:
             register = __import__(module, fromlist=["register"]).register
         except ImportError as exc:
