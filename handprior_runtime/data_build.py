@@ -30,11 +30,11 @@ from tqdm import tqdm
 from .bvh import BvhError
 from .features import body_features, body_stats, hand_state, mirror_motion
 from .kinematics import Motion
+from .model import L as WINDOW_FRAMES  # frames generated per window
+from .model import P as HISTORY_FRAMES  # hand history given to each window
 from .retarget import RetargetError, RigMap, get_rig, load_motion
 from .skeleton import FINGER_JOINTS
 
-HISTORY_FRAMES = 10  # P: hand history given to each window (paper sec. 3.2)
-WINDOW_FRAMES = 45  # L: frames generated per window
 SPAN = HISTORY_FRAMES + WINDOW_FRAMES  # 55 consecutive frames per training example
 TEST_FRACTION = 0.2  # clip-level 8:2 split (paper sec. 4.1)
 SPLIT_SEED = 1234

@@ -41,9 +41,9 @@ from .retarget import (
 )
 from .skeleton import HAND_JOINTS, TEMPLATE
 
-MODEL_FPS = 30.0
-HISTORY_FRAMES = 10  # P
-WINDOW_FRAMES = 45  # L
+from .model import L as WINDOW_FRAMES
+from .model import P as HISTORY_FRAMES
+from .retarget import TARGET_FPS as MODEL_FPS
 MAX_JOINTS = 512
 
 _UP_AXES = {"bandai": np.array([0.0, 1.0, 0.0])}  # presets whose zero pose does not stand up
