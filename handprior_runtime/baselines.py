@@ -42,7 +42,7 @@ from torch import nn
 from . import metrics as M
 from . import rotations as rot
 from .checkpoint import sha256_file
-from .dataset import load_stats, normalize_body
+from .features import normalize_body
 from .features import HAND_DIM
 from .motion_ae import data_fingerprint
 
@@ -142,7 +142,9 @@ class MeanPose(Baseline):
 
 
 class _PCA:
-    """Principal components from an SVD of (up to ``max_rows``) centred rows."""
+    """Principal components of (up to ``max_rows``) centred rows: an SVD of the
+    rows when they are fewer than the features, else an eigendecomposition of
+    their scatter matrix (several times faster for many rows)."""
 
     def __init__(self, dim: int, max_rows: int = 4096, seed: int = 0):
         self.dim, self.max_rows, self.seed = dim, max_rows, seed
@@ -151,8 +153,13 @@ class _PCA:
         X = np.asarray(X, dtype=np.float64)
         self.mean_ = X.mean(0)
         rows = X if len(X) <= self.max_rows else X[np.random.default_rng(self.seed).choice(len(X), self.max_rows, replace=False)]
-        _, _, Vt = np.linalg.svd(rows - self.mean_, full_matrices=False)
-        self.components_ = Vt[: min(self.dim, len(Vt))].astype(np.float32)
+        Xc = rows - self.mean_
+        if len(Xc) < Xc.shape[1]:
+            _, _, Vt = np.linalg.svd(Xc, full_matrices=False)
+        else:
+            w, V = np.linalg.eigh(Xc.T @ Xc)
+            Vt = V[:, ::-1].T
+        self.components_ = np.ascontiguousarray(Vt[: min(self.dim, len(Xc), Xc.shape[1])]).astype(np.float32)
         self.mean_ = self.mean_.astype(np.float32)
         return self
 
@@ -191,16 +198,21 @@ class NearestNeighbour(Baseline):
             raise ValueError(f"no training clip has the {self.span} frames a retrieval window needs")
         total = sum(c.num_frames - self.span + 1 for c in usable)
         stride = max(1, math.ceil(total / self.max_windows))
-        feats, refs = [], []
         self._clips = usable
-        for ci, c in enumerate(usable):
-            starts = np.arange(0, c.num_frames - self.span + 1, stride)
-            feats.append(self._query_features(_normalised(c.body, stats), starts))
-            refs.append(np.stack([np.full_like(starts, ci), starts], 1))
-        X = np.concatenate(feats).astype(np.float32)
-        self._refs = np.concatenate(refs)
-        self.pca = _PCA(self.pca_dim, seed=self.seed).fit(X)
-        self.index = NearestNeighbors(n_neighbors=min(self.k, len(X)), algorithm="kd_tree").fit(self.pca.transform(X))
+        starts = [np.arange(0, c.num_frames - self.span + 1, stride) for c in usable]
+        self._refs = np.concatenate([np.stack([np.full_like(st, ci), st], 1) for ci, st in enumerate(starts)])
+        # PCA on a sample of windows, then every window reduced clip by clip
+        # (the raw features of a large database would not fit in memory).
+        rng = np.random.default_rng(self.seed)
+        pick = np.sort(rng.choice(len(self._refs), size=min(len(self._refs), 4096), replace=False))
+        sample = []
+        for ci in np.unique(self._refs[pick, 0]):
+            rows = self._refs[pick][self._refs[pick, 0] == ci, 1]
+            sample.append(self._query_features(_normalised(usable[ci].body, stats), rows))
+        self.pca = _PCA(self.pca_dim, seed=self.seed).fit(np.concatenate(sample))
+        Z = np.concatenate([self.pca.transform(self._query_features(_normalised(c.body, stats), st))
+                            for c, st in zip(usable, starts)])
+        self.index = NearestNeighbors(n_neighbors=min(self.k, len(Z)), algorithm="kd_tree").fit(Z)
         return self
 
     def _segment_hands(self, ref: np.ndarray) -> np.ndarray:
@@ -435,9 +447,11 @@ def train_prior_variant(data_dir: str | Path, out_dir: str | Path, base_config, 
     if state.is_file():
         try:
             done = int(json.loads(state.read_text()).get("step", 0))
-        except (OSError, ValueError):
-            done = steps + 1
-        if done > steps:  # a longer run: not the same budget, start over
+            ckpt_meta = json.loads((Path(out_dir) / "checkpoint" / "config.json").read_text())["meta"]
+            same_data = ckpt_meta["training"]["data_dir"] == str(Path(data_dir).resolve())
+        except (OSError, ValueError, KeyError, TypeError):
+            done, same_data = steps + 1, False
+        if done > steps or not same_data:  # a longer run or other data: not this budget, start over
             return train_prior(data_dir, out_dir, resume=False, overwrite=True, **kwargs).checkpoint_dir
     try:
         result = train_prior(data_dir, out_dir, resume=True, **kwargs)

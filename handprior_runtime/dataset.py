@@ -24,10 +24,10 @@ import numpy as np
 import torch
 
 from . import skeleton as sk
+from .features import NORMALISED_FEATURES
 from .model import L, P
 
 WRIST_INDICES = (sk.BODY_JOINTS.index("left_wrist"), sk.BODY_JOINTS.index("right_wrist"))
-NORMALISED_FEATURES = slice(0, 6)  # position and velocity; rotations stay raw
 
 
 def load_stats(data_dir: str | Path) -> dict:
@@ -50,20 +50,6 @@ def stats_from_json(stats: dict) -> dict:
 
 def stats_to_json(stats: dict) -> dict:
     return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in stats.items()}
-
-
-def normalize_body(body, stats: dict):
-    """Normalise positions and velocities (features 0:6) of (..., 22, 12) body
-    features with the dataset stats; rotations are left raw. numpy or torch."""
-    mean = stats["body_mean"][:, NORMALISED_FEATURES]
-    std = np.maximum(stats["body_std"][:, NORMALISED_FEATURES], 1e-6)
-    if isinstance(body, torch.Tensor):
-        mean_t = torch.as_tensor(mean, dtype=body.dtype, device=body.device)
-        std_t = torch.as_tensor(std, dtype=body.dtype, device=body.device)
-        return torch.cat([(body[..., :6] - mean_t) / std_t, body[..., 6:]], dim=-1)
-    out = np.array(body, dtype=np.float32, copy=True)
-    out[..., NORMALISED_FEATURES] = (out[..., NORMALISED_FEATURES] - mean) / std
-    return out
 
 
 class HandWindowDataset(torch.utils.data.Dataset):

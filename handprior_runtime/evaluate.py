@@ -32,7 +32,7 @@ import os
 import platform
 import sys
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -46,11 +46,12 @@ from .checkpoint import LoadedModel, load_checkpoint
 from .features import apply_hands, body_features, hand_state
 from .kinematics import Motion
 from .motion_ae import clip_windows, embed_windows, load_or_train
-from .retarget import PRESETS, bvh_skeleton, bvh_to_motion, build_retargeter, motion_to_bvh, resample, to_source, to_template
+from .model import L
+from .retarget import PRESETS, TARGET_FPS, bvh_to_motion, build_retargeter, motion_to_bvh, resample, to_source, to_template
 from .session import RigSpec, SessionOptions, build_rig
-from .skeleton import BODY_JOINTS, FINGERS, LOWER_BODY_JOINTS, TEMPLATE
+from .skeleton import BODY_JOINTS, LOWER_BODY_JOINTS, TEMPLATE
 
-MODEL_FPS = 30.0
+MODEL_FPS = TARGET_FPS  # the model's frame rate
 BODY_INDEX = np.array(TEMPLATE.indices(BODY_JOINTS))
 FROZEN_VARIANCE_CM2 = 0.05  # hand motion variance below this (cm^2, forearm frame) counts as frozen hands
 LIMITS_OK_FRACTION = 0.95  # share of hand rotations inside the anatomical limits that counts as respected
@@ -294,7 +295,7 @@ def score(preds: list[list[np.ndarray]], clips: list[EvalClip], ae, gt_emb: np.n
     embs = []
     for s in range(S):
         w = [clip_windows(preds[s][c]) for c in range(len(clips))]
-        w = np.concatenate(w) if w else np.zeros((0, 45, 32, 6), np.float32)
+        w = np.concatenate(w) if w else np.zeros((0, L, 32, 6), np.float32)
         embs.append(embed_windows(ae, w))
     embs_a = np.stack(embs)  # (S, N, D)
     out: dict = {"samples_per_body": S, "fid_windows": int(embs_a.shape[1])}
@@ -344,7 +345,7 @@ def _train_window_sample(data_dir: Path, n: int, seed: int) -> np.ndarray:
     ds = _Windows(data_dir, "train")
     rng = np.random.default_rng(seed)
     idx = rng.choice(ds.starts.size, size=min(n, ds.starts.size), replace=False)
-    return ds.batch(np.sort(idx)).reshape(len(idx), 45, 32, 6)
+    return ds.batch(np.sort(idx)).reshape(len(idx), L, 32, 6)
 
 
 # --------------------------------------------------------------------------- report
@@ -481,6 +482,10 @@ def plot_sweep(entries: list[dict], path: Path) -> Path:
             ax.scatter([x], [y], s=18)
             ax.annotate(e["label"], (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points")
         ax.set_xscale("log")
+        from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+        ax.xaxis.set_major_formatter(ScalarFormatter())
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel("FPS (log)", fontsize=8)
         ax.set_title(f"{title} against speed", fontsize=9)
         ax.grid(True, alpha=0.3)
@@ -504,14 +509,32 @@ class _Log:
 
 def _model_info(model_dir: Path, loaded: LoadedModel) -> dict:
     tr = loaded.meta.get("training", {}) if isinstance(loaded.meta, dict) else {}
-    return {"dir": str(model_dir), "checksum": loaded.meta.get("checksum"), "config": loaded.config.to_dict(),
+    from .checkpoint import read_checkpoint_config
+
+    return {"dir": str(model_dir), "sha256": read_checkpoint_config(model_dir).get("sha256"),
+            "config": loaded.config.to_dict(),
             "training_step": tr.get("step"), "training_data": tr.get("data_dir"),
             "parameters": sum(p.numel() for p in loaded.model.parameters())}
 
 
 def run_eval(model_dir: str | Path | None, data_dir: str | Path, out_dir: str | Path,
              settings: EvalSettings = EvalSettings(), log=None) -> dict:
-    """The whole evaluation (see the module docstring); returns the metrics.json document."""
+    """The whole evaluation (see the module docstring); returns the metrics.json document.
+
+    torch and the BLAS under numpy run with ``settings.threads`` threads (default 1):
+    the models here are small, and on a shared CPU extra threads mostly contend."""
+    from threadpoolctl import threadpool_limits
+
+    threads = settings.resolved().threads
+    prev = torch.get_num_threads()
+    try:
+        with threadpool_limits(limits=threads):
+            return _run_eval(model_dir, data_dir, out_dir, settings, log)
+    finally:
+        torch.set_num_threads(prev)
+
+
+def _run_eval(model_dir, data_dir, out_dir, settings: EvalSettings, log) -> dict:
     from .engine import BUNDLED_MODEL
 
     log = log or _Log()
@@ -538,10 +561,10 @@ def run_eval(model_dir: str | Path | None, data_dir: str | Path, out_dir: str | 
     log(f"{len(clips)} of {len(test_all)} test clips ({sum(c.num_frames for c in clips)} frames), {len(seeds)} seeds")
 
     ae, ae_meta = load_or_train(data_dir, out / "motion_ae", st.fid_model, steps=st.ae_steps, seed=st.seed, log=log)
-    gt_windows = np.concatenate([clip_windows(c.hands) for c in clips]) if clips else np.zeros((0, 45, 32, 6))
+    gt_windows = np.concatenate([clip_windows(c.hands) for c in clips]) if clips else np.zeros((0, L, 32, 6))
     gt_emb = embed_windows(ae, gt_windows)
     if len(gt_emb) < 2:
-        log("note: fewer than 2 full 45-frame test windows: FID is undefined")
+        log(f"note: fewer than 2 full {L}-frame test windows: FID is undefined")
 
     results: dict[str, dict] = {}
     labels: dict[str, str] = {}
@@ -650,7 +673,8 @@ def run_eval(model_dir: str | Path | None, data_dir: str | Path, out_dir: str | 
         doc["sweep"] = run_sweep(engine, clips[: st.sweep_clips], seeds, ae, st, out, log,
                                  reuse={_sweep_key(opts): (results["model"], None)} if st.sweep_clips >= len(clips) else None)
     if st.wild:
-        doc["wild"] = run_wild(engine, clips[: st.wild_clips], opts, out, log, reference=preds[0][: st.wild_clips])
+        doc["wild"] = run_wild(engine, clips[: st.wild_clips], replace(opts, seed=seeds[0]), out, log,
+                               reference=preds[0][: st.wild_clips])
     doc["seconds"] = round(time.perf_counter() - t_start, 1)
     write_json(out / "metrics.json", doc)
     log(f"wrote {out / 'metrics.json'} and {out / 'results.md'} ({doc['seconds']} s)")
@@ -858,7 +882,7 @@ def run_wild(engine, clips: list[EvalClip], options: SessionOptions, out: Path, 
         stem = c.name.replace("#", "_")
         (wdir / f"{stem}.mixamo.bvh").write_text(text)
         t0 = time.perf_counter()
-        done = complete_bvh_text(engine, text, "mixamo", replace(options, seed=0))
+        done = complete_bvh_text(engine, text, "mixamo", options)
         secs = time.perf_counter() - t0
         (wdir / f"{stem}.mixamo.completed.bvh").write_text(done)
         rig = build_rig(RigSpec(preset="mixamo", hierarchy=text))
@@ -873,7 +897,7 @@ def run_wild(engine, clips: list[EvalClip], options: SessionOptions, out: Path, 
     # (b) upper body only, through engine sessions on the template rig
     half = [EvalClip(c.name, body_features(upper_body_only(c.motion)), c.hands, upper_body_only(c.motion), c.face,
                      c.origin, c.mirrored) for c in clips]
-    preds, _ = generate(engine, half, [0], options)
+    preds, _ = generate(engine, half, [options.seed], options)
     for k, (c, h) in enumerate(zip(half, preds[0])):
         world = world_hand_positions(h, c)
         entry = {"clip": c.name, **_wild_checks(h, c.body, clips[k].hands, clips[k].body,
@@ -969,9 +993,16 @@ def settings_from_args(args) -> EvalSettings:
 
 
 def _eval_command(args) -> int:
+    from .checkpoint import CheckpointError
+    from .motion_ae import MotionAEError
+
     settings = settings_from_args(args)
     settings.session_options().validate()
-    doc = run_eval(args.model, args.data, args.out, settings)
+    try:
+        doc = run_eval(args.model, args.data, args.out, settings)
+    except (CheckpointError, MotionAEError) as exc:
+        print(f"handprior eval: error: {exc}", file=sys.stderr)
+        return 2
     print((Path(args.out) / "results.md").read_text())
     if "wild" in doc:
         print((Path(args.out) / "wild.md").read_text())

@@ -19,6 +19,7 @@ hierarchy the wrist becomes local again by the paper's equation (1),
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from . import rotations as rot
 from .kinematics import Motion
@@ -140,8 +141,21 @@ def body_stats(body: np.ndarray) -> dict[str, np.ndarray]:
     return {"body_mean": mean.astype(np.float32), "body_std": std.astype(np.float32)}
 
 
+NORMALISED_FEATURES = slice(0, 6)  # position and velocity; rotations stay raw
+
+
 def normalize_body(body, stats: dict):
-    return (body - stats["body_mean"]) / stats["body_std"]
+    """Normalise positions and velocities (features 0:6) of (..., 22, 12) body
+    features with the dataset stats; rotations are left raw. numpy or torch."""
+    mean = np.asarray(stats["body_mean"], dtype=np.float32)[:, NORMALISED_FEATURES]
+    std = np.maximum(np.asarray(stats["body_std"], dtype=np.float32)[:, NORMALISED_FEATURES], 1e-6)
+    if isinstance(body, torch.Tensor):
+        mean_t = torch.as_tensor(mean, dtype=body.dtype, device=body.device)
+        std_t = torch.as_tensor(std, dtype=body.dtype, device=body.device)
+        return torch.cat([(body[..., :6] - mean_t) / std_t, body[..., 6:]], dim=-1)
+    out = np.array(body, dtype=np.float32, copy=True)
+    out[..., NORMALISED_FEATURES] = (out[..., NORMALISED_FEATURES] - mean) / std
+    return out
 
 
 def wrist_positions(body_raw: np.ndarray) -> np.ndarray:

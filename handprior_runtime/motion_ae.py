@@ -41,13 +41,14 @@ from torch import nn
 
 from .checkpoint import sha256_file
 from .features import HAND_DIM
+from .model import L, P
 
 FORMAT = "handprior-motion-ae"
 FORMAT_VERSION = 1
 WEIGHTS_FILE = "motion_ae.safetensors"
 CONFIG_FILE = "motion_ae.json"
-HISTORY = 10  # P: a training window starting at s covers frames s+P .. s+P+L-1
-WINDOW = 45  # L
+HISTORY = P  # a training window starting at s covers frames s+P .. s+P+L-1
+WINDOW = L  # 45 frames per embedded window
 
 
 class MotionAEError(RuntimeError):

@@ -43,7 +43,9 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
 
     torch.manual_seed(0)
     model = HandPrior("tiny")
-    stats = {"body_mean": np.zeros((22, 12), np.float32), "body_std": np.full((22, 12), 30.0, np.float32)}
+    std = np.ones((22, 12), np.float32)
+    std[:, :6] = 30.0  # cm and cm/s scale; rotations are never normalised
+    stats = {"body_mean": np.zeros((22, 12), np.float32), "body_std": std}
     out = tmp_path_factory.mktemp("ckpt") / "tiny"
     save_checkpoint(out, model, stats, {"licence": "test only", "attribution": "random weights"})
     return out

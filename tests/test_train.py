@@ -20,8 +20,8 @@ from handprior_runtime.dataset import (
     collate,
     load_stats,
     make_synthetic_dataset,
-    normalize_body,
 )
+from handprior_runtime.features import normalize_body
 from handprior_runtime.train import lr_at, train_prior
 
 REPO = Path(__file__).resolve().parents[1]
