@@ -45,7 +45,7 @@ BUNDLED_MODEL = Path(__file__).parent / "assets" / "default_model"
 @dataclass(frozen=True)
 class EngineConfig:
     device: str = "auto"  # auto | cpu | cuda
-    backend: str = "auto"  # auto | torch | onnx (auto: ONNX Runtime on CPU, torch on CUDA)
+    backend: str = "auto"  # auto | torch | onnx (auto = torch: faster on CPU by measurement, and on CUDA)
     max_batch: int = 64  # windows per batched denoiser call
     max_wait_ms: float = 2.0  # how long a new window may wait for others to join
     threads: int | None = None  # CPU intra-op threads (default: cores)
@@ -159,7 +159,10 @@ class Engine:
             set_cpu_threads(config.threads)
         backend = config.backend
         if backend == "auto":
-            backend = "onnx" if device.type == "cpu" else "torch"
+            # Measured (benchmarks/throughput.py, README): on CPU torch beats ONNX
+            # Runtime at every batch size this engine uses (764 vs 634 frames/s for
+            # one stream, 1311 vs 1205 for 16), and CUDA is torch's anyway.
+            backend = "torch"
         if backend == "onnx":
             if device.type != "cpu":
                 raise ValueError("the ONNX backend runs on the CPU; use backend 'torch' for CUDA")

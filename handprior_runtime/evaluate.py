@@ -724,6 +724,9 @@ SWEEP_CONFIGS: tuple[tuple[str, int, float, int], ...] = (
     # (sampler, steps, guidance, commit): one factor at a time around the default
     ("ddim", 8, 1.5, 15),
     ("ddpm", 50, 1.5, 15),
+    ("ddpm", 50, 1.5, 45),  # the paper's configuration
+    ("ddim", 4, 1.5, 15),
+    ("ddim", 16, 1.5, 15),
     ("ddim", 8, 1.0, 15),
     ("ddim", 8, 2.5, 15),
     ("ddim", 8, 4.0, 15),

@@ -194,19 +194,30 @@ def bvh_to_motion(data: BvhData) -> Motion:
     """Local rotation matrices and translations of a BVH clip (its own skeleton)."""
     deg = data.rotations_deg()
     rots = np.empty(deg.shape[:2] + (3, 3))
+    # One conversion per rotation order (rigs use one or two), not per joint.
+    for order, joints in _joints_by_order(data).items():
+        rots[:, joints] = rot.euler_to_matrix(np.radians(deg[:, joints]), order) if order else np.eye(3)
+    return Motion(bvh_skeleton(data), rots, data.positions().astype(np.float64), data.fps)
+
+
+def _joints_by_order(data: BvhData) -> dict[str, list[int]]:
+    groups: dict[str, list[int]] = {}
     for j in range(len(data.joints)):
         order = data.rotation_order(j)
-        rots[:, j] = rot.euler_to_matrix(np.radians(deg[:, j]), order) if order else np.eye(3)
-    return Motion(bvh_skeleton(data), rots, data.positions().astype(np.float64), data.fps)
+        if 0 < len(order) < 3:
+            # One or two rotation channels: the missing axes come last, at zero
+            # (rotations_deg fills the first slots).
+            order += "".join(a for a in "XYZ" if a not in order)
+        groups.setdefault(order, []).append(j)
+    return groups
 
 
 def motion_to_bvh(motion: Motion, like: BvhData) -> BvhData:
     """Write ``motion`` back into the channels of ``like`` (same hierarchy)."""
     deg = np.zeros(motion.rotations.shape[:2] + (3,))
-    for j in range(len(like.joints)):
-        order = like.rotation_order(j)
+    for order, joints in _joints_by_order(like).items():
         if order:
-            deg[:, j] = np.degrees(rot.matrix_to_euler(motion.rotations[:, j], order))
+            deg[:, joints] = np.degrees(rot.matrix_to_euler(motion.rotations[:, joints], order))
     out = like.with_motion(deg, motion.positions)
     out.frame_time = 1.0 / motion.fps
     return out

@@ -324,7 +324,6 @@ class StreamSession:
             self._src_pos = np.concatenate([self._src_pos, Px])
             self.next_frame += T
             self._stats["frames_in"] = self._stats.get("frames_in", 0) + T
-            self._make_model_frames(final=False)
             self._maybe_submit()
 
     def flush(self) -> None:
@@ -332,7 +331,6 @@ class StreamSession:
             if self.state is SessionState.CLOSED:
                 raise SessionError("closed", f"session {self.id} is closed")
             self._flush = True
-            self._make_model_frames(final=True)
             self._maybe_submit()
 
     def close(self) -> None:
@@ -344,16 +342,17 @@ class StreamSession:
     def _model_time_to_src(self, k: np.ndarray) -> np.ndarray:
         return k / MODEL_FPS * self.options.fps
 
-    def _make_model_frames(self, final: bool) -> None:
+    def _model_frames_available(self) -> int:
+        """Model frames the source frames so far allow: model frame k sits at
+        source position k*fps/30 and is interpolated from the two source frames
+        around it, so every one at or before the newest source frame can be made."""
+        if self.next_frame == 0:
+            return 0
+        return int(np.floor((self.next_frame - 1) * MODEL_FPS / self.options.fps + 1e-9)) + 1
+
+    def _make_model_frames(self) -> None:
         last_src = self.next_frame - 1
-        if last_src < 0:
-            return
-        # Model frame k sits at source position k*fps/30; it can be made once the
-        # source frame after it has arrived (or at the end of the stream).
-        # Every model frame at or before the newest source frame can be
-        # interpolated from the two source frames around it.
-        k_max = int(np.floor(last_src * MODEL_FPS / self.options.fps + 1e-9))
-        ks = np.arange(self._m_made, k_max + 1)
+        ks = np.arange(self._m_made, self._model_frames_available())
         if len(ks) == 0:
             return
         u = self._model_time_to_src(ks.astype(np.float64))
@@ -372,13 +371,18 @@ class StreamSession:
         self._tm_rot = np.concatenate([self._tm_rot, tm.rotations])
         self._tm_pos = np.concatenate([self._tm_pos, tm.positions])
         self._feat = np.concatenate([self._feat, feats])
-        self._m_made = k_max + 1
+        self._m_made = int(ks[-1]) + 1
 
     # --- windows ----------------------------------------------------------------
 
     def _maybe_submit(self) -> None:
         if self._in_flight or self.state is SessionState.CLOSED:
             return
+        # Frames are converted to the template only when a window is due: one
+        # batched conversion per window instead of one per pushed message.
+        due = self._model_frames_available() - self._m_done
+        if due > 0 and (due >= self.options.commit or self._flush):
+            self._make_model_frames()
         waiting = self._m_made - self._m_done
         if waiting <= 0 or (waiting < self.options.commit and not self._flush):
             return

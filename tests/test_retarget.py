@@ -118,3 +118,34 @@ def test_resample_slerps_to_30_fps():
     np.testing.assert_allclose(out.rotations[5], m.rotations[4], atol=1e-9)
     np.testing.assert_allclose(out.positions[5], m.positions[4], atol=1e-9)
     assert np.allclose(np.linalg.det(out.rotations), 1.0)
+
+
+def test_joints_with_one_rotation_channel_read_and_write():
+    from handprior_runtime.bvh import parse_bvh
+
+    text = """HIERARCHY
+ROOT Root
+{
+  OFFSET 0 0 0
+  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
+  JOINT Knee
+  {
+    OFFSET 0 -40 0
+    CHANNELS 1 Xrotation
+    End Site
+    {
+      OFFSET 0 -40 0
+    }
+  }
+}
+MOTION
+Frames: 2
+Frame Time: 0.0333333
+0 90 0 10 20 30 45
+0 90 0 0 0 0 -30
+"""
+    data = parse_bvh(text, "hinge.bvh")
+    m = bvh_to_motion(data)
+    np.testing.assert_allclose(m.rotations[:, 1], rot.euler_to_matrix(np.radians([[45.0, 0, 0], [-30.0, 0, 0]]), "XYZ"), atol=1e-12)
+    back = motion_to_bvh(m, data)
+    np.testing.assert_allclose(back.motion, data.motion, atol=1e-9)
