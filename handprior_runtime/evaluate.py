@@ -41,8 +41,9 @@ import torch
 from . import baselines as BL
 from . import metrics as M
 from . import rotations as rot
-from .bvh import BvhData, BvhJoint, format_bvh, parse_bvh
+from .bvh import format_bvh, parse_bvh
 from .checkpoint import LoadedModel, load_checkpoint
+from .example_rigs import mixamo_rig
 from .features import apply_hands, body_features, hand_state
 from .kinematics import Motion
 from .motion_ae import clip_windows, embed_windows, load_or_train
@@ -775,57 +776,9 @@ def run_sweep(engine, clips: list[EvalClip], seeds: list[int], ae, st: EvalSetti
 
 # --------------------------------------------------------------------------- in the wild
 
-_MIXAMO_BODY = {
-    "pelvis": "Hips", "spine1": "Spine", "spine2": "Spine1", "spine3": "Spine2", "neck": "Neck", "head": "Head",
-    "left_collar": "LeftShoulder", "left_shoulder": "LeftArm", "left_elbow": "LeftForeArm", "left_wrist": "LeftHand",
-    "right_collar": "RightShoulder", "right_shoulder": "RightArm", "right_elbow": "RightForeArm",
-    "right_wrist": "RightHand", "left_hip": "LeftUpLeg", "left_knee": "LeftLeg", "left_ankle": "LeftFoot",
-    "left_foot": "LeftToeBase", "right_hip": "RightUpLeg", "right_knee": "RightLeg", "right_ankle": "RightFoot",
-    "right_foot": "RightToeBase",
-}
-
-
-def mixamo_rig(units: float = 0.01, a_pose_deg: float = 40.0) -> BvhData:
-    """A rig unlike the template: Mixamo joint names, metres, Z up, an A-pose
-    zero pose (arms lowered by ``a_pose_deg``), an extra HeadTop_End joint, no
-    fingers, 24 FPS (0 frames)."""
-    world = rot.euler_to_matrix(np.radians([90.0, 0.0, 0.0]), "XYZ")  # Y-up -> Z-up
-    _, rest = Motion.rest(TEMPLATE, 1).fk()
-    rest = rest[0].copy()
-    for side, sign in (("left", 1.0), ("right", -1.0)):
-        R = rot.euler_to_matrix(np.radians([0.0, 0.0, -sign * a_pose_deg]), "XYZ")
-        pivot = rest[TEMPLATE.index(f"{side}_shoulder")]
-        for n in (f"{side}_elbow", f"{side}_wrist"):
-            j = TEMPLATE.index(n)
-            rest[j] = pivot + R @ (rest[j] - pivot)
-    body = set(range(len(BODY_JOINTS)))
-
-    def dfs(j):
-        yield j
-        for c in TEMPLATE.children(j):
-            if c in body:
-                yield from dfs(c)
-
-    order = list(dfs(0))
-    entries = []  # (name, parent name, offset, channels, end site), depth-first
-    for j in order:
-        p = TEMPLATE.parents[j]
-        name = "mixamorig:" + _MIXAMO_BODY[TEMPLATE.names[j]]
-        parent = "mixamorig:" + _MIXAMO_BODY[TEMPLATE.names[p]] if p >= 0 else None
-        chans = ("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation") if p < 0 else (
-            "Zrotation", "Xrotation", "Yrotation")
-        entries.append((name, parent, world @ (rest[j] - (rest[p] if p >= 0 else 0.0)) * units, chans, None))
-        if TEMPLATE.names[j] == "head":  # an extra joint the template does not have
-            entries.append(("mixamorig:HeadTop_End", name, world @ np.array([0.0, 18.0, 0.0]) * units, (), np.zeros(3)))
-    names = [e[0] for e in entries]
-    joints = [BvhJoint(n, names.index(pn) if pn else -1, off, ch, es) for n, pn, off, ch, es in entries]
-    n_ch = sum(len(j.channels) for j in joints)
-    return BvhData(joints, 1 / 24, np.zeros((0, n_ch)))
-
-
 def to_mixamo_bvh(motion: Motion, fps: float = 24.0) -> str:
     """A template body clip as a Mixamo-rig BVH at ``fps`` (the in-the-wild input)."""
-    rig = mixamo_rig()
+    rig = mixamo_rig(fingers=False, fps=fps)
     m = resample(motion, fps)
     src = bvh_to_motion(rig)
     T = m.num_frames

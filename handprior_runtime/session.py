@@ -19,14 +19,14 @@ from __future__ import annotations
 import enum
 import threading
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
 from . import rotations as rot
 from .bvh import BvhData, BvhError, BvhJoint, parse_bvh
-from .features import apply_hands, body_features, body_world_positions, hand_state, normalize_body
+from .features import apply_hands, body_features, body_world_positions, normalize_body
 from .kinematics import Motion
 from .retarget import (
     PRESETS,

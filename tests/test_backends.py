@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from handprior_runtime.backends import OnnxBackend, TorchBackend, export_onnx
+from handprior_runtime.backends import OnnxBackend, TorchBackend
 from handprior_runtime.checkpoint import load_checkpoint
 from handprior_runtime.cli import main
 from handprior_runtime.engine import Engine, EngineConfig

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from handprior_runtime import rotations as rot
-from handprior_runtime.bvh import format_bvh, parse_bvh, read_bvh
+from handprior_runtime.bvh import format_bvh, parse_bvh
 from handprior_runtime.kinematics import Motion
 from handprior_runtime.retarget import (
     RetargetError,

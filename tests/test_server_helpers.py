@@ -33,7 +33,7 @@ from starlette.exceptions import StarletteDeprecationWarning  # noqa: E402
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore", StarletteDeprecationWarning)
-    from starlette.testclient import TestClient, WebSocketDenialResponse  # noqa: E402
+    from starlette.testclient import TestClient, WebSocketDenialResponse  # noqa: E402, F401  (re-exported)
 
 BUNDLED = REPO / "handprior_runtime" / "assets" / "default_model"
 
