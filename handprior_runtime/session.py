@@ -73,6 +73,7 @@ class SessionOptions:
     seed: int = 0  # seeds the session's own RNG: same seed, same hands
     fps: float = 30.0  # the stream's frame rate
     max_pending: int = 900  # frames accepted but not yet emitted before "backpressure"
+    blend: int = 8  # frames over which a window's start eases in from the previous motion (0: off)
 
     def validate(self) -> None:
         def bad(msg: str) -> SessionError:
@@ -90,6 +91,8 @@ class SessionOptions:
             raise bad(f"fps must be in [1, 240], got {self.fps!r}")
         if not (isinstance(self.seed, int) and 0 <= self.seed < 2**63):
             raise bad(f"seed must be a non-negative integer, got {self.seed!r}")
+        if not (isinstance(self.blend, int) and 0 <= self.blend <= WINDOW_FRAMES):
+            raise bad(f"blend must be an integer in [0, {WINDOW_FRAMES}], got {self.blend!r}")
         if not (isinstance(self.max_pending, int) and self.max_pending >= WINDOW_FRAMES):
             raise bad(f"max_pending must be an integer >= {WINDOW_FRAMES}, got {self.max_pending!r}")
 
@@ -190,6 +193,23 @@ def _rig_hierarchy(spec: RigSpec) -> BvhData:
                                chans + ("Zrotation", "Xrotation", "Yrotation"), None))
         names.append(name)
     return BvhData(joints, 1 / 30, np.zeros((0, sum(len(j.channels) for j in joints))))
+
+
+def ease_in(x: np.ndarray, history: np.ndarray | None, frames: int) -> np.ndarray:
+    """Hide the seam where a new window meets the emitted motion (CAMDM-style
+    inertialization in the 6D hand state). The previous motion, continued at
+    its last velocity, says where frame 0 should be; the window's offset from
+    that is added back and decays to zero over ``frames`` frames with a
+    raised-cosine, so position and velocity stay continuous across the join.
+    (T, 32, 6) -> (T, 32, 6); the window itself is kept after ``frames``."""
+    if history is None or len(history) < 2 or frames == 0:
+        return x
+    expected = 2 * history[-1] - history[-2]
+    n = min(frames, len(x))
+    w = 0.5 * (1 + np.cos(np.pi * np.arange(n) / frames))  # 1 at the join -> 0
+    out = x.copy()
+    out[:n] += w[:, None, None] * (expected - x[0])[None]
+    return out
 
 
 @dataclass
@@ -404,7 +424,7 @@ class StreamSession:
             if self.state is SessionState.CLOSED:
                 return
             emit = request.emit
-            x = hands[:emit]
+            x = ease_in(hands[:emit], self._history, self.options.blend)
             self._history = x[-HISTORY_FRAMES:] if self._history is None else np.concatenate([self._history, x])[-HISTORY_FRAMES:]
             start = self._m_done - self._m_base
             tm = Motion(TEMPLATE, self._tm_rot[start : start + emit], self._tm_pos[start : start + emit], MODEL_FPS)

@@ -1,0 +1,87 @@
+"""Do autoregressive windows join without visible seams?
+
+    python benchmarks/seams.py --data DIR [--model DIR] [--clips 20] [--commits 45,15] [--json FILE]
+
+Streams held-out clips through engine sessions and compares the jerk of the
+generated hand joints (world positions, cm/frame^3) at window boundaries
+(the frames where one window's output meets the next: jerk stencils spanning
+the join) against the jerk inside windows, next to the same split of the
+ground truth. A seam shows as a boundary/inside ratio well above the ground
+truth's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from handprior_runtime import baselines as BL  # noqa: E402
+from handprior_runtime.checkpoint import load_checkpoint  # noqa: E402
+from handprior_runtime.engine import BUNDLED_MODEL  # noqa: E402
+from handprior_runtime.evaluate import EvalSettings, generate, make_engine, select_clips, world_hand_positions  # noqa: E402
+from handprior_runtime.session import SessionOptions  # noqa: E402
+
+
+def boundary_split(positions: np.ndarray, commit: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame jerk norms (T-3, J) split into stencils that straddle a window
+    join and those inside one window. Stencil t uses frames t..t+3."""
+    j = np.linalg.norm(np.diff(positions, n=3, axis=0), axis=-1)  # (T-3, J)
+    t = np.arange(len(j))
+    # A join sits between frame k*commit - 1 and k*commit; stencil t covers it if t < k*commit <= t+3.
+    joins = np.arange(commit, len(positions), commit)
+    straddle = np.zeros(len(j), bool)
+    for k in joins:
+        straddle |= (t < k) & (k <= t + 3)
+    return j[straddle], j[~straddle]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--model", default=str(BUNDLED_MODEL))
+    ap.add_argument("--clips", type=int, default=20)
+    ap.add_argument("--max-frames", type=int, default=300)
+    ap.add_argument("--commits", default="45,15")
+    ap.add_argument("--steps", type=int, default=8)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    loaded = load_checkpoint(args.model)
+    clips = select_clips(BL.load_clips(args.data, "test"), args.clips, args.max_frames)
+    engine = make_engine(loaded, EvalSettings(threads=2))
+    gt_b, gt_i = [], []
+    results = []
+    for commit in (int(c) for c in args.commits.split(",")):
+        preds, _ = generate(engine, clips, [0], SessionOptions(commit=commit, steps=args.steps))
+        b_all, i_all, gb, gi = [], [], [], []
+        for c, hands in zip(clips, preds[0]):
+            b, i = boundary_split(world_hand_positions(hands, c), commit)
+            b_all.append(b.ravel())
+            i_all.append(i.ravel())
+            b, i = boundary_split(world_hand_positions(c.hands, c), commit)
+            gb.append(b.ravel())
+            gi.append(i.ravel())
+        b, i, gb, gi = (np.concatenate(x) for x in (b_all, i_all, gb, gi))
+        results.append({
+            "commit": commit, "boundary_jerk": float(b.mean()), "inside_jerk": float(i.mean()),
+            "ratio": float(b.mean() / i.mean()), "gt_boundary_jerk": float(gb.mean()), "gt_inside_jerk": float(gi.mean()),
+            "gt_ratio": float(gb.mean() / gi.mean()),
+        })
+    print(f"{len(clips)} test clips, DDIM {args.steps}; jerk in cm/frame^3 of world hand-joint positions")
+    print(f"{'commit':>6} {'boundary':>9} {'inside':>8} {'ratio':>6} | {'GT bound':>8} {'GT in':>7} {'GT ratio':>8}")
+    for r in results:
+        print(f"{r['commit']:>6} {r['boundary_jerk']:>9.3f} {r['inside_jerk']:>8.3f} {r['ratio']:>6.2f} | "
+              f"{r['gt_boundary_jerk']:>8.3f} {r['gt_inside_jerk']:>7.3f} {r['gt_ratio']:>8.2f}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
