@@ -591,7 +591,7 @@ def denoiser_flops(config: PriorConfig | str, batch: int = 1) -> int:
     """Analytic FLOPs (2 x multiply-adds of every matmul) of one :meth:`HandPrior.denoise`
     call; elementwise ops, softmax and norms are not counted (as FlopCounterMode)."""
     c = get_config(config)
-    d, N, Pn, Ln, S, D = c.latent_dim, c.num_layers, c.history_frames, c.window_frames, c.seq_len, c.hand_dim
+    d, N, Ln, S, D = c.latent_dim, c.num_layers, c.window_frames, c.seq_len, c.hand_dim
     macs = 2 * d * d  # step-embedding MLP
     macs += d * (N * Block.NUM_MOD + 2) * d  # AdaLN modulation
     macs += Ln * D * d  # input projection

@@ -31,16 +31,7 @@ from .test_baselines import make_template_data_dir
 BOW = ("active", "angry", "childish", "chimpira", "feminine", "giant")  # childish and giant hash to the test split
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    # Small models on a shared 2-core machine: extra threads (torch, BLAS) only contend.
-    from threadpoolctl import threadpool_limits
-
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    with threadpool_limits(limits=1):
-        yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
