@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from . import samplers
-from .backends import OnnxBackend, TorchBackend, pick_device, set_cpu_threads
+from .backends import COND_BATCH_AXIS, OnnxBackend, TorchBackend, pick_device, set_cpu_threads
 from .checkpoint import LoadedModel, load_checkpoint
 from .scheduler import Plan, Scheduler, SchedulerConfig
 from .session import (
@@ -141,8 +141,6 @@ class Runner:
     def _row(self, cond_and_row):
         cond, k = cond_and_row
         if isinstance(cond, dict):  # ONNX: numpy arrays
-            from .backends import COND_BATCH_AXIS
-
             return {n: np.take(v, [k], axis=COND_BATCH_AXIS[n]) for n, v in cond.items()}
         return cond.index_select(torch.tensor([k], device=cond.hand_cond.device))
 
