@@ -203,16 +203,21 @@ class Engine:
             if len(self.sessions) >= self.config.max_sessions:
                 raise SessionError("too_many_sessions", f"the engine already serves {len(self.sessions)} sessions (the limit)")
         built = build_rig(rig)
-        s = StreamSession(built, options, self.body_stats, self._submit, on_frames, counters=self._counters)
+        s = StreamSession(built, options, self.body_stats, self._submit, on_frames, counters=self._counters,
+                          on_close=self._forget)
         with self._cv:
             self.sessions[s.id] = s
         return s
 
     def close_session(self, session_id: str) -> None:
         with self._cv:
-            s = self.sessions.pop(session_id, None)
+            s = self.sessions.get(session_id)
         if s is not None:
             s.close()
+
+    def _forget(self, session_id: str) -> None:
+        with self._cv:
+            self.sessions.pop(session_id, None)
 
     def _submit(self, req: WindowRequest) -> None:
         with self._cv:

@@ -229,7 +229,7 @@ class StreamSession:
 
     def __init__(self, rig: Rig, options: SessionOptions, body_stats: dict, submit: Callable[[WindowRequest], None],
                  on_frames: Callable[[HandFrames], None], counters: dict | None = None,
-                 session_id: str | None = None) -> None:
+                 session_id: str | None = None, on_close: Callable[[str], None] | None = None) -> None:
         options.validate()
         self._body_stats = body_stats
         self.id = session_id or uuid.uuid4().hex[:12]
@@ -238,6 +238,7 @@ class StreamSession:
         self._stats = counters if counters is not None else {}
         self._submit = submit
         self._on_frames = on_frames
+        self._on_close = on_close
         self._lock = threading.RLock()
         self.state = SessionState.OPEN
         self.next_frame = 0  # input frames accepted
@@ -354,8 +355,11 @@ class StreamSession:
             self._maybe_submit()
 
     def close(self) -> None:
+        """Drop whatever is pending and leave the engine (closing twice is harmless)."""
         with self._lock:
             self.state = SessionState.CLOSED
+        if self._on_close is not None:
+            self._on_close(self.id)
 
     # --- resampling to the model rate ---------------------------------------
 

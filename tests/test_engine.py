@@ -167,3 +167,14 @@ def test_complete_clip_keeps_body_channels_and_adds_hands(engine, clip, clip_tex
             np.testing.assert_allclose(out.motion[:, cols][:, :3], clip.motion[:, src[j]][:, :3], atol=1e-4)
         else:
             np.testing.assert_allclose(out.motion[:, cols], clip.motion[:, src[j]], atol=1e-4)
+
+
+def test_closing_a_session_releases_its_engine_slot(engine, clip_text):
+    s, _ = _open(engine, clip_text, commit=15, steps=2)
+    assert s.id in engine.sessions
+    s.close()
+    assert s.id not in engine.sessions
+    with pytest.raises(SessionError) as err:
+        s.flush()
+    assert err.value.code == "closed"
+    engine.close_session(s.id)  # closing again is harmless
