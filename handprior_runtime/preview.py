@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from .kinematics import Motion
-from .skeleton import TEMPLATE
+from .skeleton import TEMPLATE, hand_subtree
 
 
 def _project(p: np.ndarray, yaw_deg: float = 30.0) -> np.ndarray:
@@ -56,8 +56,6 @@ def draw_motions(
     for r, (label, m) in enumerate(motions):
         _, pos = m.fk()
         colors = _colors(m.skeleton)
-        lw_idx = m.skeleton.index("left_wrist")
-        rw_idx = m.skeleton.index("right_wrist")
         for c, f in enumerate(frames):
             ax = axes[2 * r, c]
             centre = pos[f, 0] * np.array([1, 0, 1])
@@ -68,16 +66,13 @@ def draw_motions(
             ax.axis("off")
             ax.set_title(f"{label}  f{f}" if c == 0 else f"f{f}", fontsize=8)
             hx = axes[2 * r + 1, c]
-            for w, off in ((lw_idx, 0.0), (rw_idx, 0.0)):
-                sub = [j for j in range(len(m.skeleton)) if j == w or _below(m.skeleton, w, j)]
-                rel = pos[f] - pos[f, w] + off
-                for j in sub:
-                    p = m.skeleton.parents[j]
-                    if p in sub or j == w:
-                        if p >= 0 and p in sub:
-                            xy = _project(rel[[p, j]], 30.0)
-                            shift = -14 if w == rw_idx else 14
-                            hx.plot(xy[:, 0] + shift, xy[:, 1], color=colors[j], lw=1.2)
+            for side, shift in (("left", 14.0), ("right", -14.0)):
+                # Each hand drawn wrist-relative, side by side (right | left).
+                members, local_parent = hand_subtree(side, m.skeleton)
+                rel = pos[f] - pos[f, members[0]]
+                for j, lp in zip(members[1:], local_parent[1:]):
+                    xy = _project(rel[[members[lp], j]], 30.0)
+                    hx.plot(xy[:, 0] + shift, xy[:, 1], color=colors[j], lw=1.2)
             hx.set_aspect("equal")
             hx.set_xlim(-32, 32)
             hx.set_ylim(-24, 24)
@@ -92,14 +87,6 @@ def draw_motions(
     fig.savefig(out, dpi=90)
     plt.close(fig)
     return out
-
-
-def _below(skel, ancestor: int, j: int) -> bool:
-    while j >= 0:
-        j = skel.parents[j]
-        if j == ancestor:
-            return True
-    return False
 
 
 def preview_clip(path: str | Path, out: str | Path, rig: str | None = None, seed: int = 0, num_frames: int = 6) -> Path:

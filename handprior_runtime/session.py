@@ -121,11 +121,11 @@ class Rig:
     source: BvhData  # the client's own hierarchy (what frames are sent in)
     retargeter: object
     hand_indices: list[int]  # rig joints carrying the output, in output order
+    source_index: np.ndarray = None  # index in ``data`` of each joint of ``source`` (added joints interleave)
 
-    @property
-    def source_index(self) -> np.ndarray:
-        """Index in ``data`` of each joint of ``source`` (added joints interleave)."""
-        return np.array([self.data.names.index(n) for n in self.source.names])
+    def __post_init__(self) -> None:
+        # Looked up on every pushed message: computed once here.
+        self.source_index = np.array([self.data.names.index(n) for n in self.source.names])
 
     @property
     def hand_joints(self) -> list[dict]:
