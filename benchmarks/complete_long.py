@@ -22,10 +22,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from handprior_runtime.bvh import BvhData, read_bvh, write_bvh  # noqa: E402
-from handprior_runtime.complete import complete_file  # noqa: E402
-from handprior_runtime.engine import EngineConfig, load_engine  # noqa: E402
-from handprior_runtime.session import SessionOptions  # noqa: E402
+from handprior_runtime.core.bvh import BvhData, read_bvh, write_bvh  # noqa: E402
+from handprior_runtime.engine.complete import complete_file  # noqa: E402
+from handprior_runtime.engine.core import EngineConfig, load_engine  # noqa: E402
+from handprior_runtime.engine.session import SessionOptions  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "bandai-namco" / "dataset-1" / "data"
 

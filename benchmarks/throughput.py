@@ -24,12 +24,12 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from handprior_runtime.backends import set_cpu_threads  # noqa: E402
-from handprior_runtime.bvh import read_bvh  # noqa: E402
-from handprior_runtime.checkpoint import load_checkpoint  # noqa: E402
-from handprior_runtime.engine import BUNDLED_MODEL, Engine, EngineConfig  # noqa: E402
-from handprior_runtime.model import denoiser_flops  # noqa: E402
-from handprior_runtime.session import RigSpec, SessionOptions  # noqa: E402
+from handprior_runtime.engine.backends import set_cpu_threads  # noqa: E402
+from handprior_runtime.core.bvh import read_bvh  # noqa: E402
+from handprior_runtime.model.checkpoint import load_checkpoint  # noqa: E402
+from handprior_runtime.engine.core import BUNDLED_MODEL, Engine, EngineConfig  # noqa: E402
+from handprior_runtime.model.network import denoiser_flops  # noqa: E402
+from handprior_runtime.engine.session import RigSpec, SessionOptions  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "bandai-namco" / "dataset-1" / "data"
 

@@ -42,7 +42,7 @@ DEFAULT_CLIP = REPO.parent / "shared" / "data" / "bandai-namco" / "dataset-1" / 
 
 def _bvh(path: Path) -> tuple[str, np.ndarray, float]:
     sys.path.insert(0, str(REPO))
-    from handprior_runtime.bvh import parse_bvh
+    from handprior_runtime.core.bvh import parse_bvh
 
     text = path.read_text()
     clip = parse_bvh(text, str(path))

@@ -8,7 +8,7 @@ import sys
 
 
 def _data_build(args: argparse.Namespace) -> int:
-    from .data_build import DataBuildError, build_dataset
+    from handprior_runtime.data.build import DataBuildError, build_dataset
 
     try:
         manifest = build_dataset(
@@ -32,7 +32,7 @@ def _data_build(args: argparse.Namespace) -> int:
 
 
 def _data_preview(args: argparse.Namespace) -> int:
-    from .preview import preview_clip
+    from handprior_runtime.eval.preview import preview_clip
 
     out = preview_clip(args.clip, args.out, rig=args.rig, seed=args.seed, num_frames=args.frames)
     print(f"wrote {out}")
@@ -40,8 +40,8 @@ def _data_preview(args: argparse.Namespace) -> int:
 
 
 def _train_prior(args: argparse.Namespace) -> int:
-    from .train import train_prior
-    from .licence import model_metadata
+    from handprior_runtime.model.training import train_prior
+    from handprior_runtime.model.licence import model_metadata
 
     result = train_prior(
         args.data, args.out, config_name=args.config, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
@@ -53,7 +53,7 @@ def _train_prior(args: argparse.Namespace) -> int:
 
 
 def _engine_config(args: argparse.Namespace):
-    from .engine import EngineConfig
+    from handprior_runtime.engine.core import EngineConfig
 
     return EngineConfig(device=args.device, backend=args.backend)
 
@@ -61,9 +61,9 @@ def _engine_config(args: argparse.Namespace):
 def _complete(args: argparse.Namespace) -> int:
     import time
 
-    from .complete import complete_file
-    from .engine import load_engine
-    from .session import SessionOptions
+    from handprior_runtime.engine.complete import complete_file
+    from handprior_runtime.engine.core import load_engine
+    from handprior_runtime.engine.session import SessionOptions
 
     engine = load_engine(args.model, _engine_config(args))
     opts = SessionOptions(commit=args.commit, steps=args.steps, sampler=args.sampler, guidance=args.guidance, seed=args.seed)
@@ -76,9 +76,9 @@ def _complete(args: argparse.Namespace) -> int:
 
 
 def _export_onnx(args: argparse.Namespace) -> int:
-    from .backends import export_onnx
-    from .engine import BUNDLED_MODEL
-    from .checkpoint import load_checkpoint
+    from handprior_runtime.engine.backends import export_onnx
+    from handprior_runtime.engine.core import BUNDLED_MODEL
+    from handprior_runtime.model.checkpoint import load_checkpoint
 
     loaded = load_checkpoint(args.model or BUNDLED_MODEL)
     enc, den = export_onnx(loaded.model, args.out)
@@ -151,7 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
     eo.add_argument("--model", default=None, help="checkpoint directory (default: the bundled model)")
     eo.set_defaults(func=_export_onnx)
 
-    for module in ("handprior_runtime.evaluate", "server.cli", "handprior_client.cli"):
+    for module in ("handprior_runtime.eval.evaluate", "handprior_server.cli", "handprior_client.cli"):
         try:
             register = __import__(module, fromlist=["register"]).register
         except ImportError as exc:

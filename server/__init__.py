@@ -1,10 +1,10 @@
 """The handprior service: a FastAPI app with the ``/v1/stream`` websocket and REST.
 
-    from server.app import create_app
-    from server.settings import Settings
+    from handprior_server.app import create_app
+    from handprior_server.settings import Settings
     app = create_app(Settings(max_sessions=32))
 
-``handprior serve`` (``server.cli``) runs it under uvicorn.
+``handprior serve`` (``handprior_server.cli``) runs it under uvicorn.
 """
 
 __all__ = ["create_app", "Settings"]

@@ -34,7 +34,7 @@ EngineFactory = Callable[[Settings], Any]
 
 def build_engine(settings: Settings) -> Any:
     """The engine the settings describe (bundled model unless ``settings.model``)."""
-    from handprior_runtime.engine import EngineConfig, load_engine
+    from handprior_runtime.engine.core import EngineConfig, load_engine
 
     config = EngineConfig(device=settings.device, backend=settings.backend, max_batch=settings.max_batch,
                           max_wait_ms=settings.max_wait_ms, threads=settings.threads,

@@ -2,7 +2,7 @@
 
 ``register(subparsers)`` adds the sub-command to the ``handprior`` parser. Every
 flag left out falls back to the environment (``HANDPRIOR_*``) and then to the
-defaults of :class:`server.settings.Settings`.
+defaults of :class:`handprior_server.settings.Settings`.
 """
 
 from __future__ import annotations
@@ -55,8 +55,8 @@ def run_serve(args: argparse.Namespace) -> int:
         print(f"handprior serve: error: {exc}", file=sys.stderr)
         return 2
     try:  # a missing or broken model: one clear line now, not a traceback from the app's startup
-        from handprior_runtime.checkpoint import CheckpointError, read_checkpoint_config
-        from handprior_runtime.engine import BUNDLED_MODEL
+        from handprior_runtime.model.checkpoint import CheckpointError, read_checkpoint_config
+        from handprior_runtime.engine.core import BUNDLED_MODEL
 
         read_checkpoint_config(settings.model or BUNDLED_MODEL)
     except CheckpointError as exc:

@@ -9,7 +9,7 @@ from fastapi import Depends, HTTPException
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 from starlette.requests import HTTPConnection
 
-from handprior_runtime.engine import Engine
+from handprior_runtime.engine.core import Engine
 
 from .metrics import Metrics
 from .settings import Settings

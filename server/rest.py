@@ -13,10 +13,10 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from handprior_runtime.bvh import BvhError, parse_bvh
-from handprior_runtime.complete import BATCH_COMMIT
-from handprior_runtime.retarget import RetargetError
-from handprior_runtime.session import RigSpec, SessionError, SessionOptions
+from handprior_runtime.core.bvh import BvhError, parse_bvh
+from handprior_runtime.engine.complete import BATCH_COMMIT
+from handprior_runtime.core.retarget import RetargetError
+from handprior_runtime.engine.session import RigSpec, SessionError, SessionOptions
 
 from . import protocol as P
 from .deps import EngineDep, MetricsDep, SettingsDep

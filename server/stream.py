@@ -39,7 +39,7 @@ from fastapi import APIRouter, WebSocket
 from starlette.responses import JSONResponse
 from starlette.websockets import WebSocketDisconnect
 
-from handprior_runtime.session import HandFrames, RigSpec, SessionError, SessionOptions
+from handprior_runtime.engine.session import HandFrames, RigSpec, SessionError, SessionOptions
 
 from . import protocol as P
 from .deps import key_matches, presented_key
@@ -61,7 +61,7 @@ class _Session:
     binary: bool  # encoding of its 'open' message: async replies use it
     f32: bool  # hands rotations as float32 bin
     max_pending: int
-    engine: Any = None  # handprior_runtime.session.StreamSession
+    engine: Any = None  # handprior_runtime.engine.session.StreamSession
     accepted: int = 0  # frames accepted (== engine next_frame)
     delivered: int = 0  # frames the engine has handed back
     sent: int = 0  # frames written to the socket

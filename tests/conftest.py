@@ -38,8 +38,8 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
     saved and checksummed like a trained one (engine mechanics need no training)."""
     import numpy as np
 
-    from handprior_runtime.checkpoint import save_checkpoint
-    from handprior_runtime.model import HandPrior
+    from handprior_runtime.model.checkpoint import save_checkpoint
+    from handprior_runtime.model.network import HandPrior
 
     torch.manual_seed(0)
     model = HandPrior("tiny")

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from handprior_runtime import rotations as rot
-from handprior_runtime.example_rigs import mixamo_name, mixamo_rig  # noqa: F401  (re-exported for tests)
-from handprior_runtime.kinematics import Motion
-from handprior_runtime.skeleton import TEMPLATE
+from handprior_runtime.core import rotations as rot
+from handprior_runtime.core.example_rigs import mixamo_name, mixamo_rig  # noqa: F401  (re-exported for tests)
+from handprior_runtime.core.kinematics import Motion
+from handprior_runtime.core.skeleton import TEMPLATE
 
 
 def smooth_template_motion(frames: int, seed: int = 0, amplitude: float = 0.5) -> Motion:

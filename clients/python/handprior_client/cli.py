@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from handprior_runtime import rotations as rot
-from handprior_runtime.bvh import BvhData, add_joint, read_bvh, write_bvh
+from handprior_runtime.core import rotations as rot
+from handprior_runtime.core.bvh import BvhData, add_joint, read_bvh, write_bvh
 
 from .client import Client, HandpriorError
 

@@ -1,0 +1,176 @@
+"""Training windows of a built data directory (``handprior data build``).
+
+Layout of a data directory::
+
+    body.npy           (N, 22, 12) float32  [pos (3, cm), vel (3, cm/s), local r6d (6)] per body joint, raw
+    hands.npy          (N, 32, 6)  float32  hand state (wrists global, fingers local), HAND_JOINTS order
+    windows_train.npy  (W,) int64           start frame of each window of P + L frames
+    windows_test.npy   (W',) int64
+    stats.json         {"body_mean": (22, 12), "body_std": (22, 12), ...}
+
+Window starting at ``s``: frames s .. s+P-1 are the hand history, s+P .. s+P+L-1
+the window. Arrays are memory-mapped; :meth:`HandWindowDataset.get_batch` reads
+a whole batch with one numpy fancy index per array (no per-item Python), and
+:func:`batch_indices` gives a stateless, seeded, rank-sharded batch order.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from handprior_runtime.core import skeleton as sk
+from handprior_runtime.core.features import NORMALISED_FEATURES
+from handprior_runtime.model.network import L, P
+
+WRIST_INDICES = (sk.BODY_JOINTS.index("left_wrist"), sk.BODY_JOINTS.index("right_wrist"))
+
+
+def load_stats(data_dir: str | Path) -> dict:
+    """stats.json with body_mean / body_std as float32 (22, 12) arrays (other keys as stored)."""
+    with open(Path(data_dir) / "stats.json") as f:
+        stats = json.load(f)
+    return stats_from_json(stats)
+
+
+def stats_from_json(stats: dict) -> dict:
+    out = dict(stats)
+    for k in ("body_mean", "body_std"):
+        if k not in stats:
+            raise KeyError(f"stats lack {k!r}")
+        out[k] = np.asarray(stats[k], dtype=np.float32)
+        if out[k].shape != (sk.NUM_BODY_JOINTS, 12):
+            raise ValueError(f"stats {k} has shape {out[k].shape}, expected ({sk.NUM_BODY_JOINTS}, 12)")
+    return out
+
+
+def stats_to_json(stats: dict) -> dict:
+    return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in stats.items()}
+
+
+class HandWindowDataset(torch.utils.data.Dataset):
+    """Windows of a data directory; item ``i`` is a dict of tensors:
+
+    body (L, 22, 12) normalised (pos/vel), body_raw_wrist (L, 2, 3) raw wrist
+    positions (cm), history (P, 32, 6), hands (L, 32, 6).
+    """
+
+    def __init__(self, data_dir: str | Path, split: str = "train", history_frames: int = P, window_frames: int = L):
+        if split not in ("train", "test"):
+            raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+        self.data_dir = Path(data_dir)
+        self.split = split
+        self.P, self.L = history_frames, window_frames
+        self.body = np.load(self.data_dir / "body.npy", mmap_mode="r", allow_pickle=False)
+        self.hands = np.load(self.data_dir / "hands.npy", mmap_mode="r", allow_pickle=False)
+        self.starts = np.asarray(np.load(self.data_dir / f"windows_{split}.npy", allow_pickle=False), dtype=np.int64)
+        self.stats = load_stats(self.data_dir)
+        n = self.body.shape[0]
+        if self.body.shape[1:] != (sk.NUM_BODY_JOINTS, 12):
+            raise ValueError(f"body.npy has shape {self.body.shape}, expected (N, {sk.NUM_BODY_JOINTS}, 12)")
+        if self.hands.shape != (n, len(sk.HAND_JOINTS), 6):
+            raise ValueError(f"hands.npy has shape {self.hands.shape}, expected ({n}, {len(sk.HAND_JOINTS)}, 6)")
+        if self.starts.ndim != 1 or (self.starts.size and (self.starts.min() < 0 or self.starts.max() + self.P + self.L > n)):
+            raise ValueError(f"windows_{split}.npy has starts outside [0, {n - self.P - self.L}]")
+        self._offsets = np.arange(self.P + self.L, dtype=np.int64)
+        self._mean = self.stats["body_mean"][:, NORMALISED_FEATURES]
+        self._inv_std = 1.0 / np.maximum(self.stats["body_std"][:, NORMALISED_FEATURES], 1e-6)
+
+    def __len__(self) -> int:
+        return int(self.starts.size)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return {k: v[0] for k, v in self.get_batch(np.array([i])).items()}
+
+    def get_batch(self, indices) -> dict[str, torch.Tensor]:
+        """A batch of windows (indices into this split) as stacked tensors:
+        body (B, L, 22, 12), body_raw_wrist (B, L, 2, 3), history (B, P, 32, 6), hands (B, L, 32, 6)."""
+        idx = np.asarray(indices, dtype=np.int64)
+        frames = self.starts[idx][:, None] + self._offsets  # (B, P+L)
+        win = frames[:, self.P :]
+        body = np.asarray(self.body[win.reshape(-1)], dtype=np.float32).reshape(len(idx), self.L, *self.body.shape[1:])
+        hands = np.asarray(self.hands[frames.reshape(-1)], dtype=np.float32).reshape(len(idx), self.P + self.L, *self.hands.shape[1:])
+        wrist = body[:, :, WRIST_INDICES, 0:3].copy()
+        body[..., NORMALISED_FEATURES] = (body[..., NORMALISED_FEATURES] - self._mean) * self._inv_std
+        return {
+            "body": torch.from_numpy(body),
+            "body_raw_wrist": torch.from_numpy(wrist),
+            "history": torch.from_numpy(np.ascontiguousarray(hands[:, : self.P])),
+            "hands": torch.from_numpy(np.ascontiguousarray(hands[:, self.P :])),
+        }
+
+
+def collate(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """Stack per-item dicts (for a torch DataLoader); prefer ``get_batch``."""
+    return {k: torch.stack([it[k] for it in items]) for k in items[0]}
+
+
+def batch_indices(num_items: int, batch_size: int, step: int, seed: int, rank: int = 0, world_size: int = 1) -> np.ndarray:
+    """Indices of the batch a rank trains on at ``step``: stateless, so resuming
+    at any step reproduces the uninterrupted order.
+
+    Global batch number g = step * world_size + rank walks through per-epoch
+    permutations (seeded by (seed, epoch)) without replacement; ranks take
+    disjoint batches of the same epoch. A dataset smaller than a batch is
+    sampled with replacement.
+    """
+    if num_items < 1:
+        raise ValueError("empty dataset")
+    g = step * world_size + rank
+    if num_items < batch_size:
+        return np.random.default_rng([seed, 1, g]).integers(0, num_items, batch_size)
+    per_epoch = num_items // batch_size
+    epoch, slot = divmod(g, per_epoch)
+    perm = _epoch_permutation(num_items, seed, epoch)
+    return perm[slot * batch_size : (slot + 1) * batch_size].copy()
+
+
+@functools.lru_cache(maxsize=4)
+def _epoch_permutation(num_items: int, seed: int, epoch: int) -> np.ndarray:
+    perm = np.random.default_rng([seed, 0, epoch]).permutation(num_items)
+    perm.setflags(write=False)
+    return perm
+
+
+def make_synthetic_dataset(
+    directory: str | Path, num_frames: int = 400, seed: int = 0, window_stride: int = 5, test_fraction: float = 0.2
+) -> Path:
+    """Write a small random data directory in the ``handprior data build`` layout
+    (smooth random body features, hands as r6d of smoothly varying random
+    rotations, wrist rotations identity). For tests and smoke runs only."""
+    from handprior_runtime.core import rotations as rot
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    n, J = num_frames, sk.NUM_BODY_JOINTS
+
+    def walk(shape, scale):
+        return np.cumsum(rng.normal(0.0, scale, (n, *shape)), axis=0)
+
+    pos = walk((J, 3), 0.5) + rng.normal(0, 20, (1, J, 3)) + np.array([0.0, 100.0, 0.0])
+    vel = np.gradient(pos, axis=0) * 30.0
+    body_rot = rot.matrix_to_r6d(rot.axis_angle_to_matrix(walk((J, 3), 0.02) + rng.normal(0, 0.3, (1, J, 3))))
+    for w in WRIST_INDICES:
+        body_rot[:, w] = rot.identity_r6d()
+    body = np.concatenate([pos, vel, body_rot], axis=-1).astype(np.float32)
+    hand_aa = walk((len(sk.HAND_JOINTS), 3), 0.03) + rng.normal(0, 0.4, (1, len(sk.HAND_JOINTS), 3))
+    hands = rot.matrix_to_r6d(rot.axis_angle_to_matrix(hand_aa)).astype(np.float32)
+
+    starts = np.arange(0, n - (P + L) + 1, window_stride, dtype=np.int64)
+    n_test = max(1, int(round(len(starts) * test_fraction))) if len(starts) > 1 else 0
+    np.save(directory / "body.npy", body)
+    np.save(directory / "hands.npy", hands)
+    np.save(directory / "windows_train.npy", starts[: len(starts) - n_test])
+    np.save(directory / "windows_test.npy", starts[len(starts) - n_test :])
+    mean = body.reshape(-1, J, 12).mean(0)
+    std = body.reshape(-1, J, 12).std(0) + 1e-3
+    mean[:, 6:], std[:, 6:] = 0.0, 1.0
+    stats = {"body_mean": mean.tolist(), "body_std": std.tolist(), "synthetic": True}
+    (directory / "stats.json").write_text(json.dumps(stats))
+    (directory / "manifest.json").write_text(json.dumps({"synthetic": True, "frames": n, "seed": seed}))
+    return directory

@@ -1,0 +1,187 @@
+"""Where the denoiser runs. A backend is three calls (whisper's ``Inference``):
+
+    cond = backend.encode(body, history, has_history)   # once per window
+    cond = backend.cat([...]); backend.null(n)           # batch bookkeeping
+    x0   = backend.denoise(x_t, t, cond)                 # once per diffusion step
+
+The engine never touches model internals beyond this. ``TorchBackend`` runs the
+PyTorch module (CPU threads set, CUDA and half precision when present);
+``OnnxBackend`` runs the two exported graphs (condition encoder, denoise step)
+in ONNX Runtime.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import warnings
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+from handprior_runtime.model.network import Condition, ConditionEncoder, DenoiseStep, HandPrior
+
+
+class Backend(Protocol):
+    name: str
+    device: torch.device
+
+    def encode(self, body: np.ndarray, history: np.ndarray, has_history: np.ndarray) -> Any: ...
+
+    def null(self, batch: int) -> Any: ...
+
+    def cat(self, conds: list) -> Any: ...
+
+    def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Any) -> torch.Tensor: ...
+
+
+def pick_device(device: str = "auto") -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' requested but no CUDA GPU is available")
+    if device not in ("cpu", "cuda"):
+        raise ValueError(f"device must be auto, cpu or cuda, got {device!r}")
+    return torch.device(device)
+
+
+def set_cpu_threads(threads: int | None = None) -> int:
+    """Intra-op threads = physical cores by default: on small CPUs extra
+    threads only contend (measured on 2 cores: 2 threads beat 4)."""
+    n = threads or max(1, min(os.cpu_count() or 1, 8))
+    torch.set_num_threads(n)
+    return n
+
+
+class TorchBackend:
+    name = "torch"
+
+    def __init__(self, model: HandPrior, device: torch.device, half: bool = False) -> None:
+        self.device = device
+        self.model = model.to(device).eval()
+        # Half precision only on CUDA: CPU float16 matmuls are slower, not faster.
+        self.dtype = torch.float16 if (half and device.type == "cuda") else torch.float32
+        if self.dtype != torch.float32:
+            self.model = self.model.to(self.dtype)
+        self._null: Condition | None = None
+
+    @torch.inference_mode()
+    def encode(self, body: np.ndarray, history: np.ndarray, has_history: np.ndarray) -> Condition:
+        b = torch.from_numpy(np.ascontiguousarray(body)).to(self.device, self.dtype)
+        h = torch.from_numpy(np.ascontiguousarray(history.reshape(len(history), history.shape[1], -1))).to(self.device, self.dtype)
+        keep_h = torch.from_numpy(np.asarray(has_history, dtype=bool)).to(self.device)
+        return self.model.encode_condition(b, h, keep_history=keep_h)
+
+    @torch.inference_mode()
+    def null(self, batch: int) -> Condition:
+        if self._null is None:
+            self._null = self.model.null_condition(1, device=self.device)
+            self._null = Condition(*(x.to(self.dtype) for x in self._null))
+        return self._null.repeat(batch)
+
+    def cat(self, conds: list[Condition]) -> Condition:
+        return Condition.cat(conds)
+
+    @torch.inference_mode()
+    def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition) -> torch.Tensor:
+        return self.model.denoise(x_t.to(self.device, self.dtype), t.to(self.device), cond).float()
+
+
+# --- ONNX -------------------------------------------------------------------------------
+
+ENCODER_INPUTS = ("body", "history", "cond_mask", "history_mask")
+COND_OUTPUTS = ("hand_cond", "history_tokens", "cross_k", "cross_v", "gate_root")
+# Batch axis of each condition tensor (the per-layer ones stack layers first).
+COND_BATCH_AXIS = {"hand_cond": 0, "history_tokens": 0, "cross_k": 1, "cross_v": 1, "gate_root": 1}
+
+
+def export_onnx(model: HandPrior, out_dir: str | Path, opset: int = 18) -> tuple[Path, Path]:
+    """Export the condition encoder and the denoise step with a dynamic batch.
+    ``out_dir`` is a directory (-> ``encoder.onnx``, ``denoiser.onnx``) or a
+    ``NAME.onnx`` path for the denoiser (the encoder goes to ``NAME.encoder.onnx``).
+    Returns the two file paths."""
+    out = Path(out_dir)
+    if out.suffix == ".onnx":
+        enc_path, den_path = out.with_suffix(".encoder.onnx"), out
+        out = out.parent
+    else:
+        enc_path, den_path = out / "encoder.onnx", out / "denoiser.onnx"
+    out.mkdir(parents=True, exist_ok=True)
+    model = model.eval().float()
+    cfg = model.config
+    B = 2
+    body = torch.randn(B, cfg.window_frames, cfg.num_body_joints, cfg.body_feat_dim)
+    hist = torch.randn(B, cfg.history_frames, cfg.hand_dim)
+    mask = torch.ones(B, dtype=torch.bool)
+    batch = torch.export.Dim("batch", min=1, max=4096)
+    cond = model.encode_condition(body, hist)
+    x = torch.randn(B, cfg.window_frames, cfg.hand_dim)
+    t = torch.tensor([3, 40])
+    onnx_log = logging.getLogger("torch.onnx")
+    level = onnx_log.level
+    onnx_log.setLevel(logging.ERROR)  # "torchvision is not installed" lines are noise here
+    with torch.no_grad(), warnings.catch_warnings():
+        # torch.export's own deprecation chatter; our code raises none.
+        warnings.simplefilter("ignore")
+        # Two distinct mask tensors: torch.export merges an input passed twice,
+        # which would tie history_mask to cond_mask in the graph.
+        torch.onnx.export(
+            ConditionEncoder(model), (body, hist, mask, mask.clone()), str(enc_path), input_names=list(ENCODER_INPUTS),
+            output_names=list(COND_OUTPUTS), dynamic_shapes=({0: batch},) * 4, opset_version=opset, dynamo=True,
+            verbose=False,
+        )
+        torch.onnx.export(
+            DenoiseStep(model), (x, t, *cond), str(den_path), input_names=["x_t", "t", *COND_OUTPUTS],
+            output_names=["x0_hat"], dynamic_shapes=({0: batch}, {0: batch}, *({COND_BATCH_AXIS[k]: batch} for k in COND_OUTPUTS)),
+            opset_version=opset, dynamo=True, verbose=False,
+        )
+    onnx_log.setLevel(level)
+    return enc_path, den_path
+
+
+class OnnxBackend:
+    """ONNX Runtime on CPU; the condition is a dict of numpy arrays."""
+
+    name = "onnx"
+    device = torch.device("cpu")
+
+    def __init__(self, model: HandPrior, export_dir: str | Path, threads: int | None = None) -> None:
+        import onnxruntime as ort
+
+        enc, den = Path(export_dir) / "encoder.onnx", Path(export_dir) / "denoiser.onnx"
+        if not (enc.is_file() and den.is_file()):
+            enc, den = export_onnx(model, export_dir)
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads or torch.get_num_threads()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        self.encoder = ort.InferenceSession(str(enc), opts, providers=["CPUExecutionProvider"])
+        self.denoiser = ort.InferenceSession(str(den), opts, providers=["CPUExecutionProvider"])
+        cfg = model.config
+        self._shape = (cfg.window_frames, cfg.num_body_joints, cfg.body_feat_dim, cfg.history_frames, cfg.hand_dim)
+        self._null: dict | None = None
+
+    def _run_encoder(self, body, history, cond_mask, history_mask) -> dict[str, np.ndarray]:
+        outs = self.encoder.run(None, {"body": body.astype(np.float32), "history": history.astype(np.float32),
+                                       "cond_mask": cond_mask, "history_mask": history_mask})
+        return dict(zip(COND_OUTPUTS, outs))
+
+    def encode(self, body: np.ndarray, history: np.ndarray, has_history: np.ndarray) -> dict:
+        B = len(body)
+        return self._run_encoder(body, history.reshape(B, history.shape[1], -1), np.ones(B, dtype=bool),
+                                 np.asarray(has_history, dtype=bool))
+
+    def null(self, batch: int) -> dict:
+        if self._null is None:
+            L, J, F, P, D = self._shape
+            self._null = self._run_encoder(np.zeros((1, L, J, F), np.float32), np.zeros((1, P, D), np.float32),
+                                           np.zeros(1, dtype=bool), np.zeros(1, dtype=bool))
+        return {k: np.repeat(v, batch, axis=COND_BATCH_AXIS[k]) for k, v in self._null.items()}
+
+    def cat(self, conds: list[dict]) -> dict:
+        return {k: np.concatenate([c[k] for c in conds], axis=COND_BATCH_AXIS[k]) for k in COND_OUTPUTS}
+
+    def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: dict) -> torch.Tensor:
+        feeds = {"x_t": x_t.detach().cpu().numpy().astype(np.float32), "t": t.cpu().numpy().astype(np.int64), **cond}
+        return torch.from_numpy(self.denoiser.run(None, feeds)[0])

@@ -1,0 +1,346 @@
+"""The engine: sessions in, hand frames out, every due window batched.
+
+The loop is three calls (vLLM v1 ``EngineCore.step``)::
+
+    plan = scheduler.schedule()      # which windows step now (bookkeeping)
+    out  = runner.execute(plan)      # one batched denoiser call (tensors)
+    done = scheduler.update(plan)    # finished windows go back to their sessions
+
+It runs on a background thread for the server (:meth:`Engine.start`) or inline
+for batch completion (:meth:`Engine.run_until_idle`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from handprior_runtime.engine import samplers
+from handprior_runtime.engine.backends import COND_BATCH_AXIS, OnnxBackend, TorchBackend, pick_device, set_cpu_threads
+from handprior_runtime.model.checkpoint import LoadedModel, load_checkpoint
+from handprior_runtime.engine.scheduler import Plan, Scheduler, SchedulerConfig
+from handprior_runtime.engine.session import (
+    HISTORY_FRAMES,
+    WINDOW_FRAMES,
+    HandFrames,
+    RigSpec,
+    SessionError,
+    SessionOptions,
+    StreamSession,
+    WindowRequest,
+    build_rig,
+)
+from handprior_runtime.core.features import HAND_DIM
+
+BUNDLED_MODEL = Path(__file__).parents[1] / "assets" / "default_model"
+
+
+@dataclass(frozen=True)
+class EngineConfig:
+    device: str = "auto"  # auto | cpu | cuda
+    backend: str = "auto"  # auto | torch | onnx (auto = torch: faster on CPU by measurement, and on CUDA)
+    max_batch: int = 64  # windows per batched denoiser call
+    max_wait_ms: float = 2.0  # how long a new window may wait for others to join
+    threads: int | None = None  # CPU intra-op threads (default: cores)
+    half: bool = False  # float16 on CUDA
+    onnx_dir: str | None = None  # where ONNX graphs are cached (default: a temp dir per model hash)
+    max_sessions: int = 256
+
+
+@dataclass
+class _Window:
+    """Tensor state of one window being denoised."""
+
+    request: WindowRequest
+    opts: samplers.SamplerOptions
+    schedule: object
+    generator: torch.Generator
+    x: torch.Tensor  # (1, L, 192)
+    index: int  # current schedule entry
+    cond: object = None
+    started: float = field(default_factory=time.perf_counter)
+
+
+def _window_seed(seed: int, window: int) -> int:
+    # Independent of batch composition: a window's noise depends on its own
+    # session seed and window number only.
+    h = hashlib.blake2b(f"{seed}:{window}".encode(), digest_size=8).digest()
+    return int.from_bytes(h, "little") & 0x7FFF_FFFF_FFFF_FFFF
+
+
+class Runner:
+    """Executes plans on a backend: encodes new windows, runs one guided
+    denoiser call over all stepping windows, advances each window's sampler."""
+
+    def __init__(self, backend) -> None:
+        self.backend = backend
+        self.windows: dict[int, _Window] = {}
+        self._batch_key: tuple[int, ...] = ()
+        self._batch_cond = None
+
+    def add(self, wid: int, request: WindowRequest) -> None:
+        o = request.session.options
+        opts = samplers.SamplerOptions(kind=o.sampler, steps=o.steps, guidance=o.guidance)
+        gen = torch.Generator().manual_seed(_window_seed(o.seed, request.index))
+        x = torch.randn((1, WINDOW_FRAMES, HAND_DIM), generator=gen)
+        sched = samplers.schedule_for(o.steps)
+        self.windows[wid] = _Window(request, opts, sched, gen, x, sched.num_steps - 1)
+
+    def execute(self, plan: Plan) -> dict[int, np.ndarray]:
+        if plan.start:
+            reqs = [self.windows[w].request for w in plan.start]
+            body = np.stack([r.body for r in reqs])
+            hist = np.stack([r.history if r.history is not None else np.zeros((HISTORY_FRAMES, 32, 6), np.float32) for r in reqs])
+            has = np.array([r.history is not None for r in reqs])
+            cond = self.backend.encode(body, hist, has)
+            for k, w in enumerate(plan.start):
+                self.windows[w].cond = (cond, k)
+        key = tuple(plan.step)
+        if key != self._batch_key:
+            conds = [self._row(self.windows[w].cond) for w in plan.step]
+            self._batch_cond = self.backend.cat(conds + [self.backend.null(len(plan.step))])
+            self._batch_key = key
+        ws = [self.windows[w] for w in plan.step]
+        x = torch.cat([w.x for w in ws])
+        t = torch.stack([w.schedule.timesteps[w.index] for w in ws])
+        s = torch.tensor([w.opts.guidance for w in ws], dtype=torch.float32)
+        both = self.backend.denoise(torch.cat([x, x]), torch.cat([t, t]), self._batch_cond).cpu()
+        cond, uncond = both.chunk(2)
+        x0 = uncond + s.view(-1, 1, 1) * (cond - uncond)  # paper eq. 9
+        finished: dict[int, np.ndarray] = {}
+        # One vectorised sampler update per group of windows sharing a sampler;
+        # noise still comes from each window's own generator.
+        groups: dict[tuple, list[int]] = {}
+        for k, w in enumerate(ws):
+            groups.setdefault((w.opts.kind, w.opts.steps, w.opts.eta), []).append(k)
+        for rows in groups.values():
+            opts, sched = ws[rows[0]].opts, ws[rows[0]].schedule
+            idx = torch.tensor([ws[k].index for k in rows])
+            stochastic = opts.kind == "ddpm" or opts.eta > 0
+            noise = torch.cat([
+                torch.randn(ws[k].x.shape, generator=ws[k].generator) if stochastic and ws[k].index > 0
+                else torch.zeros_like(ws[k].x) for k in rows
+            ])
+            sel = torch.tensor(rows)
+            new_x = samplers.step(opts, sched, x.index_select(0, sel), idx, x0.index_select(0, sel), noise)
+            for n, k in enumerate(rows):
+                w = ws[k]
+                w.x = new_x[n : n + 1]
+                w.index -= 1
+                if w.index < 0:
+                    finished[plan.step[k]] = w.x[0].reshape(WINDOW_FRAMES, 32, 6).numpy()
+        return finished
+
+    def _row(self, cond_and_row):
+        cond, k = cond_and_row
+        if isinstance(cond, dict):  # ONNX: numpy arrays
+            return {n: np.take(v, [k], axis=COND_BATCH_AXIS[n]) for n, v in cond.items()}
+        return cond.index_select(torch.tensor([k], device=cond.hand_cond.device))
+
+    def remove(self, wid: int) -> None:
+        self.windows.pop(wid, None)
+
+
+class Engine:
+    def __init__(self, loaded: LoadedModel, config: EngineConfig = EngineConfig(), name: str = "model") -> None:
+        self.config = config
+        self.loaded = loaded
+        device = pick_device(config.device)
+        if device.type == "cpu":
+            set_cpu_threads(config.threads)
+        backend = config.backend
+        if backend == "auto":
+            # Measured (benchmarks/throughput.py, README): on CPU torch beats ONNX
+            # Runtime at every batch size this engine uses (764 vs 634 frames/s for
+            # one stream, 1311 vs 1205 for 16), and CUDA is torch's anyway.
+            backend = "torch"
+        if backend == "onnx":
+            if device.type != "cpu":
+                raise ValueError("the ONNX backend runs on the CPU; use backend 'torch' for CUDA")
+            onnx_dir = config.onnx_dir or str(Path.home() / ".cache" / "handprior" / "onnx" / loaded.meta.get("checksum", name)[:16])
+            self.backend = OnnxBackend(loaded.model, onnx_dir, threads=config.threads)
+        elif backend == "torch":
+            self.backend = TorchBackend(loaded.model, device, half=config.half)
+        else:
+            raise ValueError(f"backend must be auto, torch or onnx, got {backend!r}")
+        self.scheduler = Scheduler(SchedulerConfig(config.max_batch, config.max_wait_ms))
+        self.runner = Runner(self.backend)
+        self.body_stats = {k: np.asarray(loaded.stats[k], dtype=np.float32) for k in ("body_mean", "body_std")}
+        self.model_info = {
+            "name": name,
+            "config": loaded.config.to_dict(),
+            "parameters": sum(p.numel() for p in loaded.model.parameters()),
+            "licence": loaded.meta.get("licence"),
+            "attribution": loaded.meta.get("attribution"),
+            "checksum": loaded.meta.get("checksum"),
+            "backend": self.backend.name,
+            "device": str(self.backend.device),
+        }
+        self.sessions: dict[str, StreamSession] = {}
+        self._cv = threading.Condition(threading.RLock())
+        self._incoming: list[WindowRequest] = []
+        self._requests: dict[int, WindowRequest] = {}
+        self._next_wid = 0
+        self._thread: threading.Thread | None = None
+        self._stop = False
+        self._counters: dict = {"frames_in": 0, "frames_out": 0}
+        self._batch_sizes: list[int] = []
+        self._latencies: list[float] = []
+        self.error: BaseException | None = None
+
+    # --- sessions -------------------------------------------------------------------
+
+    def open_session(self, rig: RigSpec, options: SessionOptions, on_frames: Callable[[HandFrames], None]) -> StreamSession:
+        options.validate()
+        with self._cv:
+            if len(self.sessions) >= self.config.max_sessions:
+                raise SessionError("too_many_sessions", f"the engine already serves {len(self.sessions)} sessions (the limit)")
+        built = build_rig(rig)
+        s = StreamSession(built, options, self.body_stats, self._submit, on_frames, counters=self._counters,
+                          on_close=self._forget)
+        with self._cv:
+            self.sessions[s.id] = s
+        return s
+
+    def close_session(self, session_id: str) -> None:
+        with self._cv:
+            s = self.sessions.get(session_id)
+        if s is not None:
+            s.close()
+
+    def _forget(self, session_id: str) -> None:
+        with self._cv:
+            self.sessions.pop(session_id, None)
+
+    def _submit(self, req: WindowRequest) -> None:
+        with self._cv:
+            self._incoming.append(req)
+            self._cv.notify()
+
+    # --- the loop --------------------------------------------------------------------
+
+    def _admit(self) -> None:
+        for req in self._incoming:
+            wid = self._next_wid
+            self._next_wid += 1
+            self._requests[wid] = req
+            self.runner.add(wid, req)
+            self.scheduler.submit(wid, req.session.options.steps)
+        self._incoming.clear()
+
+    def tick(self) -> bool:
+        """One schedule/execute/update round; False if there was nothing to do."""
+        with self._cv:
+            self._admit()
+            plan = self.scheduler.schedule()
+        if not plan:
+            return False
+        out = self.runner.execute(plan)
+        with self._cv:
+            done = self.scheduler.update(plan)
+            self._batch_sizes.append(len(plan.step))
+        for wid in done:
+            req = self._requests.pop(wid)
+            w = self.runner.windows[wid]
+            self._latencies.append(time.perf_counter() - w.started)
+            self.runner.remove(wid)
+            req.session.window_done(req, out[wid])
+        return True
+
+    def run_until_idle(self) -> None:
+        """Inline loop (no thread) until no window is waiting or running."""
+        while True:
+            if not self.tick():
+                with self._cv:
+                    if not self._incoming and self.scheduler.queue_depth == 0 and self.scheduler.running == 0:
+                        return
+                    wait = self.scheduler.next_deadline()
+                if wait:
+                    time.sleep(min(wait, 0.01))
+
+    def _loop(self) -> None:
+        try:
+            while True:
+                worked = self.tick()
+                if worked:
+                    continue
+                with self._cv:
+                    if self._stop and not self._incoming and self.scheduler.running == 0 and self.scheduler.queue_depth == 0:
+                        return
+                    if not self._incoming:
+                        wait = self.scheduler.next_deadline()
+                        self._cv.wait(timeout=0.05 if wait is None else max(wait, 1e-4))
+        except BaseException as exc:  # surfaced by /readyz; the server refuses new work
+            self.error = exc
+            raise
+
+    def start(self) -> None:
+        if self._thread is None:
+            self._stop = False
+            self._thread = threading.Thread(target=self._loop, name="handprior-engine", daemon=True)
+            self._thread.start()
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def shutdown(self, flush: bool = True) -> None:
+        """Flush every session's pending frames (delivered to their callbacks), then stop."""
+        if flush:
+            for s in list(self.sessions.values()):
+                try:
+                    s.flush()
+                except SessionError:
+                    pass
+            if self._thread is None:
+                self.run_until_idle()
+            else:
+                deadline = time.monotonic() + 30.0
+                while time.monotonic() < deadline and any(not s.idle for s in self.sessions.values()):
+                    time.sleep(0.005)
+        with self._cv:
+            self._stop = True
+            self._cv.notify_all()
+        if self._thread is not None:
+            self._thread.join(timeout=10.0)
+            self._thread = None
+        for sid in list(self.sessions):
+            self.close_session(sid)
+
+    def stats(self) -> dict:
+        with self._cv:
+            out = {
+                "sessions": len(self.sessions),
+                "queue_depth": self.scheduler.queue_depth + len(self._incoming),
+                "running_windows": self.scheduler.running,
+                "batch_sizes": self._batch_sizes,
+                "window_latency_s": self._latencies,
+                "frames_generated": self._counters.get("frames_out", 0),
+                "frames_received": self._counters.get("frames_in", 0),
+            }
+            self._batch_sizes, self._latencies = [], []
+        return out
+
+    # --- whole clips ------------------------------------------------------------------
+
+    def complete_clip(self, bvh_text: str, rig: str | None, options: SessionOptions, progress=None,
+                      path: str = "<upload>", joint_map: dict | None = None) -> str:
+        """Complete the hands of a whole BVH clip; returns the BVH text of the
+        clip's own skeleton with hand joints added or replaced."""
+        from handprior_runtime.engine.complete import complete_bvh_text
+
+        return complete_bvh_text(self, bvh_text, rig, options, progress=progress, path=path, joint_map=joint_map)
+
+
+def load_engine(model_dir: str | Path | None = None, config: EngineConfig = EngineConfig()) -> Engine:
+    """The bundled model unless ``model_dir`` names a checkpoint directory."""
+    directory = Path(model_dir) if model_dir else BUNDLED_MODEL
+    loaded = load_checkpoint(directory)
+    return Engine(loaded, config, name=directory.name)

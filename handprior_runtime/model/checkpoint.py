@@ -1,0 +1,165 @@
+"""Model checkpoints: a directory with safetensors weights and JSON metadata.
+
+    DIR/model.safetensors   the weights (safetensors; never pickle)
+    DIR/config.json         {"format", "format_version", "config" (PriorConfig),
+                             "stats" (normalisation), "skeleton" (template),
+                             "sha256" (of model.safetensors), "meta" (caller's:
+                             training info, licence/attribution text, ...)}
+    DIR/checksum            "<sha256 hex>  model.safetensors" (sha256sum format)
+
+:func:`load_checkpoint` recomputes the hash and refuses a file that does not
+match with a :class:`CheckpointError` naming it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from handprior_runtime.core import skeleton as sk
+from handprior_runtime.data.dataset import stats_from_json, stats_to_json
+from handprior_runtime.model.network import HandPrior, PriorConfig
+
+FORMAT = "handprior-prior-checkpoint"
+FORMAT_VERSION = 1
+WEIGHTS_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+CHECKSUM_FILE = "checksum"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, malformed, or fails its checksum."""
+
+
+@dataclass
+class LoadedModel:
+    model: HandPrior  # in eval mode
+    config: PriorConfig
+    stats: dict  # body_mean / body_std as float32 (22, 12) arrays, other keys as saved
+    meta: dict  # the caller's ``extra`` (training info, licence, ...), plus "skeleton"
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _unwrap(model: torch.nn.Module) -> HandPrior:
+    model = getattr(model, "module", model)  # DistributedDataParallel
+    model = getattr(model, "_orig_mod", model)  # torch.compile
+    if not isinstance(model, HandPrior):
+        raise TypeError(f"expected a HandPrior, got {type(model).__name__}")
+    return model
+
+
+def save_checkpoint(directory: str | Path, model: torch.nn.Module, stats: dict, extra: dict | None = None) -> Path:
+    """Write a checkpoint directory (created if needed; files replaced atomically).
+
+    stats: the normalisation stats (at least body_mean / body_std (22, 12)).
+    extra: JSON-serialisable metadata stored under "meta" (training info,
+    licence / attribution text, ...).
+    """
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    prior = _unwrap(model)
+    tensors = {k: v.detach().to("cpu").contiguous() for k, v in prior.state_dict().items()}
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{WEIGHTS_FILE}.")
+    os.close(fd)
+    try:
+        save_file(tensors, tmp, metadata={"format": FORMAT})
+        digest = sha256_file(tmp)
+        os.replace(tmp, directory / WEIGHTS_FILE)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    doc = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "config": prior.config.to_dict(),
+        "stats": stats_to_json(stats),
+        "skeleton": sk.TEMPLATE.to_dict(),
+        "sha256": digest,
+        "meta": dict(extra or {}),
+    }
+    _atomic_write_text(directory / CONFIG_FILE, json.dumps(doc, indent=1) + "\n")
+    _atomic_write_text(directory / CHECKSUM_FILE, f"{digest}  {WEIGHTS_FILE}\n")
+    return directory
+
+
+def read_checkpoint_config(directory: str | Path) -> dict:
+    """The parsed config.json of a checkpoint (no weights read)."""
+    path = Path(directory) / CONFIG_FILE
+    if not path.is_file():
+        raise CheckpointError(f"{path}: not found; is {directory} a handprior checkpoint directory?")
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise CheckpointError(f"{path}: cannot be parsed as JSON ({e})") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a {FORMAT} config")
+    if doc.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"{path}: format version {doc.get('format_version')!r}, this code reads {FORMAT_VERSION}")
+    return doc
+
+
+def load_checkpoint(directory: str | Path, device: str | torch.device = "cpu") -> LoadedModel:
+    """Load and verify a checkpoint directory; the model is returned in eval mode."""
+    directory = Path(directory)
+    doc = read_checkpoint_config(directory)
+    weights = directory / WEIGHTS_FILE
+    if not weights.is_file():
+        raise CheckpointError(f"{weights}: not found")
+    actual = sha256_file(weights)
+    expected = doc.get("sha256")
+    checksum_path = directory / CHECKSUM_FILE
+    if checksum_path.is_file():
+        parts = checksum_path.read_text().split()
+        recorded = parts[0] if parts else ""
+        if recorded != expected:
+            raise CheckpointError(f"{checksum_path}: records sha256 {recorded!r} but {CONFIG_FILE} records {expected!r}")
+    if actual != expected:
+        raise CheckpointError(
+            f"{weights}: sha256 mismatch (expected {expected}, got {actual}); the weights file is corrupted "
+            "or was modified after saving, refusing to load it"
+        )
+    try:
+        config = PriorConfig.from_dict(doc["config"])
+        stats = stats_from_json(doc["stats"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{directory / CONFIG_FILE}: invalid config or stats ({e})") from None
+    try:
+        state = load_file(str(weights), device=str(device))
+    except (SafetensorError, OSError) as e:
+        raise CheckpointError(f"{weights}: cannot be read as safetensors ({e})") from None
+    model = HandPrior(config)
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise CheckpointError(f"{weights}: weights do not fit the config in {CONFIG_FILE} ({e})") from None
+    model.to(device).eval()
+    meta = dict(doc.get("meta", {}))
+    meta.setdefault("skeleton", doc.get("skeleton"))
+    meta["checksum"] = actual  # verified above; keys caches (ONNX graphs) to these exact weights
+    return LoadedModel(model=model, config=config, stats=stats, meta=meta)

@@ -1,0 +1,575 @@
+"""Training of the body-hand prior (paper 3.4), single process or DDP.
+
+:func:`train_prior` is what ``handprior train prior`` calls. Layout of ``out_dir``::
+
+    checkpoint/        the latest checkpoint (load_checkpoint); the final one at the end
+    best/              the checkpoint with the lowest validation loss so far
+    state/             resume state: trainer.safetensors (weights, EMA, optimizer
+                       tensors) + trainer.json (step, scalars); written only by this trainer
+    train_log.jsonl    one JSON record per logged train step / validation
+    loss_curve.png     train and validation loss
+
+Reproducibility: every random draw of step ``s`` (batch choice, diffusion
+steps, noise, CFG drops, dropout) is derived from ``(seed, s, rank)``, not from
+a running RNG state, so a resumed run follows the uninterrupted trajectory.
+
+Distributed: under ``torchrun --nproc_per_node N`` (WORLD_SIZE > 1 in the
+environment) the model is wrapped in DistributedDataParallel (NCCL on CUDA,
+gloo on CPU); rank r trains on global batches s*N + r (disjoint shards of the
+same epoch order), ``batch_size`` is per process, and only rank 0 validates and
+writes files.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from handprior_runtime.model.checkpoint import save_checkpoint
+from handprior_runtime.data.dataset import HandWindowDataset, batch_indices
+from handprior_runtime.model.diffusion import CosineSchedule, ddpm_sample
+from handprior_runtime.model.losses import hand_joint_positions, prior_loss
+from handprior_runtime.model.network import Condition, HandPrior, count_parameters, get_config, hold_future, sample_condition_masks
+
+STATE_DIR = "state"
+CHECKPOINT_DIR = "checkpoint"
+BEST_DIR = "best"
+LOG_FILE = "train_log.jsonl"
+CURVE_FILE = "loss_curve.png"
+
+
+@dataclass
+class TrainResult:
+    out_dir: Path
+    checkpoint_dir: Path  # the latest / final checkpoint
+    best_dir: Path | None  # lowest validation loss (None without a test split)
+    step: int  # optimizer steps done
+    train_loss: float | None  # last logged train loss
+    best_val_loss: float | None
+
+    @property
+    def checkpoint(self) -> Path:
+        """Alias of ``checkpoint_dir``."""
+        return self.checkpoint_dir
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _derived_seed(*parts: int) -> int:
+    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1, dtype=np.uint64)[0] % (2**63 - 1))
+
+
+def lr_at(step: int, base_lr: float, total_steps: int, warmup_steps: int, min_lr_ratio: float) -> float:
+    """Linear warm-up to ``base_lr`` over ``warmup_steps``, then cosine decay to ``min_lr_ratio * base_lr``."""
+    if warmup_steps > 0 and step < warmup_steps:
+        return base_lr * (step + 1) / warmup_steps
+    span = max(1, total_steps - warmup_steps)
+    progress = min(1.0, (step - warmup_steps) / span)
+    return base_lr * (min_lr_ratio + (1 - min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+def _resolve_device(device: str | torch.device, local_rank: int) -> torch.device:
+    if str(device) == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    device = torch.device(device)
+    if device.type == "cuda" and device.index is None:
+        device = torch.device("cuda", local_rank if torch.cuda.device_count() > local_rank else 0)
+    return device
+
+
+def _resolve_amp(amp, device: torch.device) -> torch.dtype | None:
+    """None (full precision) or the autocast dtype; mixed precision on CUDA only."""
+    if amp in (False, None, "off", "none", "fp32", "no"):
+        return None
+    if device.type != "cuda":
+        if amp in ("auto", True):
+            return None
+        raise ValueError(f"mixed precision ({amp!r}) is supported on CUDA only")
+    if amp in ("auto", True):
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    if amp == "bf16":
+        return torch.bfloat16
+    if amp == "fp16":
+        return torch.float16
+    raise ValueError(f"amp must be 'auto', 'bf16', 'fp16' or 'off', got {amp!r}")
+
+
+def _param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        (decay if p.dim() >= 2 and "null" not in name else no_decay).append(p)
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+def _window_batch(ds: HandWindowDataset, idx: np.ndarray, device: torch.device) -> dict[str, torch.Tensor]:
+    b = ds.get_batch(idx)
+    B = len(idx)
+    return {
+        "body": b["body"].to(device, non_blocking=True),
+        "wrist": b["body_raw_wrist"].to(device, non_blocking=True),
+        "history": b["history"].reshape(B, ds.P, -1).to(device, non_blocking=True),
+        "hands": b["hands"].reshape(B, ds.L, -1).to(device, non_blocking=True),
+    }
+
+
+# ---- resume state (safetensors for tensors, JSON for scalars; no pickle)
+
+
+def _save_state(path: Path, model, ema, opt, scaler, info: dict) -> None:
+    path.mkdir(parents=True, exist_ok=True)
+    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    if ema is not None:
+        tensors.update({f"ema.{k}": v.detach().cpu().contiguous() for k, v in ema.state_dict().items()})
+    osd = opt.state_dict()
+    optim_scalars: dict = {}
+    for pid, st in osd["state"].items():
+        for k, v in st.items():
+            if isinstance(v, torch.Tensor):
+                tensors[f"optim.{pid}.{k}"] = v.detach().cpu().contiguous()
+            else:
+                optim_scalars.setdefault(str(pid), {})[k] = v
+    doc = dict(info)
+    doc["optimizer"] = {"param_groups": osd["param_groups"], "scalars": optim_scalars}
+    doc["scaler"] = scaler.state_dict() if scaler is not None and scaler.is_enabled() else None
+    tmp_t, tmp_j = path / ".trainer.safetensors.tmp", path / ".trainer.json.tmp"
+    save_file(tensors, str(tmp_t))
+    tmp_j.write_text(json.dumps(doc, indent=1))
+    os.replace(tmp_t, path / "trainer.safetensors")
+    os.replace(tmp_j, path / "trainer.json")
+
+
+def _load_state(path: Path, model, ema, opt, scaler, device) -> dict:
+    doc = json.loads((path / "trainer.json").read_text())
+    tensors = load_file(str(path / "trainer.safetensors"), device=str(device))
+    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    if ema is not None:
+        ema_sd = {k[4:]: v for k, v in tensors.items() if k.startswith("ema.")}
+        ema.load_state_dict(ema_sd if ema_sd else model.state_dict())
+    state: dict = {}
+    for k, v in tensors.items():
+        if k.startswith("optim."):
+            _, pid, name = k.split(".", 2)
+            state.setdefault(int(pid), {})[name] = v
+    for pid, sc in doc["optimizer"]["scalars"].items():
+        state.setdefault(int(pid), {}).update(sc)
+    opt.load_state_dict({"state": state, "param_groups": doc["optimizer"]["param_groups"]})
+    if scaler is not None and doc.get("scaler"):
+        scaler.load_state_dict(doc["scaler"])
+    return doc
+
+
+def _truncate_log(path: Path, step: int) -> list[dict]:
+    """Keep the records up to ``step`` (a resumed run rewrites what came after)."""
+    if not path.is_file():
+        return []
+    records = []
+    for line in path.read_text().splitlines():
+        if line.strip():
+            rec = json.loads(line)
+            if rec.get("step", 0) <= step:
+                records.append(rec)
+    path.write_text("".join(json.dumps(r) + "\n" for r in records))
+    return records
+
+
+def plot_loss_curve(records: list[dict], path: str | Path) -> None:
+    """Train and validation loss against step, to a PNG (no pyplot global state)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7, 4), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    tr = [(r["step"], r["loss"]) for r in records if r.get("kind") == "train"]
+    va = [(r["step"], r["loss"]) for r in records if r.get("kind") == "val"]
+    if tr:
+        ax.plot(*zip(*tr), label="train", lw=1)
+    if va:
+        ax.plot(*zip(*va), "o-", label="validation", lw=1.5, ms=3)
+    if tr or va:
+        if all(v > 0 for _, v in tr + va):
+            ax.set_yscale("log")
+        ax.legend()
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.set_title("hand prior")
+    ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(str(path))
+
+
+@torch.no_grad()
+def evaluate(
+    model: HandPrior,
+    ds: HandWindowDataset,
+    schedule: CosineSchedule,
+    batch_size: int,
+    num_batches: int,
+    seed: int,
+    device: torch.device,
+    sample_windows: int = 0,
+    cfg_scale: float = 1.0,
+) -> dict[str, float]:
+    """Deterministic validation: the training loss (condition kept) on the first
+    ``num_batches`` batches of ``ds``, and, with ``sample_windows`` > 0, full
+    DDPM samples of that many windows: mean |r6d| error and mean joint position
+    error (cm) against the ground truth."""
+    was_training = model.training
+    model.eval()
+    sums: dict[str, float] = {}
+    count = 0
+    n = len(ds)
+    for i in range(num_batches):
+        idx = np.arange(i * batch_size, min(n, (i + 1) * batch_size))
+        if idx.size == 0:
+            break
+        b = _window_batch(ds, idx, device)
+        B = idx.size
+        g = torch.Generator().manual_seed(_derived_seed(seed, 7, i))
+        t = torch.randint(0, schedule.num_steps, (B,), generator=g).to(device)
+        noise = torch.randn(b["hands"].shape, generator=g).to(device)
+        keep = torch.ones(B, dtype=torch.bool, device=device)
+        x0_hat = model(schedule.q_sample(b["hands"], t, noise), t, b["body"], b["history"], keep)
+        total, terms = prior_loss(x0_hat, b["hands"], b["wrist"])
+        for k, v in {"loss": total, **terms}.items():
+            sums[k] = sums.get(k, 0.0) + float(v) * B
+        count += B
+    out = {k: v / max(count, 1) for k, v in sums.items()}
+    if sample_windows > 0 and n > 0:
+        idx = np.arange(min(n, sample_windows))
+        b = _window_batch(ds, idx, device)
+        B = idx.size
+        cond = model.encode_condition(b["body"], b["history"])
+        if cfg_scale != 1.0:
+            cond = Condition.cat([cond, model.null_condition(B, device)])
+        g = torch.Generator().manual_seed(_derived_seed(seed, 11))
+        x0 = ddpm_sample(lambda x, t: model.denoise(x, t, cond), tuple(b["hands"].shape), schedule, g, cfg_scale, device)
+        out["sample_l1"] = float((x0 - b["hands"]).abs().mean())
+        pos_hat = hand_joint_positions(x0, b["wrist"])
+        pos = hand_joint_positions(b["hands"], b["wrist"])
+        out["sample_mpjpe_cm"] = float((pos_hat - pos).norm(dim=-1).mean())
+    model.train(was_training)
+    return out
+
+
+# --------------------------------------------------------------------------- main entry
+
+
+def train_prior(
+    data_dir: str | Path,
+    out_dir: str | Path,
+    config_name: str = "default",
+    steps: int = 100_000,
+    batch_size: int = 64,
+    lr: float = 3e-4,
+    seed: int = 0,
+    resume: bool = False,
+    val_every: int = 1000,
+    ckpt_every: int = 2000,
+    device: str = "auto",
+    amp="auto",
+    *,
+    weight_decay: float = 0.01,
+    warmup_steps: int | None = None,
+    min_lr_ratio: float = 0.05,
+    grad_clip: float = 1.0,
+    ema_decay: float = 0.999,
+    val_batches: int = 8,
+    sample_eval_windows: int = 8,
+    cfg_scale: float = 1.0,
+    log_every: int = 10,
+    num_threads: int | None = None,
+    config_overrides: dict | None = None,
+    extra: dict | None = None,
+    stop_at: int | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> TrainResult:
+    """Train the prior on ``data_dir`` into ``out_dir`` (see the module docstring).
+
+    config_name: a key of ``model.CONFIGS`` (or a PriorConfig / dict), with
+        ``config_overrides`` applied on top.
+    steps: total optimizer steps of the run (the LR schedule spans them).
+    batch_size: windows per step per process.
+    resume: continue from ``out_dir/state`` (a fresh start if there is none).
+        Without it an ``out_dir`` holding a run is refused unless ``overwrite``.
+    val_every / ckpt_every: validation (rank 0, test split) and checkpoint +
+        resume-state period in steps; both also happen at the end.
+    device: "auto" (CUDA when present, else CPU), "cpu", "cuda", "cuda:1".
+    amp: "auto" (bf16, or fp16 with loss scaling, on CUDA; off on CPU), "bf16",
+        "fp16", "off".
+    ema_decay: EMA of the weights used for validation and the checkpoints (0: off).
+    extra: metadata stored in every checkpoint's config.json "meta" (licence /
+        attribution text, dataset description, ...).
+    stop_at: stop after this step as if interrupted (state saved; resume=True
+        continues to ``steps``). Ctrl-C also saves the state before re-raising.
+    """
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", str(world)))
+    distributed = world > 1
+    dev = _resolve_device(device, local_rank)
+    is_main = rank == 0
+    out_dir = Path(out_dir)
+
+    created_pg = False
+    if distributed:
+        import torch.distributed as dist
+
+        if not dist.is_initialized():
+            if dev.type == "cuda":
+                torch.cuda.set_device(dev)
+            dist.init_process_group(backend="nccl" if dev.type == "cuda" else "gloo")
+            created_pg = True
+
+    prev_threads = torch.get_num_threads()
+    if dev.type == "cpu":
+        torch.set_num_threads(num_threads or max(1, (os.cpu_count() or 1) // max(1, local_world)))
+    prev_rng = torch.get_rng_state()
+    try:
+        return _train(
+            data_dir=data_dir, out_dir=out_dir, config_name=config_name, steps=steps, batch_size=batch_size, lr=lr,
+            seed=seed, resume=resume, val_every=val_every, ckpt_every=ckpt_every, amp=amp, weight_decay=weight_decay,
+            warmup_steps=warmup_steps, min_lr_ratio=min_lr_ratio, grad_clip=grad_clip, ema_decay=ema_decay,
+            val_batches=val_batches, sample_eval_windows=sample_eval_windows, cfg_scale=cfg_scale,
+            log_every=log_every, config_overrides=config_overrides, extra=extra, stop_at=stop_at,
+            overwrite=overwrite, progress=progress, world=world, rank=rank, distributed=distributed, dev=dev,
+            is_main=is_main,
+        )
+    finally:
+        torch.set_rng_state(prev_rng)
+        torch.set_num_threads(prev_threads)
+        if created_pg:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+
+
+def _train(
+    *, data_dir, out_dir, config_name, steps, batch_size, lr, seed, resume, val_every, ckpt_every, amp, weight_decay,
+    warmup_steps, min_lr_ratio, grad_clip, ema_decay, val_batches, sample_eval_windows, cfg_scale, log_every,
+    config_overrides, extra, stop_at, overwrite, progress, world, rank, distributed, dev, is_main,
+) -> TrainResult:
+    from tqdm import tqdm
+
+    cfg = get_config(config_name)
+    if config_overrides:
+        cfg = cfg.replace(**config_overrides)
+    cfg_label = config_name if isinstance(config_name, str) else "custom"
+    amp_dtype = _resolve_amp(amp, dev)
+    if steps < 1:
+        raise ValueError("steps must be >= 1")
+    if warmup_steps is None:
+        warmup_steps = min(1000, max(1, steps // 20))
+
+    state_dir = out_dir / STATE_DIR
+    log_path, curve_path = out_dir / LOG_FILE, out_dir / CURVE_FILE
+    has_state = (state_dir / "trainer.json").is_file()
+    if has_state and not resume and not overwrite:
+        raise FileExistsError(
+            f"{out_dir} already holds a training run; pass resume=True (--resume) to continue it, "
+            "or choose another output directory"
+        )
+
+    train_ds = HandWindowDataset(data_dir, "train", cfg.history_frames, cfg.window_frames)
+    try:
+        test_ds = HandWindowDataset(data_dir, "test", cfg.history_frames, cfg.window_frames)
+        if len(test_ds) == 0:
+            test_ds = None
+    except FileNotFoundError:
+        test_ds = None
+    if len(train_ds) == 0:
+        raise ValueError(f"{data_dir}: the train split has no windows")
+
+    torch.manual_seed(seed)
+    model = HandPrior(cfg).to(dev)
+    ema = None
+    if ema_decay > 0 and is_main:
+        ema = copy.deepcopy(model).eval()
+        ema.requires_grad_(False)
+    opt = torch.optim.AdamW(_param_groups(model, weight_decay), lr=lr, betas=(0.9, 0.99), eps=1e-8)
+    scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16) if dev.type == "cuda" else None
+    schedule = CosineSchedule(cfg.diffusion_steps).to(dev)
+
+    start_step, best_val, records = 0, None, []
+    if resume and has_state:
+        saved_cfg = json.loads((state_dir / "trainer.json").read_text())["config"]
+        if saved_cfg != cfg.to_dict():
+            raise ValueError(
+                f"{state_dir}: the saved run used another model config ({saved_cfg}); cannot resume with {cfg_label!r}"
+            )
+        info = _load_state(state_dir, model, ema, opt, scaler, dev)
+        start_step, best_val = int(info["step"]), info.get("best_val_loss")
+        if is_main:
+            records = _truncate_log(log_path, start_step)
+    elif is_main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        log_path.write_text("")
+    if start_step >= steps:
+        if is_main:
+            tqdm.write(f"{out_dir}: already trained for {start_step} of {steps} steps")
+
+    train_model = model
+    if distributed:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        train_model = DDP(model, device_ids=[dev.index] if dev.type == "cuda" else None)
+    model.train()
+
+    stats = train_ds.stats
+    meta_base = {
+        "training": {
+            "config_name": cfg_label,
+            "data_dir": str(Path(data_dir).resolve()),
+            "batch_size": batch_size,
+            "world_size": world,
+            "lr": lr,
+            "seed": seed,
+            "total_steps": steps,
+            "ema_decay": ema_decay,
+            "parameters": count_parameters(model),
+            "train_windows": len(train_ds),
+        },
+        **(extra or {}),
+    }
+
+    def run_info(step: int) -> dict:
+        return {"step": step, "config": cfg.to_dict(), "best_val_loss": best_val, "seed": seed, "batch_size": batch_size}
+
+    def save_all(step: int, val: float | None) -> None:
+        weights = ema if ema is not None else model
+        meta = copy.deepcopy(meta_base)
+        meta["training"].update(step=step, val_loss=val, best_val_loss=best_val)
+        save_checkpoint(out_dir / CHECKPOINT_DIR, weights, stats, meta)
+        _save_state(state_dir, model, ema, opt, scaler, run_info(step))
+        plot_loss_curve(records, curve_path)
+
+    def log(rec: dict) -> None:
+        records.append(rec)
+        with open(log_path, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+
+    def validate(step: int) -> float | None:
+        nonlocal best_val
+        if test_ds is None:
+            return None
+        res = evaluate(
+            ema if ema is not None else model, test_ds, schedule, batch_size, val_batches, seed, dev,
+            sample_windows=sample_eval_windows, cfg_scale=cfg_scale,
+        )
+        log({"kind": "val", "step": step, **res})
+        if best_val is None or res["loss"] < best_val:
+            best_val = res["loss"]
+            meta = copy.deepcopy(meta_base)
+            meta["training"].update(step=step, val_loss=res["loss"], best_val_loss=best_val)
+            save_checkpoint(out_dir / BEST_DIR, ema if ema is not None else model, stats, meta)
+        return res["loss"]
+
+    end_step = steps if stop_at is None else min(steps, stop_at)
+    bar = tqdm(total=steps, initial=start_step, disable=not (is_main and progress), dynamic_ncols=True, mininterval=0.5, desc="prior")
+    autocast = (lambda: torch.autocast("cuda", dtype=amp_dtype)) if amp_dtype is not None else contextlib.nullcontext
+    acc = torch.zeros(4, device=dev)  # summed (loss, rec, geo, sym) since the last log; synced only when logging
+    acc_n, last_loss, wps = 0, None, 0.0
+    t_log, paused = time.perf_counter(), 0.0  # paused: validation / checkpoint seconds since the last log
+    step = start_step
+    val_loss = None
+    try:
+        while step < end_step:
+            s = step
+            for group in opt.param_groups:
+                group["lr"] = lr_at(s, lr, steps, warmup_steps, min_lr_ratio)
+            idx = batch_indices(len(train_ds), batch_size, s, seed, rank, world)
+            b = _window_batch(train_ds, idx, dev)
+            B = len(idx)
+            g = torch.Generator().manual_seed(_derived_seed(seed, s, rank, 1))
+            torch.manual_seed(_derived_seed(seed, s, rank, 2))  # dropout
+            t = torch.randint(0, schedule.num_steps, (B,), generator=g).to(dev)
+            noise = torch.randn(b["hands"].shape, generator=g).to(dev)
+            keep, keep_hist, known = sample_condition_masks(cfg, B, g, dev)
+            body = hold_future(b["body"], known)
+            x_t = schedule.q_sample(b["hands"], t, noise)
+            with autocast():
+                x0_hat = train_model(x_t, t, body, b["history"], keep, keep_hist)
+            loss, terms = prior_loss(x0_hat.float(), b["hands"], b["wrist"])
+            opt.zero_grad(set_to_none=True)
+            if scaler is not None and scaler.is_enabled():
+                scaler.scale(loss).backward()
+                scaler.unscale_(opt)
+                torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+                scaler.step(opt)
+                scaler.update()
+            else:
+                loss.backward()
+                if grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+                opt.step()
+            step = s + 1
+            if ema is not None:
+                decay = min(ema_decay, (1 + step) / (10 + step))
+                with torch.no_grad():
+                    for pe, pm in zip(ema.parameters(), model.parameters()):
+                        pe.lerp_(pm, 1.0 - decay)
+
+            acc += torch.stack([loss.detach(), terms["rec"], terms["geo"], terms["sym"]])
+            acc_n += 1
+            if step % log_every == 0 or step == end_step:
+                mean = acc / acc_n
+                if distributed:
+                    import torch.distributed as dist
+
+                    dist.all_reduce(mean)
+                    mean /= world
+                mean = mean.tolist()  # syncs the device
+                now = time.perf_counter()
+                wps = acc_n * B * world / max(now - t_log - paused, 1e-9)
+                t_log, paused, acc_n = now, 0.0, 0
+                acc.zero_()
+                last_loss = mean[0]
+                if not math.isfinite(last_loss):
+                    raise FloatingPointError(f"non-finite training loss {last_loss} at step {step}; lower lr or check the data")
+                if is_main:
+                    log({"kind": "train", "step": step, "loss": mean[0], "rec": mean[1], "geo": mean[2], "sym": mean[3],
+                         "lr": opt.param_groups[0]["lr"], "windows_per_s": wps})
+            bar.update(1)
+            if is_main:
+                bar.set_postfix(loss=f"{last_loss:.4f}" if last_loss is not None else "-", wps=f"{wps:.0f}", refresh=False)
+                t_pause = time.perf_counter()
+                if step % val_every == 0 or step == steps:
+                    val_loss = validate(step)
+                if step % ckpt_every == 0 or step == end_step:
+                    save_all(step, val_loss)
+                paused += time.perf_counter() - t_pause
+    except KeyboardInterrupt:
+        if is_main and step > start_step:
+            save_all(step, val_loss)
+            tqdm.write(f"interrupted at step {step}; resume with resume=True (--resume)")
+        raise
+    finally:
+        bar.close()
+    if is_main and step == start_step and not (out_dir / CHECKPOINT_DIR).is_dir():
+        save_all(step, val_loss)
+    if distributed:
+        import torch.distributed as dist
+
+        dist.barrier()
+    best_dir = out_dir / BEST_DIR
+    return TrainResult(
+        out_dir=out_dir,
+        checkpoint_dir=out_dir / CHECKPOINT_DIR,
+        best_dir=best_dir if best_dir.is_dir() else None,
+        step=step,
+        train_loss=last_loss,
+        best_val_loss=best_val,
+    )

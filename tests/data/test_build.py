@@ -1,0 +1,92 @@
+"""`handprior data build` / `data preview` on real and made-up rigs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from handprior_runtime.core.bvh import format_bvh
+from handprior_runtime.cli import main
+from handprior_runtime.data.build import SPAN, build_dataset
+from handprior_runtime.core.features import hand_state
+from handprior_runtime.core.retarget import build_retargeter, bvh_to_motion, detect_rig, motion_to_bvh, to_source
+from handprior_runtime.core.skeleton import TEMPLATE
+
+from ..rigs import mixamo_rig, smooth_template_motion
+
+
+@pytest.fixture
+def bandai_dir(shared_data, tmp_path):
+    src = shared_data / "dataset-2" / "data"
+    picked = sorted(src.glob("dataset-2_wave-right-hand_*.bvh"))[:3] + sorted(src.glob("dataset-2_run_*.bvh"))[:2]
+    d = tmp_path / "bvh"
+    d.mkdir()
+    for p in picked:
+        shutil.copy(p, d)  # a test-local copy of five files, never committed
+    return d
+
+
+def test_build_with_synthetic_hands_writes_mappable_arrays(bandai_dir, tmp_path):
+    out = tmp_path / "data"
+    m = build_dataset([bandai_dir], out, synthetic_hands=True, progress=False)
+    body = np.load(out / "body.npy", mmap_mode="r")
+    hands = np.load(out / "hands.npy", mmap_mode="r")
+    assert body.shape[1:] == (22, 12) and hands.shape[1:] == (32, 6) and len(body) == len(hands) == m["frames"]
+    assert m["clips_with_mirrors"] == 2 * m["clips"] and m["hours_total"] == pytest.approx(2 * m["hours_source"], rel=1e-3)
+    assert "SYNTHETIC" in m["hands_note"] and m["hands"] == ["synthetic"]
+    clips = json.loads((out / "clips.json").read_text())
+    by_source = {}
+    for c in clips:
+        by_source.setdefault(c["source"], set()).add(c["split"])
+        assert c["segments"], "the generator's choices are recorded per segment"
+    assert all(len(s) == 1 for s in by_source.values()), "a mirror lands in its original's split"
+    for split in ("train", "test"):
+        starts = np.load(out / f"windows_{split}.npy")
+        for s in starts:  # no window crosses a clip boundary
+            clip = next(c for c in clips if c["start"] <= s < c["start"] + c["length"])
+            assert s + SPAN <= clip["start"] + clip["length"]
+    stats = json.loads((out / "stats.json").read_text())
+    assert np.isfinite(np.array(stats["body_std"])).all()
+
+
+def test_real_finger_rig_gives_its_own_finger_rotations(tmp_path):
+    rig = mixamo_rig(fingers=True)
+    template = smooth_template_motion(80, seed=11, amplitude=0.3)
+    src = bvh_to_motion(rig)
+    rest = src.__class__(src.skeleton, np.broadcast_to(np.eye(3), (80, len(rig.joints), 3, 3)).copy(),
+                         np.broadcast_to(src.skeleton.offsets, (80, len(rig.joints), 3)).copy(), 30.0)
+    rt = build_retargeter(rest, detect_rig(rig.names))
+    clip = motion_to_bvh(to_source(template, rest, rt, TEMPLATE.names), rig)
+    clip.frame_time = 1 / 30
+    d = tmp_path / "fingers"
+    d.mkdir()
+    (d / "studio_take_001.bvh").write_text(format_bvh(clip, precision=8))
+    out = tmp_path / "data"
+    m = build_dataset([d], out, mirror=False, progress=False)
+    assert m["hands"] == ["captured"]
+    np.testing.assert_allclose(np.load(out / "hands.npy"), hand_state(template), atol=2e-3)
+
+
+def test_bad_files_stop_the_build_or_are_skipped_and_reported(bandai_dir, tmp_path, capsys):
+    bad = bandai_dir / "broken.bvh"
+    bad.write_text("HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0 abc\n}\n")
+    assert main(["data", "build", "--bvh", str(bandai_dir), "--out", str(tmp_path / "a"), "--synthetic-hands"]) == 2
+    err = capsys.readouterr().err
+    assert "broken.bvh line 4" in err and "--skip-bad" in err
+    assert main(["data", "build", "--bvh", str(bandai_dir), "--out", str(tmp_path / "b"), "--synthetic-hands", "--skip-bad"]) == 0
+    m = json.loads((tmp_path / "b" / "manifest.json").read_text())
+    assert any("broken.bvh" in s["file"] for s in m["skipped"])
+
+
+def test_a_rig_without_fingers_needs_synthetic_hands(bandai_dir, tmp_path, capsys):
+    assert main(["data", "build", "--bvh", str(bandai_dir), "--out", str(tmp_path / "c")]) == 2
+    assert "--synthetic-hands" in capsys.readouterr().err
+
+
+def test_preview_draws_a_png(real_bvh, tmp_path):
+    out = tmp_path / "p.png"
+    assert main(["data", "preview", str(real_bvh), "--out", str(out), "--frames", "3"]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 5000

@@ -1,0 +1,67 @@
+"""Continuous batching bookkeeping: no model, a fake clock."""
+
+from __future__ import annotations
+
+from handprior_runtime.engine.scheduler import Scheduler, SchedulerConfig
+
+
+class Clock:
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self):
+        return self.now
+
+
+def test_a_lone_window_waits_at_most_max_wait_then_runs():
+    clock = Clock()
+    s = Scheduler(SchedulerConfig(max_batch=4, max_wait_ms=5.0), clock)
+    s.submit(1, steps=2)
+    assert not s.schedule()  # held back for company
+    clock.now = 0.006
+    plan = s.schedule()
+    assert plan.start == [1] and plan.step == [1]
+
+
+def test_new_windows_join_at_step_boundaries_and_finish_in_order():
+    clock = Clock()
+    s = Scheduler(SchedulerConfig(max_batch=8, max_wait_ms=0.0), clock)
+    s.submit(1, steps=3)
+    p = s.schedule()
+    assert s.update(p) == []
+    s.submit(2, steps=2)  # arrives mid-flight, joins the next step
+    p = s.schedule()
+    assert p.start == [2] and p.step == [1, 2]
+    assert s.update(p) == []
+    p = s.schedule()
+    assert sorted(s.update(p)) == [1, 2]
+
+
+def test_full_batches_admit_first_come_first_served_and_nobody_starves():
+    clock = Clock()
+    s = Scheduler(SchedulerConfig(max_batch=2, max_wait_ms=0.0), clock)
+    for w in range(6):
+        s.submit(w, steps=2)
+    finished = []
+    for _ in range(20):
+        p = s.schedule()
+        if not p:
+            break
+        assert len(p.step) <= 2
+        finished += s.update(p)
+    assert finished == [0, 1, 2, 3, 4, 5]
+
+
+def test_running_windows_rotate_fairly_when_more_than_max_batch():
+    clock = Clock()
+    s = Scheduler(SchedulerConfig(max_batch=4, max_wait_ms=0.0), clock)
+    for w in range(4):
+        s.submit(w, steps=5)
+    s.update(s.schedule())
+    s._running[10] = 5  # more running than fit (e.g. max_batch lowered at runtime)
+    seen = set()
+    for _ in range(3):
+        p = s.schedule()
+        seen.update(p.step)
+        s.update(p)
+    assert 10 in seen

@@ -1,0 +1,100 @@
+"""Training losses and the differentiable hand FK (losses.py)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from handprior_runtime.core import kinematics as kin
+from handprior_runtime.core import rotations as rot
+from handprior_runtime.core import skeleton as sk
+from handprior_runtime.model.losses import (
+    DUAL_JOINTS,
+    LAMBDA_GEO,
+    LAMBDA_SYM,
+    geo_loss,
+    hand_joint_positions,
+    prior_loss,
+    rec_loss,
+    sym_loss,
+)
+
+
+def _random_pose(T=5, seed=0, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    skel = sk.TEMPLATE
+    local = rot.axis_angle_to_matrix(torch.randn(T, len(skel), 3, generator=g, dtype=dtype) * 0.7)
+    pos = torch.as_tensor(skel.offsets, dtype=dtype).expand(T, -1, -1).clone()
+    pos[:, 0] = torch.randn(T, 3, generator=g, dtype=dtype) * 10 + torch.tensor([0, 95.0, 0], dtype=dtype)
+    g_rot, g_pos = kin.forward_kinematics(skel.parents, local, pos)
+    hands = torch.stack(
+        [rot.matrix_to_r6d(g_rot[:, skel.index(n)] if n.endswith("_wrist") else local[:, skel.index(n)]) for n in sk.HAND_JOINTS], 1
+    )
+    wrist = torch.stack([g_pos[:, skel.index("left_wrist")], g_pos[:, skel.index("right_wrist")]], 1)
+    return hands, wrist, g_pos
+
+
+def test_hand_fk_matches_full_skeleton_fk():
+    hands, wrist, g_pos = _random_pose()
+    out = hand_joint_positions(hands, wrist)
+    assert out.shape == (5, 2, 21, 3)
+    ref = torch.stack([g_pos[:, sk.hand_subtree(side)[0]] for side in sk.SIDES], 1)
+    assert torch.allclose(out, ref, atol=1e-9)
+    # flat (..., 192) input and extra batch dims
+    out2 = hand_joint_positions(hands.reshape(1, 5, 192), wrist[None])
+    assert out2.shape == (1, 5, 2, 21, 3) and torch.allclose(out2[0], out)
+    # rest pose: fingertips at wrist + summed template offsets
+    rest = torch.as_tensor(rot.identity_r6d((32,)), dtype=torch.float64)
+    pos = hand_joint_positions(rest, torch.zeros(2, 3, dtype=torch.float64))
+    members, _ = sk.hand_subtree("left")
+    tip = sk.TEMPLATE.index("left_middle_tip")
+    chain, j = [], tip
+    while j != members[0]:
+        chain.append(j)
+        j = sk.TEMPLATE.parents[j]
+    expected = sum(torch.as_tensor(sk.TEMPLATE.offsets[c]) for c in chain)
+    assert torch.allclose(pos[0, members.index(tip)], expected)
+
+
+def _pred_target(seed=0):
+    hands, wrist, _ = _random_pose(T=2 * 6, seed=seed, dtype=torch.float32)
+    target = hands.reshape(2, 6, 32, 6)
+    wrist = wrist.reshape(2, 6, 2, 3)
+    return target, wrist
+
+
+def test_each_term_zero_on_ground_truth_positive_otherwise():
+    target, wrist = _pred_target()
+    pos = hand_joint_positions(target, wrist)
+    assert rec_loss(target, target).item() == 0
+    assert geo_loss(pos, pos).item() == 0
+    assert sym_loss(pos, pos).item() == 0
+    total, terms = prior_loss(target.reshape(2, 6, 192), target, wrist)
+    assert total.item() == 0 and all(v.item() == 0 for v in terms.values())
+
+    g = torch.Generator().manual_seed(5)
+    pred = (target + 0.05 * torch.randn(target.shape, generator=g)).reshape(2, 6, 192).requires_grad_(True)
+    total, terms = prior_loss(pred, target, wrist)
+    assert all(v.item() > 0 for v in terms.values()), terms
+    assert total.item() == pytest.approx((terms["rec"] + LAMBDA_GEO * terms["geo"] + LAMBDA_SYM * terms["sym"]).item(), rel=1e-6)
+    total.backward()
+    assert torch.isfinite(pred.grad).all() and pred.grad.abs().sum() > 0
+
+    # the velocity part of L_rec sees a constant offset as zero, a frame jitter as non-zero
+    off = target + 0.1
+    assert rec_loss(off, target).item() == pytest.approx(0.1, abs=1e-6)
+
+
+def test_geometric_scale_and_dual_pairs():
+    target, wrist = _pred_target()
+    pos = hand_joint_positions(target, wrist)
+    shifted = pos + torch.tensor([1.0, 0.0, 0.0])  # 1 cm everywhere
+    assert geo_loss(shifted, pos).item() == pytest.approx(0.01, rel=1e-4)  # in dm^2
+    assert sym_loss(shifted, pos).item() == pytest.approx(0.0, abs=1e-9)  # both hands moved together
+    assert DUAL_JOINTS == (0, 16, 17, 18, 19, 20)
+    names = [sk.TEMPLATE.names[sk.hand_subtree("left")[0][j]] for j in DUAL_JOINTS]
+    assert names == ["left_wrist"] + [f"left_{f}_tip" for f in sk.FINGERS]
+    # moving only the left fingertips changes the inter-hand distances
+    moved = pos.clone()
+    moved[..., 0, 16:, :] += torch.tensor([0.0, 3.0, 0.0])
+    assert sym_loss(moved, pos).item() > 0

@@ -1,0 +1,168 @@
+"""Dataset loading and the prior trainer (dataset.py, train.py)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from handprior_runtime.core import skeleton as sk
+from handprior_runtime.model.checkpoint import load_checkpoint
+from handprior_runtime.data.dataset import (
+    HandWindowDataset,
+    batch_indices,
+    collate,
+    load_stats,
+    make_synthetic_dataset,
+)
+from handprior_runtime.core.features import normalize_body
+from handprior_runtime.model.training import lr_at, train_prior
+
+REPO = Path(__file__).resolve().parents[2]
+FAST = dict(val_batches=1, sample_eval_windows=0, log_every=1, progress=False)
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory) -> Path:
+    return make_synthetic_dataset(tmp_path_factory.mktemp("data") / "d", num_frames=260, seed=0)
+
+
+def test_dataset_items_and_batches(data_dir):
+    ds = HandWindowDataset(data_dir, "train")
+    test = HandWindowDataset(data_dir, "test")
+    assert len(ds) > 0 and len(test) > 0
+    item = ds[1]
+    assert {k: tuple(v.shape) for k, v in item.items()} == {
+        "body": (45, 22, 12),
+        "body_raw_wrist": (45, 2, 3),
+        "history": (10, 32, 6),
+        "hands": (45, 32, 6),
+    }
+    assert all(v.dtype == torch.float32 for v in item.values())
+    body = np.load(data_dir / "body.npy")
+    hands = np.load(data_dir / "hands.npy")
+    s = int(np.load(data_dir / "windows_train.npy")[1])
+    stats = load_stats(data_dir)
+    np.testing.assert_allclose(item["body"].numpy(), normalize_body(body[s + 10 : s + 55], stats), rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(item["body"][..., 6:].numpy(), body[s + 10 : s + 55, :, 6:])  # rotations raw
+    wi = [sk.BODY_JOINTS.index("left_wrist"), sk.BODY_JOINTS.index("right_wrist")]
+    np.testing.assert_array_equal(item["body_raw_wrist"].numpy(), body[s + 10 : s + 55][:, wi, :3])
+    np.testing.assert_array_equal(item["history"].numpy(), hands[s : s + 10])
+    np.testing.assert_array_equal(item["hands"].numpy(), hands[s + 10 : s + 55])
+    batch = ds.get_batch([0, 1, 2])
+    ref = collate([ds[0], ds[1], ds[2]])
+    for k in batch:
+        assert torch.equal(batch[k], ref[k])
+    with pytest.raises(ValueError):
+        HandWindowDataset(data_dir, "val")
+
+
+def test_batch_indices_sharded_and_stateless():
+    a0 = [batch_indices(40, 8, s, seed=1, rank=0, world_size=2) for s in range(2)]
+    a1 = [batch_indices(40, 8, s, seed=1, rank=1, world_size=2) for s in range(2)]
+    epoch = np.concatenate(a0 + a1)
+    assert len(set(epoch.tolist())) == 32  # disjoint within an epoch
+    assert np.array_equal(batch_indices(40, 8, 1, seed=1, rank=1, world_size=2), a1[1])
+    assert not np.array_equal(batch_indices(40, 8, 0, seed=2), batch_indices(40, 8, 0, seed=1))
+    assert len(batch_indices(3, 8, 0, seed=0)) == 8  # tiny set: with replacement
+
+
+def test_lr_schedule():
+    assert lr_at(0, 1.0, 100, 10, 0.1) == pytest.approx(0.1)
+    assert lr_at(9, 1.0, 100, 10, 0.1) == pytest.approx(1.0)
+    assert lr_at(100, 1.0, 100, 10, 0.1) == pytest.approx(0.1)
+    assert lr_at(30, 1.0, 100, 10, 0.1) > lr_at(60, 1.0, 100, 10, 0.1)
+
+
+def _log(run: Path, kind="train"):
+    return [json.loads(line) for line in (run / "train_log.jsonl").read_text().splitlines() if json.loads(line)["kind"] == kind]
+
+
+def test_train_prior_writes_loadable_checkpoint_and_curve(data_dir, tmp_path):
+    run = tmp_path / "run"
+    res = train_prior(data_dir, run, "tiny", steps=6, batch_size=4, val_every=3, ckpt_every=3,
+                      extra={"licence": "test licence"}, **{**FAST, "sample_eval_windows": 2})
+    assert res.step == 6 and res.checkpoint_dir == run / "checkpoint" and res.best_dir == run / "best"
+    assert (run / "loss_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    train, val = _log(run), _log(run, "val")
+    assert [r["step"] for r in train] == list(range(1, 7))
+    assert [r["step"] for r in val] == [3, 6]
+    assert all(np.isfinite(r["loss"]) and r["windows_per_s"] > 0 for r in train)
+    assert {"sample_l1", "sample_mpjpe_cm"} <= set(val[-1])
+    for d in (res.checkpoint_dir, res.best_dir):
+        loaded = load_checkpoint(d)
+        assert loaded.meta["licence"] == "test licence" and loaded.config.latent_dim == 32
+    assert load_checkpoint(res.checkpoint_dir).meta["training"]["step"] == 6
+    # an existing run is not overwritten silently
+    with pytest.raises(FileExistsError, match="resume"):
+        train_prior(data_dir, run, "tiny", steps=6, batch_size=4, **FAST)
+
+
+def test_resume_follows_the_uninterrupted_trajectory(data_dir, tmp_path):
+    kw = dict(steps=8, batch_size=4, val_every=100, ckpt_every=100, seed=3, **FAST)
+    full = train_prior(data_dir, tmp_path / "full", "tiny", **kw)
+    part = train_prior(data_dir, tmp_path / "part", "tiny", stop_at=4, **kw)
+    assert part.step == 4
+    assert [r["step"] for r in _log(tmp_path / "part")] == [1, 2, 3, 4]
+    resumed = train_prior(data_dir, tmp_path / "part", "tiny", resume=True, **kw)
+    assert resumed.step == 8
+    a = [r["loss"] for r in _log(tmp_path / "full")]
+    b = [r["loss"] for r in _log(tmp_path / "part")]
+    assert [r["step"] for r in _log(tmp_path / "part")] == list(range(1, 9))
+    np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)
+    wa = load_checkpoint(full.checkpoint_dir).model.state_dict()
+    wb = load_checkpoint(resumed.checkpoint_dir).model.state_dict()
+    for k in wa:
+        torch.testing.assert_close(wb[k], wa[k], rtol=1e-4, atol=1e-5)
+    # a different model config cannot resume this run
+    with pytest.raises(ValueError, match="config"):
+        train_prior(data_dir, tmp_path / "part", "tiny", resume=True, config_overrides={"num_layers": 3}, **kw)
+
+
+def test_ddp_two_gloo_processes(data_dir, tmp_path):
+    run = tmp_path / "ddp"
+    code = (
+        "import sys; from handprior_runtime.model.training import train_prior; "
+        "r = train_prior(sys.argv[1], sys.argv[2], 'tiny', steps=4, batch_size=4, val_every=2, ckpt_every=2, "
+        "device='cpu', val_batches=1, sample_eval_windows=0, log_every=1, progress=False); "
+        "print('RANK_DONE', r.step)"
+    )
+    script = tmp_path / "ddp_main.py"
+    script.write_text(code)
+    env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")}
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    proc = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script), str(data_dir), str(run)],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert proc.stdout.count("RANK_DONE 4") == 2
+    train = _log(run)
+    assert [r["step"] for r in train] == [1, 2, 3, 4]  # rank 0 alone writes
+    loaded = load_checkpoint(run / "checkpoint")
+    assert loaded.meta["training"]["world_size"] == 2
+
+
+def test_amp_is_cuda_only():
+    from handprior_runtime.model.training import _resolve_amp
+
+    cpu = torch.device("cpu")
+    assert _resolve_amp("auto", cpu) is None and _resolve_amp("off", cpu) is None
+    with pytest.raises(ValueError, match="CUDA"):
+        _resolve_amp("bf16", cpu)
+
+
+@pytest.mark.requires_cuda
+@pytest.mark.parametrize("amp", ["auto", "fp16"])
+def test_train_prior_on_cuda_with_amp(data_dir, tmp_path, amp):
+    res = train_prior(data_dir, tmp_path / amp, "tiny", steps=3, batch_size=4, val_every=3, ckpt_every=3,
+                      device="cuda", amp=amp, **FAST)
+    assert res.step == 3 and np.isfinite(res.train_loss)
+    loaded = load_checkpoint(res.checkpoint_dir)
+    assert next(loaded.model.parameters()).device.type == "cpu"

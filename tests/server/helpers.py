@@ -1,0 +1,164 @@
+"""Shared pieces of the server tests: the model, a real server subprocess, clips.
+
+No tests here. The model is the bundled one when it exists (or
+$HANDPRIOR_TEST_MODEL), else a randomly initialised checkpoint of the default
+architecture written once per test session: the engine, scheduler, batching and
+retargeting are all real either way; only the hands are not meaningful.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+CLIENT_DIR = REPO / "clients" / "python"
+if str(CLIENT_DIR) not in sys.path:
+    sys.path.insert(0, str(CLIENT_DIR))
+
+# Starlette's TestClient warns (StarletteDeprecationWarning) when it runs on httpx rather
+# than httpx2; the tests treat warnings as errors, so import it once here with that silenced.
+from starlette.exceptions import StarletteDeprecationWarning  # noqa: E402
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore", StarletteDeprecationWarning)
+    from starlette.testclient import TestClient, WebSocketDenialResponse  # noqa: E402, F401  (re-exported)
+
+BUNDLED = REPO / "handprior_runtime" / "assets" / "default_model"
+
+_model_cache: dict[str, str] = {}
+
+
+def test_model_dir(tmp_factory) -> str:
+    """A model directory for the tests (see module docstring)."""
+    env = os.environ.get("HANDPRIOR_TEST_MODEL")
+    if env:
+        return env
+    if (BUNDLED / "config.json").is_file():
+        return str(BUNDLED)
+    if "random" not in _model_cache:
+        import torch
+
+        from handprior_runtime.model.checkpoint import save_checkpoint
+        from handprior_runtime.model.network import HandPrior, PriorConfig
+
+        torch.manual_seed(0)
+        d = tmp_factory.mktemp("model") / "random_test_model"
+        stats = {"body_mean": np.zeros((22, 12), np.float32), "body_std": np.ones((22, 12), np.float32)}
+        save_checkpoint(d, HandPrior(PriorConfig()), stats,
+                        extra={"licence": "test only: random weights", "attribution": "none"})
+        _model_cache["random"] = str(d)
+    return _model_cache["random"]
+
+
+test_model_dir.__test__ = False  # not a test
+
+
+def quiet_engine_factory(settings):
+    """Build the engine with warnings silenced (the one-off ONNX export warns;
+    the test config turns warnings into errors)."""
+    from handprior_server.app import build_engine
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return build_engine(settings)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def bvh_header(path: Path) -> str:
+    text = path.read_text()
+    return text[: text.index("MOTION")]
+
+
+def serve_command() -> list[str]:
+    """`handprior serve` when the main CLI has it, else the same parser via `python -m server`."""
+    import io
+
+    try:
+        from handprior_runtime.cli import build_parser
+
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            build_parser().parse_args(["serve", "--help"])
+    except SystemExit as exc:  # --help exits 0 when 'serve' exists
+        if exc.code == 0:
+            return [sys.executable, "-m", "handprior_runtime.cli", "serve"]
+    except Exception:
+        pass
+    return [sys.executable, "-m", "server", "serve"]
+
+
+class LiveServer:
+    def __init__(self, proc: subprocess.Popen, port: int, log: Path, key: str | None) -> None:
+        self.proc, self.port, self.log, self.key = proc, port, log, key
+        self.http = f"http://127.0.0.1:{port}"
+        self.ws = f"ws://127.0.0.1:{port}/v1/stream"
+
+    def stop(self, timeout: float = 30.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        return self.proc.returncode
+
+    def log_text(self) -> str:
+        return self.log.read_text(errors="replace") if self.log.exists() else ""
+
+
+def start_server(tmp: Path, model: str, env: dict | None = None, args: list[str] | None = None,
+                 timeout: float = 120.0) -> LiveServer:
+    port = free_port()
+    log = tmp / f"server-{port}.log"
+    full_env = dict(os.environ)
+    full_env.update({"HANDPRIOR_MODEL": model, "HANDPRIOR_DEVICE": "cpu", "HANDPRIOR_LOG_LEVEL": "warning",
+                     "PYTHONWARNINGS": "ignore"})
+    full_env.update(env or {})
+    cmd = serve_command() + ["--host", "127.0.0.1", "--port", str(port)] + (args or [])
+    with open(log, "wb") as f:
+        proc = subprocess.Popen(cmd, cwd=REPO, env=full_env, stdout=f, stderr=subprocess.STDOUT)
+    server = LiveServer(proc, port, log, full_env.get("HANDPRIOR_API_KEY"))
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"server exited with {proc.returncode}:\n{server.log_text()}")
+        with contextlib.suppress(httpx.HTTPError):
+            if httpx.get(server.http + "/readyz", timeout=1.0).status_code == 200:
+                return server
+        time.sleep(0.1)
+    server.stop()
+    raise RuntimeError(f"server not ready after {timeout} s:\n{server.log_text()}")
+
+
+@pytest.fixture(scope="session")
+def model_dir(tmp_path_factory) -> str:
+    return test_model_dir(tmp_path_factory)
+
+
+@pytest.fixture(scope="session")
+def clip(real_bvh):
+    from handprior_runtime.core.bvh import read_bvh
+
+    return read_bvh(real_bvh)
+
+
+@pytest.fixture(scope="session")
+def header(real_bvh) -> str:
+    return bvh_header(real_bvh)
