@@ -15,10 +15,14 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import tempfile
+import typing
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 import torch
 from safetensors import SafetensorError
@@ -36,7 +40,7 @@ CHECKSUM_FILE = "checksum"
 
 
 class CheckpointError(RuntimeError):
-    """A checkpoint is missing, malformed, or fails its checksum."""
+    """A checkpoint is missing, malformed, fails its checksum, or holds a broken model."""
 
 
 @dataclass
@@ -124,6 +128,36 @@ def read_checkpoint_config(directory: str | Path) -> dict:
     return doc
 
 
+def _json_fits(value, want: type) -> bool:
+    """Whether a JSON value is of the field type ``want`` (bool, int, float or str).
+    JSON has one number type: an int is a fine float, but a bool is no number."""
+    if want is bool or isinstance(value, bool):
+        return want is bool and isinstance(value, bool)
+    if want is float:
+        return isinstance(value, (int, float)) and math.isfinite(value)
+    return isinstance(value, want)
+
+
+def _prior_config(raw, path: Path) -> PriorConfig:
+    """``raw`` (the "config" entry of config.json) as a PriorConfig; every
+    problem is a CheckpointError naming the field, not a TypeError from deep
+    inside the config's own checks."""
+    if not isinstance(raw, dict):
+        raise CheckpointError(f"{path}: \"config\" must be an object of PriorConfig fields, got {type(raw).__name__}")
+    hints = typing.get_type_hints(PriorConfig)
+    unknown = sorted(set(raw) - set(hints))
+    if unknown:
+        raise CheckpointError(f"{path}: unknown config field(s) {', '.join(unknown)}")
+    for name, value in raw.items():
+        want = hints[name]
+        if not _json_fits(value, want):
+            raise CheckpointError(f"{path}: config field {name!r} must be {want.__name__}, got {value!r}")
+    try:
+        return PriorConfig.from_dict(raw)
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: invalid config ({e})") from None
+
+
 def load_checkpoint(directory: str | Path, device: str | torch.device = "cpu") -> LoadedModel:
     """Load and verify a checkpoint directory; the model is returned in eval mode."""
     directory = Path(directory)
@@ -144,15 +178,26 @@ def load_checkpoint(directory: str | Path, device: str | torch.device = "cpu") -
             f"{weights}: sha256 mismatch (expected {expected}, got {actual}); the weights file is corrupted "
             "or was modified after saving, refusing to load it"
         )
+    config_path = directory / CONFIG_FILE
+    config = _prior_config(doc.get("config"), config_path)
     try:
-        config = PriorConfig.from_dict(doc["config"])
         stats = stats_from_json(doc["stats"])
     except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{directory / CONFIG_FILE}: invalid config or stats ({e})") from None
+        raise CheckpointError(f"{config_path}: invalid normalisation stats ({e})") from None
+    for k in ("body_mean", "body_std"):
+        if not np.isfinite(stats[k]).all() or (k == "body_std" and (stats[k] <= 0).any()):
+            raise CheckpointError(f"{config_path}: stats {k} holds non-finite{' or non-positive' if k == 'body_std' else ''} "
+                                  "values; the model is broken")
     try:
         state = load_file(str(weights), device=str(device))
     except (SafetensorError, OSError) as e:
         raise CheckpointError(f"{weights}: cannot be read as safetensors ({e})") from None
+    # The checksum proves the file is the one saved, not that training produced
+    # a usable model: NaN weights would surface much later as NaN hands.
+    bad = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise CheckpointError(f"{weights}: {len(bad)} weight tensors hold NaN or infinite values (first: {bad[0]}); "
+                              "the model is broken (a diverged training run?)")
     model = HandPrior(config)
     try:
         model.load_state_dict(state, strict=True)

@@ -96,3 +96,46 @@ def test_inconsistent_or_missing_files_are_refused(tmp_path):
     (d2 / "model.safetensors").unlink()
     with pytest.raises(CheckpointError, match="model.safetensors"):
         load_checkpoint(d2)
+
+
+def _edit_config(d, **changes):
+    doc = json.loads((d / "config.json").read_text())
+    doc["config"].update(changes)
+    (d / "config.json").write_text(json.dumps(doc))
+
+
+@pytest.mark.parametrize("field, value", [("latent_dim", "32"), ("use_kcca", 1), ("num_layers", 2.5),
+                                          ("dropout", "0.1"), ("num_heads", True)])
+def test_a_config_field_of_the_wrong_type_is_named(tmp_path, field, value):
+    d = save_checkpoint(tmp_path / "ckpt", _model(), _stats(), {})
+    _edit_config(d, **{field: value})
+    with pytest.raises(CheckpointError, match=rf"config\.json: config field '{field}' must be"):
+        load_checkpoint(d)
+
+
+def test_unknown_or_inconsistent_config_fields_are_named(tmp_path):
+    d = save_checkpoint(tmp_path / "ckpt", _model(), _stats(), {})
+    _edit_config(d, latent_dimension=32)
+    with pytest.raises(CheckpointError, match="unknown config field.*latent_dimension"):
+        load_checkpoint(d)
+    d = save_checkpoint(tmp_path / "ckpt2", _model(), _stats(), {})
+    _edit_config(d, num_heads=3)  # right type, but 32 is not divisible by 3
+    with pytest.raises(CheckpointError, match="invalid config.*divisible"):
+        load_checkpoint(d)
+
+
+def test_nan_weights_with_a_matching_checksum_are_a_broken_model(tmp_path):
+    m = _model()
+    with torch.no_grad():
+        m.modulation.weight[0, 0] = float("nan")
+    d = save_checkpoint(tmp_path / "ckpt", m, _stats(), {})  # checksummed as saved: the file is intact
+    with pytest.raises(CheckpointError, match=r"model\.safetensors: 1 weight tensors hold NaN.*modulation\.weight.*broken"):
+        load_checkpoint(d)
+
+
+def test_non_finite_stats_are_a_broken_model(tmp_path):
+    stats = _stats()
+    stats["body_std"][3, 4] = 0.0
+    d = save_checkpoint(tmp_path / "ckpt", _model(), stats, {})
+    with pytest.raises(CheckpointError, match="body_std holds non-finite or non-positive"):
+        load_checkpoint(d)
