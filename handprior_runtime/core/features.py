@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from handprior_runtime.core import rotations as rot
+from handprior_runtime.core.constants import HAND_DIM  # noqa: F401  (re-exported for older imports)
 from handprior_runtime.core.kinematics import Motion
 from handprior_runtime.core.skeleton import (
     BODY_JOINTS,
@@ -31,9 +32,6 @@ from handprior_runtime.core.skeleton import (
     mirror_permutation,
 )
 
-BODY_FEATURE_DIM = 12  # pos 3 + vel 3 + r6d 6
-HAND_STATE_JOINTS = len(HAND_JOINTS)  # 32
-HAND_DIM = HAND_STATE_JOINTS * 6  # 192
 
 _BODY_IDX = np.array(TEMPLATE.indices(BODY_JOINTS))
 _HAND_IDX = np.array(TEMPLATE.indices(HAND_JOINTS))

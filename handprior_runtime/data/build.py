@@ -30,8 +30,8 @@ from tqdm import tqdm
 from handprior_runtime.core.bvh import BvhError
 from handprior_runtime.core.features import body_features, body_stats, hand_state, mirror_motion
 from handprior_runtime.core.kinematics import Motion
-from handprior_runtime.model.network import L as WINDOW_FRAMES  # frames generated per window
-from handprior_runtime.model.network import P as HISTORY_FRAMES  # hand history given to each window
+from handprior_runtime.core.constants import WINDOW_FRAMES  # frames generated per window
+from handprior_runtime.core.constants import HISTORY_FRAMES  # hand history given to each window
 from handprior_runtime.core.retarget import RetargetError, RigMap, get_rig, load_motion
 from handprior_runtime.core.skeleton import FINGER_JOINTS
 

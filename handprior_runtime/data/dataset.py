@@ -25,7 +25,7 @@ import torch
 
 from handprior_runtime.core import skeleton as sk
 from handprior_runtime.core.features import NORMALISED_FEATURES
-from handprior_runtime.model.network import L, P
+from handprior_runtime.core.constants import L, P
 
 WRIST_INDICES = (sk.BODY_JOINTS.index("left_wrist"), sk.BODY_JOINTS.index("right_wrist"))
 

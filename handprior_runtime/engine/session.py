@@ -41,60 +41,19 @@ from handprior_runtime.core.retarget import (
 )
 from handprior_runtime.core.skeleton import HAND_JOINTS, TEMPLATE
 
-from handprior_runtime.model.network import L as WINDOW_FRAMES
-from handprior_runtime.model.network import P as HISTORY_FRAMES
-from handprior_runtime.core.retarget import TARGET_FPS as MODEL_FPS
+from handprior_runtime.core.constants import HISTORY_FRAMES, MODEL_FPS, WINDOW_FRAMES
+from handprior_runtime.engine.errors import SessionError
+from handprior_runtime.engine.options import SessionOptions
+
 MAX_JOINTS = 512
 
 _UP_AXES = {"bandai": np.array([0.0, 1.0, 0.0])}  # presets whose zero pose does not stand up
-
-
-class SessionError(ValueError):
-    """A refused request; ``code`` is machine-readable, the message says what and why."""
-
-    def __init__(self, code: str, message: str) -> None:
-        super().__init__(message)
-        self.code = code
-        self.message = message
 
 
 class SessionState(enum.Enum):
     OPEN = "open"
     FLUSHING = "flushing"
     CLOSED = "closed"
-
-
-@dataclass(frozen=True)
-class SessionOptions:
-    commit: int = 15  # frames emitted per window, 1..45 (45 reproduces the paper)
-    steps: int = 8  # sampler steps per window
-    sampler: str = "ddim"  # "ddim" or "ddpm"
-    guidance: float = 1.5  # classifier-free guidance scale s
-    seed: int = 0  # seeds the session's own RNG: same seed, same hands
-    fps: float = 30.0  # the stream's frame rate
-    max_pending: int = 900  # frames accepted but not yet emitted before "backpressure"
-    blend: int = 8  # frames over which a window's start eases in from the previous motion (0: off)
-
-    def validate(self) -> None:
-        def bad(msg: str) -> SessionError:
-            return SessionError("bad_options", msg)
-
-        if not (isinstance(self.commit, int) and 1 <= self.commit <= WINDOW_FRAMES):
-            raise bad(f"commit must be an integer in [1, {WINDOW_FRAMES}], got {self.commit!r}")
-        if not (isinstance(self.steps, int) and 1 <= self.steps <= 50):
-            raise bad(f"steps must be an integer in [1, 50], got {self.steps!r}")
-        if self.sampler not in ("ddim", "ddpm"):
-            raise bad(f"sampler must be 'ddim' or 'ddpm', got {self.sampler!r}")
-        if not (np.isfinite(self.guidance) and 0.0 <= self.guidance <= 20.0):
-            raise bad(f"guidance must be in [0, 20], got {self.guidance!r}")
-        if not (np.isfinite(self.fps) and 1.0 <= self.fps <= 240.0):
-            raise bad(f"fps must be in [1, 240], got {self.fps!r}")
-        if not (isinstance(self.seed, int) and 0 <= self.seed < 2**63):
-            raise bad(f"seed must be a non-negative integer, got {self.seed!r}")
-        if not (isinstance(self.blend, int) and 0 <= self.blend <= WINDOW_FRAMES):
-            raise bad(f"blend must be an integer in [0, {WINDOW_FRAMES}], got {self.blend!r}")
-        if not (isinstance(self.max_pending, int) and self.max_pending >= WINDOW_FRAMES):
-            raise bad(f"max_pending must be an integer >= {WINDOW_FRAMES}, got {self.max_pending!r}")
 
 
 @dataclass(frozen=True)

@@ -48,14 +48,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from handprior_runtime.core import skeleton as sk
-
-# Frames at 30 FPS.
-P = 10  # history frames: the last P generated (or ground-truth) hand frames conditioning a window
-L = 45  # window frames: frames predicted per window (and body frames the window sees)
+# P history frames, L window frames (at 30 FPS) and the state sizes are the representation's: core/constants.
+from handprior_runtime.core.constants import BODY_FEAT_DIM, DIFFUSION_STEPS, HAND_DIM, L, P
 
 NUM_CHAIN_LEVELS = len(sk.CHAIN_LEVELS)  # 5: root, spine, shoulder, arm, forearm
-HAND_DIM = len(sk.HAND_JOINTS) * 6  # 192
-BODY_FEAT_DIM = 12  # position (3) + velocity (3) + local rotation r6d (6)
 
 
 # --------------------------------------------------------------------------- config
@@ -86,7 +82,7 @@ class PriorConfig:
     p_uncond: float = 0.1
     p_drop_history: float = 0.1
     p_truncate_future: float = 0.3
-    diffusion_steps: int = 50
+    diffusion_steps: int = DIFFUSION_STEPS
 
     def __post_init__(self) -> None:
         if self.latent_dim % self.num_heads:
