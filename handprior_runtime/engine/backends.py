@@ -1,13 +1,18 @@
-"""Where the denoiser runs. A backend is three calls (whisper's ``Inference``):
+"""Where the denoiser runs. A backend is three calls (whisper's ``Inference``)::
 
-    cond = backend.encode(body, history, has_history)   # once per window
-    cond = backend.cat([...]); backend.null(n)           # batch bookkeeping
-    x0   = backend.denoise(x_t, t, cond)                 # once per diffusion step
+    cond = backend.encode(body, history, has_history)     # once per new window (a batch of them)
+    cond = backend.batch([(cond, row), ...], nulls=n)      # the rows of one denoiser call
+    x0   = backend.denoise(x_t, t, cond)                   # once per diffusion step
 
-The engine never touches model internals beyond this. ``TorchBackend`` runs the
-PyTorch module (CPU threads set, CUDA and half precision when present);
-``OnnxBackend`` runs the two exported graphs (condition encoder, denoise step)
-in ONNX Runtime.
+A condition is opaque to the engine: it only passes what ``encode`` returned
+back to ``batch`` with a row number, so it never learns the array format (a
+``Condition`` of torch tensors, or a dict of numpy arrays for ONNX Runtime).
+``batch`` appends ``nulls`` rows of the null (unconditional) condition for the
+guidance branch. ``denoise`` takes and returns float32 CPU tensors.
+
+``TorchBackend`` runs the PyTorch module (CPU threads set, CUDA and half
+precision when present); ``OnnxBackend`` runs the two exported graphs
+(condition encoder, denoise step) in ONNX Runtime.
 """
 
 from __future__ import annotations
@@ -16,25 +21,39 @@ import logging
 import os
 import warnings
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, Sequence
 
 import numpy as np
 import torch
 
 from handprior_runtime.model.network import Condition, ConditionEncoder, DenoiseStep, HandPrior
 
+Rows = Sequence[tuple[Any, int]]  # (a condition from encode, one of its rows), in batch order
+
 
 class Backend(Protocol):
     name: str
     device: torch.device
 
-    def encode(self, body: np.ndarray, history: np.ndarray, has_history: np.ndarray) -> Any: ...
+    def encode(self, body: np.ndarray, history: np.ndarray, has_history: np.ndarray) -> Any:
+        """body (B, L, 22, 12), history (B, P, 32, 6), has_history (B,) bool -> a condition of B rows."""
 
-    def null(self, batch: int) -> Any: ...
+    def batch(self, rows: Rows, nulls: int) -> Any:
+        """The given rows, in order, then ``nulls`` rows of the null condition."""
 
-    def cat(self, conds: list) -> Any: ...
+    def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Any) -> torch.Tensor:
+        """x_t (N, L, 192) float32, t (N,) model steps, cond of N rows -> x0_hat (N, L, 192) float32 on the CPU."""
 
-    def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Any) -> torch.Tensor: ...
+
+def runs(rows: Rows) -> list[tuple[Any, list[int]]]:
+    """Consecutive rows of the same condition grouped, order kept: one gather per group."""
+    out: list[tuple[Any, list[int]]] = []
+    for cond, k in rows:
+        if out and out[-1][0] is cond:
+            out[-1][1].append(k)
+        else:
+            out.append((cond, [k]))
+    return out
 
 
 def pick_device(device: str = "auto") -> torch.device:
@@ -75,18 +94,20 @@ class TorchBackend:
         return self.model.encode_condition(b, h, keep_history=keep_h)
 
     @torch.inference_mode()
-    def null(self, batch: int) -> Condition:
+    def _null_rows(self, n: int) -> Condition:
         if self._null is None:
             self._null = self.model.null_condition(1, device=self.device)
             self._null = Condition(*(x.to(self.dtype) for x in self._null))
-        return self._null.repeat(batch)
+        return self._null.repeat(n)
 
-    def cat(self, conds: list[Condition]) -> Condition:
-        return Condition.cat(conds)
+    @torch.inference_mode()
+    def batch(self, rows: Rows, nulls: int) -> Condition:
+        parts = [c.index_select(torch.tensor(ks, device=self.device)) for c, ks in runs(rows)]
+        return Condition.cat(parts + [self._null_rows(nulls)])
 
     @torch.inference_mode()
     def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition) -> torch.Tensor:
-        return self.model.denoise(x_t.to(self.device, self.dtype), t.to(self.device), cond).float()
+        return self.model.denoise(x_t.to(self.device, self.dtype), t.to(self.device), cond).float().cpu()
 
 
 # --- ONNX -------------------------------------------------------------------------------
@@ -172,15 +193,17 @@ class OnnxBackend:
         return self._run_encoder(body, history.reshape(B, history.shape[1], -1), np.ones(B, dtype=bool),
                                  np.asarray(has_history, dtype=bool))
 
-    def null(self, batch: int) -> dict:
+    def _null_rows(self, n: int) -> dict:
         if self._null is None:
             L, J, F, P, D = self._shape
             self._null = self._run_encoder(np.zeros((1, L, J, F), np.float32), np.zeros((1, P, D), np.float32),
                                            np.zeros(1, dtype=bool), np.zeros(1, dtype=bool))
-        return {k: np.repeat(v, batch, axis=COND_BATCH_AXIS[k]) for k, v in self._null.items()}
+        return {k: np.repeat(v, n, axis=COND_BATCH_AXIS[k]) for k, v in self._null.items()}
 
-    def cat(self, conds: list[dict]) -> dict:
-        return {k: np.concatenate([c[k] for c in conds], axis=COND_BATCH_AXIS[k]) for k in COND_OUTPUTS}
+    def batch(self, rows: Rows, nulls: int) -> dict:
+        parts = [{k: np.take(v, ks, axis=COND_BATCH_AXIS[k]) for k, v in c.items()} for c, ks in runs(rows)]
+        parts.append(self._null_rows(nulls))
+        return {k: np.concatenate([p[k] for p in parts], axis=COND_BATCH_AXIS[k]) for k in COND_OUTPUTS}
 
     def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: dict) -> torch.Tensor:
         feeds = {"x_t": x_t.detach().cpu().numpy().astype(np.float32), "t": t.cpu().numpy().astype(np.int64), **cond}

@@ -22,22 +22,20 @@ from typing import Callable
 import numpy as np
 import torch
 
+from handprior_runtime.core.constants import HAND_DIM, HAND_STATE_JOINTS, HISTORY_FRAMES, ROT6D, WINDOW_FRAMES
 from handprior_runtime.engine import samplers
-from handprior_runtime.engine.backends import COND_BATCH_AXIS, OnnxBackend, TorchBackend, pick_device, set_cpu_threads
-from handprior_runtime.model.checkpoint import LoadedModel, load_checkpoint
+from handprior_runtime.engine.backends import Backend, OnnxBackend, TorchBackend, pick_device, set_cpu_threads
+from handprior_runtime.engine.options import SessionOptions
 from handprior_runtime.engine.scheduler import Plan, Scheduler, SchedulerConfig
 from handprior_runtime.engine.session import (
-    HISTORY_FRAMES,
-    WINDOW_FRAMES,
     HandFrames,
     RigSpec,
     SessionError,
-    SessionOptions,
     StreamSession,
     WindowRequest,
     build_rig,
 )
-from handprior_runtime.core.features import HAND_DIM
+from handprior_runtime.model.checkpoint import LoadedModel, load_checkpoint
 
 BUNDLED_MODEL = Path(__file__).parents[1] / "assets" / "default_model"
 
@@ -59,13 +57,16 @@ class _Window:
     """Tensor state of one window being denoised."""
 
     request: WindowRequest
-    opts: samplers.SamplerOptions
     schedule: object
     generator: torch.Generator
-    x: torch.Tensor  # (1, L, 192)
+    x: torch.Tensor  # (1, L, HAND_DIM)
     index: int  # current schedule entry
-    cond: object = None
+    cond: tuple | None = None  # (the condition its batch was encoded into, its row there)
     started: float = field(default_factory=time.perf_counter)
+
+    @property
+    def opts(self) -> SessionOptions:
+        return self.request.options
 
 
 def _window_seed(seed: int, window: int) -> int:
@@ -77,57 +78,56 @@ def _window_seed(seed: int, window: int) -> int:
 
 class Runner:
     """Executes plans on a backend: encodes new windows, runs one guided
-    denoiser call over all stepping windows, advances each window's sampler."""
+    denoiser call over all stepping windows, advances each window's sampler.
+    The sampling arithmetic is ``samplers``' (the functions the reference
+    sampler is tested with); the array format is the backend's."""
 
-    def __init__(self, backend) -> None:
+    def __init__(self, backend: Backend) -> None:
         self.backend = backend
         self.windows: dict[int, _Window] = {}
         self._batch_key: tuple[int, ...] = ()
         self._batch_cond = None
 
     def add(self, wid: int, request: WindowRequest) -> None:
-        o = request.session.options
-        opts = samplers.SamplerOptions(kind=o.sampler, steps=o.steps, guidance=o.guidance)
+        o = request.options
         gen = torch.Generator().manual_seed(_window_seed(o.seed, request.index))
         x = torch.randn((1, WINDOW_FRAMES, HAND_DIM), generator=gen)
         sched = samplers.schedule_for(o.steps)
-        self.windows[wid] = _Window(request, opts, sched, gen, x, sched.num_steps - 1)
+        self.windows[wid] = _Window(request, sched, gen, x, sched.num_steps - 1)
+
+    def _encode(self, wids: list[int]) -> None:
+        reqs = [self.windows[w].request for w in wids]
+        cold = np.zeros((HISTORY_FRAMES, HAND_STATE_JOINTS, ROT6D), np.float32)  # ignored: has_history is False
+        body = np.stack([r.body for r in reqs])
+        hist = np.stack([cold if r.history is None else r.history for r in reqs])
+        cond = self.backend.encode(body, hist, np.array([r.history is not None for r in reqs]))
+        for k, w in enumerate(wids):
+            self.windows[w].cond = (cond, k)
 
     def execute(self, plan: Plan) -> dict[int, np.ndarray]:
+        """One denoiser call for every window of ``plan``; returns the finished
+        windows' hand states, (L, 32, 6) each."""
         if plan.start:
-            reqs = [self.windows[w].request for w in plan.start]
-            body = np.stack([r.body for r in reqs])
-            hist = np.stack([r.history if r.history is not None else np.zeros((HISTORY_FRAMES, 32, 6), np.float32) for r in reqs])
-            has = np.array([r.history is not None for r in reqs])
-            cond = self.backend.encode(body, hist, has)
-            for k, w in enumerate(plan.start):
-                self.windows[w].cond = (cond, k)
+            self._encode(plan.start)
         key = tuple(plan.step)
-        if key != self._batch_key:
-            conds = [self._row(self.windows[w].cond) for w in plan.step]
-            self._batch_cond = self.backend.cat(conds + [self.backend.null(len(plan.step))])
+        if key != self._batch_key:  # the batch changed: gather its condition rows once
+            self._batch_cond = self.backend.batch([self.windows[w].cond for w in plan.step], nulls=len(plan.step))
             self._batch_key = key
         ws = [self.windows[w] for w in plan.step]
         x = torch.cat([w.x for w in ws])
         t = torch.stack([w.schedule.timesteps[w.index] for w in ws])
-        s = torch.tensor([w.opts.guidance for w in ws], dtype=torch.float32)
-        both = self.backend.denoise(torch.cat([x, x]), torch.cat([t, t]), self._batch_cond).cpu()
-        cond, uncond = both.chunk(2)
-        x0 = uncond + s.view(-1, 1, 1) * (cond - uncond)  # paper eq. 9
+        both = self.backend.denoise(torch.cat([x, x]), torch.cat([t, t]), self._batch_cond)
+        x0 = samplers.combine_guidance(both, torch.tensor([w.opts.guidance for w in ws]))
         finished: dict[int, np.ndarray] = {}
         # One vectorised sampler update per group of windows sharing a sampler;
         # noise still comes from each window's own generator.
         groups: dict[tuple, list[int]] = {}
         for k, w in enumerate(ws):
-            groups.setdefault((w.opts.kind, w.opts.steps, w.opts.eta), []).append(k)
+            groups.setdefault((w.opts.sampler, w.opts.steps, w.opts.eta), []).append(k)
         for rows in groups.values():
             opts, sched = ws[rows[0]].opts, ws[rows[0]].schedule
             idx = torch.tensor([ws[k].index for k in rows])
-            stochastic = opts.kind == "ddpm" or opts.eta > 0
-            noise = torch.cat([
-                torch.randn(ws[k].x.shape, generator=ws[k].generator) if stochastic and ws[k].index > 0
-                else torch.zeros_like(ws[k].x) for k in rows
-            ])
+            noise = torch.cat([samplers.noise_for(opts, ws[k].index, tuple(ws[k].x.shape), ws[k].generator) for k in rows])
             sel = torch.tensor(rows)
             new_x = samplers.step(opts, sched, x.index_select(0, sel), idx, x0.index_select(0, sel), noise)
             for n, k in enumerate(rows):
@@ -135,54 +135,47 @@ class Runner:
                 w.x = new_x[n : n + 1]
                 w.index -= 1
                 if w.index < 0:
-                    finished[plan.step[k]] = w.x[0].reshape(WINDOW_FRAMES, 32, 6).numpy()
+                    finished[plan.step[k]] = w.x[0].reshape(WINDOW_FRAMES, HAND_STATE_JOINTS, ROT6D).numpy()
         return finished
-
-    def _row(self, cond_and_row):
-        cond, k = cond_and_row
-        if isinstance(cond, dict):  # ONNX: numpy arrays
-            return {n: np.take(v, [k], axis=COND_BATCH_AXIS[n]) for n, v in cond.items()}
-        return cond.index_select(torch.tensor([k], device=cond.hand_cond.device))
 
     def remove(self, wid: int) -> None:
         self.windows.pop(wid, None)
 
 
-class Engine:
-    def __init__(self, loaded: LoadedModel, config: EngineConfig = EngineConfig(), name: str = "model") -> None:
+def make_backend(loaded: LoadedModel, config: EngineConfig, name: str = "model") -> Backend:
+    """The backend ``config`` asks for, over the loaded model (threads set, device picked)."""
+    device = pick_device(config.device)
+    if device.type == "cpu":
+        set_cpu_threads(config.threads)
+    backend = config.backend
+    if backend == "auto":
+        # Measured (benchmarks/throughput.py, README): on CPU torch beats ONNX
+        # Runtime at every batch size this engine uses (764 vs 634 frames/s for
+        # one stream, 1311 vs 1205 for 16), and CUDA is torch's anyway.
+        backend = "torch"
+    if backend == "onnx":
+        if device.type != "cpu":
+            raise ValueError("the ONNX backend runs on the CPU; use backend 'torch' for CUDA")
+        onnx_dir = config.onnx_dir or str(Path.home() / ".cache" / "handprior" / "onnx" / loaded.meta.get("checksum", name)[:16])
+        return OnnxBackend(loaded.model, onnx_dir, threads=config.threads)
+    if backend == "torch":
+        return TorchBackend(loaded.model, device, half=config.half)
+    raise ValueError(f"backend must be auto, torch or onnx, got {backend!r}")
+
+
+class BatchEngine:
+    """The loop over any :class:`~handprior_runtime.engine.backends.Backend`:
+    windows in (:meth:`submit`, or through sessions), hand states out to each
+    window's ``on_done``. Sessions need the model's body statistics."""
+
+    def __init__(self, backend: Backend, config: EngineConfig = EngineConfig(), body_stats: dict | None = None,
+                 model_info: dict | None = None) -> None:
         self.config = config
-        self.loaded = loaded
-        device = pick_device(config.device)
-        if device.type == "cpu":
-            set_cpu_threads(config.threads)
-        backend = config.backend
-        if backend == "auto":
-            # Measured (benchmarks/throughput.py, README): on CPU torch beats ONNX
-            # Runtime at every batch size this engine uses (764 vs 634 frames/s for
-            # one stream, 1311 vs 1205 for 16), and CUDA is torch's anyway.
-            backend = "torch"
-        if backend == "onnx":
-            if device.type != "cpu":
-                raise ValueError("the ONNX backend runs on the CPU; use backend 'torch' for CUDA")
-            onnx_dir = config.onnx_dir or str(Path.home() / ".cache" / "handprior" / "onnx" / loaded.meta.get("checksum", name)[:16])
-            self.backend = OnnxBackend(loaded.model, onnx_dir, threads=config.threads)
-        elif backend == "torch":
-            self.backend = TorchBackend(loaded.model, device, half=config.half)
-        else:
-            raise ValueError(f"backend must be auto, torch or onnx, got {backend!r}")
+        self.backend = backend
         self.scheduler = Scheduler(SchedulerConfig(config.max_batch, config.max_wait_ms))
-        self.runner = Runner(self.backend)
-        self.body_stats = {k: np.asarray(loaded.stats[k], dtype=np.float32) for k in ("body_mean", "body_std")}
-        self.model_info = {
-            "name": name,
-            "config": loaded.config.to_dict(),
-            "parameters": sum(p.numel() for p in loaded.model.parameters()),
-            "licence": loaded.meta.get("licence"),
-            "attribution": loaded.meta.get("attribution"),
-            "checksum": loaded.meta.get("checksum"),
-            "backend": self.backend.name,
-            "device": str(self.backend.device),
-        }
+        self.runner = Runner(backend)
+        self.body_stats = body_stats
+        self.model_info = dict(model_info or {}, backend=backend.name, device=str(backend.device))
         self.sessions: dict[str, StreamSession] = {}
         self._cv = threading.Condition(threading.RLock())
         self._incoming: list[WindowRequest] = []
@@ -198,12 +191,14 @@ class Engine:
     # --- sessions -------------------------------------------------------------------
 
     def open_session(self, rig: RigSpec, options: SessionOptions, on_frames: Callable[[HandFrames], None]) -> StreamSession:
+        if self.body_stats is None:
+            raise RuntimeError("this engine has no body statistics (no model): it runs windows, not sessions")
         options.validate()
         with self._cv:
             if len(self.sessions) >= self.config.max_sessions:
                 raise SessionError("too_many_sessions", f"the engine already serves {len(self.sessions)} sessions (the limit)")
         built = build_rig(rig)
-        s = StreamSession(built, options, self.body_stats, self._submit, on_frames, counters=self._counters,
+        s = StreamSession(built, options, self.body_stats, self.submit, on_frames, counters=self._counters,
                           on_close=self._forget)
         with self._cv:
             self.sessions[s.id] = s
@@ -219,7 +214,8 @@ class Engine:
         with self._cv:
             self.sessions.pop(session_id, None)
 
-    def _submit(self, req: WindowRequest) -> None:
+    def submit(self, req: WindowRequest) -> None:
+        """Queue one window; the loop calls ``req.on_done(req, hands)`` when it is denoised."""
         with self._cv:
             self._incoming.append(req)
             self._cv.notify()
@@ -232,7 +228,7 @@ class Engine:
             self._next_wid += 1
             self._requests[wid] = req
             self.runner.add(wid, req)
-            self.scheduler.submit(wid, req.session.options.steps)
+            self.scheduler.submit(wid, req.options.steps)
         self._incoming.clear()
 
     def tick(self) -> bool:
@@ -251,7 +247,7 @@ class Engine:
             w = self.runner.windows[wid]
             self._latencies.append(time.perf_counter() - w.started)
             self.runner.remove(wid)
-            req.session.window_done(req, out[wid])
+            req.on_done(req, out[wid])
         return True
 
     def run_until_idle(self) -> None:
@@ -337,6 +333,23 @@ class Engine:
         from handprior_runtime.engine.complete import complete_bvh_text
 
         return complete_bvh_text(self, bvh_text, rig, options, progress=progress, path=path, joint_map=joint_map)
+
+
+class Engine(BatchEngine):
+    """The engine of a loaded checkpoint: its backend, body statistics and model card."""
+
+    def __init__(self, loaded: LoadedModel, config: EngineConfig = EngineConfig(), name: str = "model") -> None:
+        self.loaded = loaded
+        body_stats = {k: np.asarray(loaded.stats[k], dtype=np.float32) for k in ("body_mean", "body_std")}
+        info = {
+            "name": name,
+            "config": loaded.config.to_dict(),
+            "parameters": sum(p.numel() for p in loaded.model.parameters()),
+            "licence": loaded.meta.get("licence"),
+            "attribution": loaded.meta.get("attribution"),
+            "checksum": loaded.meta.get("checksum"),
+        }
+        super().__init__(make_backend(loaded, config, name), config, body_stats, info)
 
 
 def load_engine(model_dir: str | Path | None = None, config: EngineConfig = EngineConfig()) -> Engine:

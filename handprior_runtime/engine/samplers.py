@@ -1,50 +1,37 @@
-"""Samplers: pure functions over a ``denoise(x_t, t) -> x0_hat`` callable.
+"""Samplers: the pure functions every sampling loop is made of.
 
-Two kinds share one signature and one step function, so the batched scheduler
-can advance windows that use different samplers in the same denoiser call:
+The reference loop :func:`sample` (one batch, one set of options) and the
+engine's batched runner (``core.Runner``: many windows, each with its own
+options, schedule entry and noise generator) are built from the same three:
+
+- :func:`combine_guidance`: classifier-free guidance (paper eq. 9),
+  ``x0 = x0_uncond + s (x0_cond - x0_uncond)`` over one 2B-row denoiser call
+  (rows [:B] conditional, [B:] unconditional), ``s`` a scalar or one per row;
+- :func:`noise_for`: which entries draw fresh noise, and from which generator;
+- :func:`step`: x_t at schedule entry i -> the sample at entry i - 1.
+
+Two sampler kinds share that step, so windows that use different samplers can
+share one denoiser call:
 
 - ``ddpm``: ancestral sampling with the x0-parameterised posterior (paper:
   50-step cosine DDPM). With fewer steps it runs on a respaced schedule.
 - ``ddim``: deterministic (eta = 0) or stochastic DDIM on a respaced schedule;
   the few-step default of the runtime.
 
-Classifier-free guidance (paper eq. 9): ``x = x_uncond + s (x_cond - x_uncond)``
-with both branches in one batched call of size 2B (see :func:`guided`).
+Options (kind, steps, guidance, eta) come from ``engine.options.SessionOptions``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Callable
 
 import torch
 
+from handprior_runtime.core.constants import DIFFUSION_STEPS
+from handprior_runtime.engine.options import SessionOptions
 from handprior_runtime.model.diffusion import CosineSchedule
 
-TRAIN_STEPS = 50  # the schedule the prior is trained with (paper sec. 3.4)
-DEFAULT_STEPS = 8  # chosen by measurement (README "quality against speed")
-DEFAULT_GUIDANCE = 1.5
-
 DenoiseFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
-
-
-@dataclass(frozen=True)
-class SamplerOptions:
-    kind: str = "ddim"  # "ddim" or "ddpm"
-    steps: int = DEFAULT_STEPS  # denoiser calls per window, 1..50
-    guidance: float = DEFAULT_GUIDANCE  # CFG scale s; 1 disables guidance (one branch)
-    eta: float = 0.0  # DDIM stochasticity; 0 = deterministic given the initial noise
-
-    def validate(self) -> None:
-        if self.kind not in ("ddim", "ddpm"):
-            raise ValueError(f"sampler must be 'ddim' or 'ddpm', got {self.kind!r}")
-        if not 1 <= int(self.steps) <= TRAIN_STEPS:
-            raise ValueError(f"steps must be in [1, {TRAIN_STEPS}], got {self.steps}")
-        if not (0.0 <= float(self.guidance) <= 20.0):
-            raise ValueError(f"guidance must be in [0, 20], got {self.guidance}")
-        if not (0.0 <= float(self.eta) <= 1.0):
-            raise ValueError(f"eta must be in [0, 1], got {self.eta}")
-
 
 _SCHEDULES: dict[int, CosineSchedule] = {}
 
@@ -52,15 +39,42 @@ _SCHEDULES: dict[int, CosineSchedule] = {}
 def schedule_for(steps: int) -> CosineSchedule:
     """The training schedule respaced to ``steps`` entries (cached; read-only)."""
     if steps not in _SCHEDULES:
-        base = CosineSchedule(TRAIN_STEPS)
-        _SCHEDULES[steps] = base if steps == TRAIN_STEPS else base.respace(steps)
+        base = CosineSchedule(DIFFUSION_STEPS)
+        _SCHEDULES[steps] = base if steps == DIFFUSION_STEPS else base.respace(steps)
     return _SCHEDULES[steps]
 
 
-def step(opts: SamplerOptions, schedule: CosineSchedule, x_t: torch.Tensor, i: torch.Tensor, x0_hat: torch.Tensor,
+def _per_row(values: torch.Tensor | float, like: torch.Tensor) -> torch.Tensor:
+    """A scalar, or one value per row of ``like`` shaped to broadcast over its other axes."""
+    v = torch.as_tensor(values, dtype=like.dtype, device=like.device)
+    return v.view(-1, *([1] * (like.dim() - 1))) if v.dim() else v
+
+
+def combine_guidance(both: torch.Tensor, guidance: torch.Tensor | float) -> torch.Tensor:
+    """(2B, ...) [conditional ; unconditional] x0 predictions -> (B, ...) guided ones.
+    ``guidance``: the scale s, a scalar or a (B,) tensor (one per row)."""
+    cond, uncond = both.chunk(2)
+    return uncond + _per_row(guidance, cond) * (cond - uncond)
+
+
+def is_stochastic(opts: SessionOptions) -> bool:
+    """Whether the sampler draws fresh noise at each entry (DDPM always, DDIM when eta > 0)."""
+    return opts.sampler == "ddpm" or opts.eta > 0
+
+
+def noise_for(opts: SessionOptions, index: int, shape: tuple[int, ...], generator: torch.Generator | None) -> torch.Tensor:
+    """The noise of the step from schedule entry ``index``: drawn on the CPU from
+    ``generator`` (so results match across devices) where the sampler needs it,
+    zeros where it does not (deterministic DDIM, or the final entry)."""
+    if is_stochastic(opts) and index > 0:
+        return torch.randn(shape, generator=generator)
+    return torch.zeros(shape)
+
+
+def step(opts: SessionOptions, schedule: CosineSchedule, x_t: torch.Tensor, i: torch.Tensor, x0_hat: torch.Tensor,
          noise: torch.Tensor) -> torch.Tensor:
     """x_t at schedule entry ``i`` (B,) -> the sample at entry i - 1 (or x0 when i == 0)."""
-    if opts.kind == "ddpm":
+    if opts.sampler == "ddpm":
         return schedule.ddpm_step(x_t, i, x0_hat, noise)
     last = (i == 0).view(-1, *([1] * (x_t.dim() - 1)))
     # At the final entry DDIM's alpha_bar_prev is 1, so it returns x0_hat already.
@@ -70,32 +84,23 @@ def step(opts: SamplerOptions, schedule: CosineSchedule, x_t: torch.Tensor, i: t
 
 def guided(denoise: DenoiseFn, guidance: torch.Tensor | float) -> DenoiseFn:
     """Wrap a 2B-batch denoiser (rows [:B] conditional, [B:] unconditional) into a
-    B-batch guided one. ``guidance`` is a scalar or a (B,) tensor of scales."""
+    B-batch guided one (:func:`combine_guidance`)."""
 
     def fn(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        both = denoise(torch.cat([x_t, x_t]), torch.cat([t, t]))
-        cond, uncond = both.chunk(2)
-        s = torch.as_tensor(guidance, dtype=x_t.dtype, device=x_t.device)
-        s = s.view(-1, *([1] * (x_t.dim() - 1))) if s.dim() else s
-        return uncond + s * (cond - uncond)
+        return combine_guidance(denoise(torch.cat([x_t, x_t]), torch.cat([t, t])), guidance)
 
     return fn
 
 
 @torch.no_grad()
-def sample(denoise: DenoiseFn, x_T: torch.Tensor, opts: SamplerOptions, generator: torch.Generator | None = None) -> torch.Tensor:
-    """Run a whole sampler from ``x_T`` (B, ...); ``denoise`` already guided if wanted.
-
-    ``denoise`` is called with the *model* step (B,) long. Per-step noise is drawn
-    from ``generator`` on the CPU so results match across devices.
-    """
+def sample(denoise: DenoiseFn, x_T: torch.Tensor, opts: SessionOptions, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Run a whole sampler from ``x_T`` (B, ...); ``denoise`` already guided if wanted
+    (:func:`guided`). ``denoise`` is called with the *model* step (B,) long."""
     sched = schedule_for(opts.steps)
     x = x_T
     B = x.shape[0]
     for k in reversed(range(sched.num_steps)):
         i = torch.full((B,), k, dtype=torch.long)
         x0 = denoise(x, sched.timesteps[i].to(x.device))
-        needs_noise = k > 0 and (opts.kind == "ddpm" or opts.eta > 0)
-        noise = torch.randn(x.shape, generator=generator).to(x) if needs_noise else torch.zeros_like(x)
-        x = step(opts, sched, x, i.to(x.device), x0, noise)
+        x = step(opts, sched, x, i.to(x.device), x0, noise_for(opts, k, x.shape, generator).to(x))
     return x

@@ -173,13 +173,14 @@ def ease_in(x: np.ndarray, history: np.ndarray | None, frames: int) -> np.ndarra
 
 @dataclass
 class WindowRequest:
-    """What a session asks the engine to generate (tensors are built by the runner)."""
+    """One window for the engine to generate (its tensors are built by the runner)."""
 
-    session: "StreamSession"
+    options: SessionOptions  # sampler, steps, guidance, eta and seed of the window
     body: np.ndarray  # (L, 22, 12) normalised body features, future held
     history: np.ndarray | None  # (P, 32, 6) or None for a cold start
     emit: int  # frames of the window to keep
     index: int  # the session's window counter (seeds the noise)
+    on_done: Callable[["WindowRequest", np.ndarray], None]  # called with the (L, 32, 6) hand state
 
 
 class StreamSession:
@@ -376,7 +377,7 @@ class StreamSession:
         body = normalize_body(body, self._body_stats).astype(np.float32)
         history = self._history if self._history is not None and len(self._history) == HISTORY_FRAMES else None
         self._in_flight = True
-        req = WindowRequest(self, body, history, emit, self._windows)
+        req = WindowRequest(self.options, body, history, emit, self._windows, self.window_done)
         self._windows += 1
         self._submit(req)
 

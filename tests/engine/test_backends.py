@@ -29,9 +29,15 @@ def test_torch_and_onnx_runtime_agree(tiny_checkpoint, tmp_path):
     ob = OnnxBackend(loaded.model, tmp_path / "onnx")
     body, hist, has, x, t = _inputs(loaded.config, 3)
     # Batch 3 (+3 null rows): not the batch size the graphs were exported with.
-    tc = tb.cat([tb.encode(body, hist, has), tb.null(3)])
-    oc = ob.cat([ob.encode(body, hist, has), ob.null(3)])
+    tcond, ocond = tb.encode(body, hist, has), ob.encode(body, hist, has)
+    rows = [2, 0, 1]  # out of order: the batch's rows are gathered, not just concatenated
+    tc = tb.batch([(tcond, k) for k in rows], nulls=3)
+    oc = ob.batch([(ocond, k) for k in rows], nulls=3)
     np.testing.assert_allclose(ob.denoise(x, t, oc).numpy(), tb.denoise(x, t, tc).numpy(), atol=1e-4)
+    # Row k of a batch is row k of its condition: the same as a batch of that one row.
+    one = tb.batch([(tcond, 2)], nulls=1)
+    np.testing.assert_allclose(tb.denoise(x[[0, 3]], t[[0, 3]], one).numpy(), tb.denoise(x, t, tc).numpy()[[0, 3]],
+                               atol=1e-5)
 
 
 def test_export_command_writes_a_dynamic_batch_denoiser(tiny_checkpoint, tmp_path):

@@ -11,11 +11,14 @@ from __future__ import annotations
 import pytest
 import torch
 
+from handprior_runtime.core.constants import DIFFUSION_STEPS
 from handprior_runtime.engine import samplers
+from handprior_runtime.engine.options import SessionOptions
+from handprior_runtime.engine.session import SessionError
 from handprior_runtime.model.diffusion import CosineSchedule
 
 MU, SIGMA = 0.7, 0.3
-BASE = CosineSchedule(samplers.TRAIN_STEPS)
+BASE = CosineSchedule(DIFFUSION_STEPS)
 
 
 def gaussian_denoiser(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -25,11 +28,11 @@ def gaussian_denoiser(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
 
 
 CASES = [
-    samplers.SamplerOptions(kind="ddpm", steps=50, guidance=1.0),
-    samplers.SamplerOptions(kind="ddpm", steps=10, guidance=1.0),
-    samplers.SamplerOptions(kind="ddim", steps=8, guidance=1.0),
-    samplers.SamplerOptions(kind="ddim", steps=4, guidance=1.0),
-    samplers.SamplerOptions(kind="ddim", steps=8, guidance=1.0, eta=1.0),
+    SessionOptions(sampler="ddpm", steps=50, guidance=1.0),
+    SessionOptions(sampler="ddpm", steps=10, guidance=1.0),
+    SessionOptions(sampler="ddim", steps=8, guidance=1.0),
+    SessionOptions(sampler="ddim", steps=4, guidance=1.0),
+    SessionOptions(sampler="ddim", steps=8, guidance=1.0, eta=1.0),
 ]
 # Discrete steps shrink the spread even with the ideal denoiser (each DDIM
 # step's variance is a Cauchy-Schwarz lower bound of the true marginal's): the
@@ -38,7 +41,7 @@ CASES = [
 MIN_SPREAD = [0.86, 0.64, 0.70, 0.48, 0.60]
 
 
-@pytest.mark.parametrize("opts,min_spread", list(zip(CASES, MIN_SPREAD)), ids=lambda o: getattr(o, "kind", ""))
+@pytest.mark.parametrize("opts,min_spread", list(zip(CASES, MIN_SPREAD)), ids=lambda o: getattr(o, "sampler", ""))
 def test_sampler_reproduces_the_data_distribution(opts, min_spread):
     g = torch.Generator().manual_seed(0)
     x_T = torch.randn(4000, 8, generator=g)
@@ -68,7 +71,16 @@ def test_guidance_extrapolates_from_the_unconditional_branch():
     torch.testing.assert_close(out, torch.tensor([[1.0] * 3, [2.5] * 3]))
 
 
-@pytest.mark.parametrize("bad", [dict(kind="euler"), dict(steps=0), dict(steps=51), dict(guidance=-1.0), dict(eta=2.0)])
+@pytest.mark.parametrize("bad", [dict(sampler="euler"), dict(steps=0), dict(steps=51), dict(guidance=-1.0), dict(eta=2.0)])
 def test_options_are_validated(bad):
-    with pytest.raises(ValueError):
-        samplers.SamplerOptions(**bad).validate()
+    with pytest.raises(SessionError) as err:
+        SessionOptions(**bad).validate()
+    assert err.value.code == "bad_options" and next(iter(bad)) in err.value.message
+
+
+def test_the_step_cap_is_the_callers_and_never_past_the_trained_schedule():
+    SessionOptions(steps=DIFFUSION_STEPS).validate()
+    with pytest.raises(SessionError, match=r"steps must be an integer in \[1, 10\]"):
+        SessionOptions(steps=11).validate(max_steps=10)
+    with pytest.raises(SessionError):
+        SessionOptions(steps=DIFFUSION_STEPS + 1).validate(max_steps=1000)
