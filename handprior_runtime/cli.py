@@ -1,10 +1,37 @@
 """The `handprior` command line. Each sub-command imports what it needs on use,
-so `handprior --help` stays instant."""
+so `handprior --help` stays instant.
+
+Errors: :func:`main` is the one place that reports them. A known error (a bad
+BVH, a rig that cannot be mapped, a missing or broken checkpoint, a bad data
+folder, a bad option or path: :data:`KNOWN_ERRORS`) raised by any sub-command
+is printed as one line, ``handprior CMD: error: <file>: <problem>``, with exit
+status 2; ``--debug`` (anywhere on the line) shows the traceback instead. Any
+other exception is a bug and keeps its traceback.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
+
+# The project's error types for bad input, by qualified name (matched against the
+# exception's class hierarchy, so reporting one imports nothing). OSError covers
+# missing and unreadable files; ValueError the option and input checks that
+# raise it directly.
+KNOWN_ERRORS: tuple[str, ...] = (
+    "handprior_runtime.core.bvh.BvhError",
+    "handprior_runtime.core.retarget.RetargetError",
+    "handprior_runtime.data.build.DataBuildError",
+    "handprior_runtime.model.checkpoint.CheckpointError",
+    "handprior_runtime.engine.errors.SessionError",
+    "handprior_runtime.eval.motion_embedding.MotionAEError",
+    "handprior_client.client.HandpriorError",
+    "pydantic_core._pydantic_core.ValidationError",
+    "builtins.OSError",
+    "builtins.ValueError",
+    "builtins.FloatingPointError",  # a diverged training run
+)
 
 
 def _data_build(args: argparse.Namespace) -> int:
@@ -34,22 +61,34 @@ def _data_build(args: argparse.Namespace) -> int:
 def _data_preview(args: argparse.Namespace) -> int:
     from handprior_runtime.eval.preview import preview_clip
 
+    input_file(args.clip)
+    output_file(args.out)
     out = preview_clip(args.clip, args.out, rig=args.rig, seed=args.seed, num_frames=args.frames)
     print(f"wrote {out}")
     return 0
 
 
 def _train_prior(args: argparse.Namespace) -> int:
-    from handprior_runtime.model.training import train_prior
-    from handprior_runtime.model.licence import model_metadata
+    from dataclasses import replace
 
-    result = train_prior(
-        args.data, args.out, config_name=args.config, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-        seed=args.seed, resume=args.resume, val_every=args.val_every, ckpt_every=args.ckpt_every, device=args.device,
-        overwrite=args.overwrite, extra=model_metadata(args.data), num_threads=args.threads,
-    )
+    from handprior_runtime.dataclass_cli import given
+    from handprior_runtime.model.licence import model_metadata
+    from handprior_runtime.model.training import TrainConfig, load_train_config, train_prior
+
+    flags = given(args, TrainConfig)
+    saved = load_train_config(args.out) if args.resume else None
+    config = replace(saved, **flags) if saved else TrainConfig(**flags)
+    result = train_prior(args.data, args.out, config, resume=args.resume, overwrite=args.overwrite,
+                         extra=model_metadata(args.data))
     print(f"trained to step {result.step}; checkpoint {result.checkpoint}")
     return 0
+
+
+def _train_flags(parser: argparse.ArgumentParser) -> None:
+    from handprior_runtime.dataclass_cli import add_fields
+    from handprior_runtime.model.training import TrainConfig
+
+    add_fields(parser, TrainConfig)
 
 
 def _engine_config(args: argparse.Namespace):
@@ -65,6 +104,8 @@ def _complete(args: argparse.Namespace) -> int:
     from handprior_runtime.engine.core import load_engine
     from handprior_runtime.engine.session import SessionOptions
 
+    input_file(args.input)
+    output_file(args.output)  # before the work, not after it
     engine = load_engine(args.model, _engine_config(args))
     opts = SessionOptions(commit=args.commit, steps=args.steps, sampler=args.sampler, guidance=args.guidance, seed=args.seed)
     opts.validate()
@@ -86,8 +127,62 @@ def _export_onnx(args: argparse.Namespace) -> int:
     return 0
 
 
+def input_file(path: str | Path) -> Path:
+    """``path`` if it is a readable file; otherwise an OSError naming it (checked before any work)."""
+    path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: is a folder, expected a file")
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    return path
+
+
+def output_file(path: str | Path) -> Path:
+    """``path`` if a file can be written there; otherwise an OSError naming it, so
+    that a long computation never ends in a failed write."""
+    path = Path(path)
+    parent = path.parent
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: is a folder, expected a file name to write")
+    if not parent.is_dir():
+        raise FileNotFoundError(f"{path}: cannot write it, the folder {parent} does not exist")
+    return path
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line, and whose flags can be
+    added only once its sub-command is chosen (:meth:`defer`): building the whole
+    command tree then imports no torch, so ``handprior --help`` stays instant."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._deferred: list = []
+
+    def defer(self, add_flags) -> None:
+        self._deferred.append(add_flags)
+
+    def parse_known_args(self, args=None, namespace=None):
+        while self._deferred:
+            self._deferred.pop(0)(self)
+        return super().parse_known_args(args, namespace)
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _leaf_parsers(parser: argparse.ArgumentParser):
+    """Every parser of the command tree that has no sub-commands of its own."""
+    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    if not subs:
+        yield parser
+    for action in subs:
+        for child in dict.fromkeys(action.choices.values()):  # aliases map to one parser
+            yield from _leaf_parsers(child)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="handprior", description="Hand motion completion for full-body motion.")
+    p = _Parser(prog="handprior", description="Hand motion completion for full-body motion.")
+    p.add_argument("--debug", action="store_true", help="show the Python traceback of an error")
     sub = p.add_subparsers(dest="command", required=True)
 
     data = sub.add_parser("data", help="build training data, preview clips").add_subparsers(dest="data_cmd", required=True)
@@ -113,16 +208,9 @@ def build_parser() -> argparse.ArgumentParser:
     tp = train.add_parser("prior", help="train the body-hand prior (also under torchrun)")
     tp.add_argument("--data", required=True, help="a directory written by `handprior data build`")
     tp.add_argument("--out", required=True, help="run directory (checkpoints, loss curve, log)")
-    tp.add_argument("--config", default="default", help="model config: default, paper, tiny")
-    tp.add_argument("--steps", type=int, default=20000)
-    tp.add_argument("--batch-size", type=int, default=64)
-    tp.add_argument("--lr", type=float, default=3e-4)
-    tp.add_argument("--seed", type=int, default=0)
-    tp.add_argument("--val-every", type=int, default=500)
-    tp.add_argument("--ckpt-every", type=int, default=1000)
-    tp.add_argument("--device", default="auto", help="auto, cpu, cuda")
-    tp.add_argument("--threads", type=int, default=None, help="CPU threads (default: cores / processes)")
-    tp.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
+    tp.defer(_train_flags)  # one flag per TrainConfig field, with its default and help
+    tp.add_argument("--resume", action="store_true",
+                    help="continue the run in --out with its saved train_config.json (flags given here change it)")
     tp.add_argument("--overwrite", action="store_true", help="start over in an --out that holds a run")
     tp.set_defaults(func=_train_prior)
 
@@ -159,7 +247,28 @@ def build_parser() -> argparse.ArgumentParser:
                 raise  # a real missing dependency, not an absent optional part
             continue
         register(sub)
+    for leaf in _leaf_parsers(p):
+        # --debug after the sub-command too; SUPPRESS keeps one given before it.
+        leaf.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+        leaf.set_defaults(command_name=leaf.prog)
     return p
+
+
+def is_known_error(exc: BaseException) -> bool:
+    names = {f"{c.__module__}.{c.__qualname__}" for c in type(exc).__mro__}
+    return not names.isdisjoint(KNOWN_ERRORS)
+
+
+def describe_error(exc: BaseException) -> str:
+    """One line: the file and the problem where the error names them."""
+    errors = getattr(exc, "errors", None)
+    if callable(errors) and type(exc).__name__ == "ValidationError":  # pydantic: field: problem, ...
+        text = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'value'}: {e['msg']}" for e in errors())
+    elif isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
+        text = f"{exc.filename}: {exc.strerror}"
+    else:
+        text = str(exc) or type(exc).__name__
+    return " ".join(line.strip() for line in text.splitlines() if line.strip())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -169,9 +278,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except (ValueError, OSError) as exc:
-        # Bad input files and paths: one clear line, not a traceback.
-        print(f"handprior {args.command}: error: {exc}", file=sys.stderr)
+    except Exception as exc:
+        if args.debug or not is_known_error(exc):
+            raise
+        print(f"{args.command_name}: error: {describe_error(exc)}", file=sys.stderr)
         return 2
 
 

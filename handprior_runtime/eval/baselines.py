@@ -437,26 +437,23 @@ def train_prior_variant(data_dir: str | Path, out_dir: str | Path, base_config, 
     prior with ``base_config`` + ``overrides`` for ``steps`` steps; returns its
     checkpoint directory."""
     from handprior_runtime.model.network import get_config
-    from handprior_runtime.model.training import train_prior
+    from handprior_runtime.model.training import TrainConfig, load_train_config, train_prior
 
-    cfg = get_config(base_config).replace(**overrides)
-    kwargs = dict(config_name=cfg, steps=steps, batch_size=batch_size, lr=lr, seed=seed, val_every=steps,
-                  ckpt_every=steps, device=device, val_batches=2, sample_eval_windows=0, num_threads=num_threads,
-                  progress=False, extra={"evaluation_variant": overrides, "licence": "evaluation only"})
+    config = TrainConfig(config=get_config(base_config).replace(**overrides), steps=steps, batch_size=batch_size,
+                         lr=lr, seed=seed, val_every=steps, ckpt_every=steps, device=device, val_batches=2,
+                         sample_eval_windows=0, threads=num_threads)
+    extra = {"evaluation_variant": overrides, "licence": "evaluation only"}
     state = Path(out_dir) / "state" / "trainer.json"
+    resume = False
     if state.is_file():
         try:
             done = int(json.loads(state.read_text()).get("step", 0))
             ckpt_meta = json.loads((Path(out_dir) / "checkpoint" / "config.json").read_text())["meta"]
             same_data = ckpt_meta["training"]["data_dir"] == str(Path(data_dir).resolve())
+            saved = load_train_config(out_dir)
         except (OSError, ValueError, KeyError, TypeError):
-            done, same_data = steps + 1, False
-        if done > steps or not same_data:  # a longer run or other data: not this budget, start over
-            return train_prior(data_dir, out_dir, resume=False, overwrite=True, **kwargs).checkpoint_dir
-    try:
-        result = train_prior(data_dir, out_dir, resume=True, **kwargs)
-    except ValueError as exc:
-        if "another model config" not in str(exc):
-            raise
-        result = train_prior(data_dir, out_dir, resume=False, overwrite=True, **kwargs)
+            done, same_data, saved = steps + 1, False, None
+        # Resume only the same recipe on the same data, not past this budget; anything else starts over.
+        resume = done <= steps and same_data and saved is not None and not saved.changed_fixed_fields(config)
+    result = train_prior(data_dir, out_dir, config, resume=resume, overwrite=not resume, extra=extra, progress=False)
     return result.checkpoint_dir

@@ -1,7 +1,10 @@
 """Training of the body-hand prior (paper 3.4), single process or DDP.
 
-:func:`train_prior` is what ``handprior train prior`` calls. Layout of ``out_dir``::
+:func:`train_prior` is what ``handprior train prior`` calls; every knob of a
+run is a field of the one :class:`TrainConfig` (the command's flags are built
+from its fields). Layout of ``out_dir``::
 
+    train_config.json  the run's TrainConfig (``--resume`` continues with it)
     checkpoint/        the latest checkpoint (load_checkpoint); the final one at the end
     best/              the checkpoint with the lowest validation loss so far
     state/             resume state: trainer.safetensors (weights, EMA, optimizer
@@ -27,8 +30,9 @@ import copy
 import json
 import math
 import os
+import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -39,13 +43,141 @@ from handprior_runtime.model.checkpoint import save_checkpoint
 from handprior_runtime.data.dataset import HandWindowDataset, batch_indices
 from handprior_runtime.model.diffusion import CosineSchedule, ddpm_sample
 from handprior_runtime.model.losses import hand_joint_positions, prior_loss
-from handprior_runtime.model.network import Condition, HandPrior, count_parameters, get_config, hold_future, sample_condition_masks
+from handprior_runtime.model.network import (
+    CONFIGS,
+    Condition,
+    HandPrior,
+    PriorConfig,
+    count_parameters,
+    get_config,
+    hold_future,
+    sample_condition_masks,
+)
 
 STATE_DIR = "state"
 CHECKPOINT_DIR = "checkpoint"
 BEST_DIR = "best"
 LOG_FILE = "train_log.jsonl"
 CURVE_FILE = "loss_curve.png"
+CONFIG_FILE = "train_config.json"
+AMP_MODES = ("auto", "bf16", "fp16", "off")
+
+
+def _knob(default, help: str, *, fixed: bool = True, choices: tuple | None = None, cli: bool = True):
+    """A TrainConfig field. ``help`` is its --help text; ``fixed``: it shapes the
+    training trajectory, so a resumed run must keep it; ``choices``: the allowed
+    values (also the flag's choices)."""
+    return field(default=default, metadata={"help": help, "fixed": fixed, "choices": choices, "cli": cli})
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every knob of a training run, in one place (see the module docstring).
+
+    ``handprior train prior`` builds one flag per field, with these defaults and
+    help texts; a run saves its config as ``out_dir/train_config.json`` and a
+    resumed run continues with it. The fields marked ``fixed`` (model config,
+    batch, optimiser, seed) define the trajectory and cannot change on resume;
+    the others (length, logging, validation, device) may.
+    """
+
+    config: str | PriorConfig = _knob("default", "model config, a name of network.CONFIGS (Python may pass a "
+                                                 "PriorConfig)", choices=tuple(CONFIGS))
+    steps: int = _knob(20000, "total optimizer steps of the run (the LR schedule spans them)", fixed=False)
+    batch_size: int = _knob(64, "windows per step per process")
+    lr: float = _knob(3e-4, "peak learning rate (AdamW)")
+    seed: int = _knob(0, "every random draw of step s derives from (seed, s, rank)")
+    weight_decay: float = _knob(0.01, "AdamW weight decay (matrices only)")
+    warmup_steps: int | None = _knob(None, "linear LR warm-up steps (default: steps / 20, at most 1000)")
+    min_lr_ratio: float = _knob(0.05, "the cosine decay ends at this fraction of lr")
+    grad_clip: float = _knob(1.0, "gradient norm clip (0: off)")
+    ema_decay: float = _knob(0.999, "EMA of the weights, used for validation and the checkpoints (0: off)")
+    amp: str = _knob("auto", "mixed precision: auto (bf16, or fp16 with loss scaling, on CUDA; off on CPU)",
+                     fixed=False, choices=AMP_MODES)
+    val_every: int = _knob(500, "validation period in steps (rank 0, test split; also at the end)", fixed=False)
+    ckpt_every: int = _knob(1000, "checkpoint + resume-state period in steps (also at the end)", fixed=False)
+    val_batches: int = _knob(8, "test-split batches per validation", fixed=False)
+    sample_eval_windows: int = _knob(8, "test windows sampled with full DDPM per validation (0: none)", fixed=False)
+    cfg_scale: float = _knob(1.0, "guidance scale of those validation samples", fixed=False)
+    log_every: int = _knob(10, "train-loss log period in steps", fixed=False)
+    device: str = _knob("auto", "auto (CUDA when present, else CPU), cpu, cuda, cuda:1", fixed=False)
+    threads: int | None = _knob(None, "CPU threads (default: cores / processes)", fixed=False)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.config, str) and self.config not in CONFIGS:
+            raise ValueError(f"config must be one of {', '.join(CONFIGS)} (or a PriorConfig), got {self.config!r}")
+        if not isinstance(self.config, (str, PriorConfig)):
+            raise ValueError(f"config must be a name or a PriorConfig, got {type(self.config).__name__}")
+        for name in ("steps", "batch_size", "val_every", "ckpt_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("val_batches", "sample_eval_windows", "weight_decay", "grad_clip"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.warmup_steps is not None and self.warmup_steps < 0:
+            raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads must be >= 1, got {self.threads}")
+        if not self.lr > 0 or not 0 <= self.min_lr_ratio <= 1 or not 0 <= self.ema_decay < 1:
+            raise ValueError(f"need lr > 0, min_lr_ratio in [0, 1] and ema_decay in [0, 1); got {self.lr}, "
+                             f"{self.min_lr_ratio}, {self.ema_decay}")
+        if self.amp not in AMP_MODES:
+            raise ValueError(f"amp must be one of {', '.join(AMP_MODES)}, got {self.amp!r}")
+
+    @property
+    def prior_config(self) -> PriorConfig:
+        return get_config(self.config)
+
+    @property
+    def config_label(self) -> str:
+        return self.config if isinstance(self.config, str) else "custom"
+
+    def to_json(self) -> dict:
+        doc = asdict(self)
+        if isinstance(self.config, PriorConfig):
+            doc["config"] = self.config.to_dict()
+        return doc
+
+    @classmethod
+    def from_json(cls, doc: dict, source: str | Path = "train config") -> "TrainConfig":
+        """The inverse of :meth:`to_json`; a bad document raises ValueError naming ``source``."""
+        if not isinstance(doc, dict):
+            raise ValueError(f"{source}: expected a JSON object of TrainConfig fields")
+        unknown = sorted(set(doc) - {f.name for f in fields(cls)})
+        if unknown:
+            raise ValueError(f"{source}: unknown TrainConfig field(s) {', '.join(unknown)}")
+        doc = dict(doc)
+        if isinstance(doc.get("config"), dict):
+            doc["config"] = PriorConfig.from_dict(doc["config"])
+        try:
+            return cls(**doc)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{source}: {e}") from None
+
+    def changed_fixed_fields(self, other: "TrainConfig") -> list[str]:
+        """The ``fixed`` fields (see the class docstring) in which ``other`` differs."""
+        return [f.name for f in fields(self) if f.metadata["fixed"]
+                and (self.prior_config if f.name == "config" else getattr(self, f.name))
+                != (other.prior_config if f.name == "config" else getattr(other, f.name))]
+
+
+def load_train_config(out_dir: str | Path) -> TrainConfig | None:
+    """The TrainConfig a run in ``out_dir`` saved (None where it saved none)."""
+    path = Path(out_dir) / CONFIG_FILE
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text())
+    except ValueError as e:
+        raise ValueError(f"{path}: cannot be parsed as JSON ({e})") from None
+    return TrainConfig.from_json(doc, path)
+
+
+def _save_train_config(out_dir: Path, config: TrainConfig) -> None:
+    fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=f".{CONFIG_FILE}.")
+    with os.fdopen(fd, "w") as f:
+        f.write(json.dumps(config.to_json(), indent=1) + "\n")
+    os.replace(tmp, out_dir / CONFIG_FILE)
 
 
 @dataclass
@@ -269,60 +401,34 @@ def evaluate(
 def train_prior(
     data_dir: str | Path,
     out_dir: str | Path,
-    config_name: str = "default",
-    steps: int = 100_000,
-    batch_size: int = 64,
-    lr: float = 3e-4,
-    seed: int = 0,
-    resume: bool = False,
-    val_every: int = 1000,
-    ckpt_every: int = 2000,
-    device: str = "auto",
-    amp="auto",
+    config: TrainConfig | None = None,
     *,
-    weight_decay: float = 0.01,
-    warmup_steps: int | None = None,
-    min_lr_ratio: float = 0.05,
-    grad_clip: float = 1.0,
-    ema_decay: float = 0.999,
-    val_batches: int = 8,
-    sample_eval_windows: int = 8,
-    cfg_scale: float = 1.0,
-    log_every: int = 10,
-    num_threads: int | None = None,
-    config_overrides: dict | None = None,
-    extra: dict | None = None,
-    stop_at: int | None = None,
+    resume: bool = False,
     overwrite: bool = False,
+    stop_at: int | None = None,
+    extra: dict | None = None,
     progress: bool = True,
 ) -> TrainResult:
     """Train the prior on ``data_dir`` into ``out_dir`` (see the module docstring).
 
-    config_name: a key of ``model.CONFIGS`` (or a PriorConfig / dict), with
-        ``config_overrides`` applied on top.
-    steps: total optimizer steps of the run (the LR schedule spans them).
-    batch_size: windows per step per process.
-    resume: continue from ``out_dir/state`` (a fresh start if there is none).
-        Without it an ``out_dir`` holding a run is refused unless ``overwrite``.
-    val_every / ckpt_every: validation (rank 0, test split) and checkpoint +
-        resume-state period in steps; both also happen at the end.
-    device: "auto" (CUDA when present, else CPU), "cpu", "cuda", "cuda:1".
-    amp: "auto" (bf16, or fp16 with loss scaling, on CUDA; off on CPU), "bf16",
-        "fp16", "off".
-    ema_decay: EMA of the weights used for validation and the checkpoints (0: off).
+    config: the run's knobs (default ``TrainConfig()``); with ``resume`` and no
+        config, the one the run saved in ``out_dir/train_config.json``.
+    resume: continue from ``out_dir/state`` (a fresh start if there is none); a
+        given config must keep the saved run's fixed fields. Without it an
+        ``out_dir`` holding a run is refused unless ``overwrite``.
     extra: metadata stored in every checkpoint's config.json "meta" (licence /
         attribution text, dataset description, ...).
     stop_at: stop after this step as if interrupted (state saved; resume=True
-        continues to ``steps``). Ctrl-C also saves the state before re-raising.
+        continues to ``config.steps``). Ctrl-C also saves the state before re-raising.
     """
+    out_dir = Path(out_dir)
+    config = _run_config(out_dir, config, resume)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     local_world = int(os.environ.get("LOCAL_WORLD_SIZE", str(world)))
     distributed = world > 1
-    dev = _resolve_device(device, local_rank)
-    is_main = rank == 0
-    out_dir = Path(out_dir)
+    dev = _resolve_device(config.device, local_rank)
 
     created_pg = False
     if distributed:
@@ -336,17 +442,12 @@ def train_prior(
 
     prev_threads = torch.get_num_threads()
     if dev.type == "cpu":
-        torch.set_num_threads(num_threads or max(1, (os.cpu_count() or 1) // max(1, local_world)))
+        torch.set_num_threads(config.threads or max(1, (os.cpu_count() or 1) // max(1, local_world)))
     prev_rng = torch.get_rng_state()
     try:
         return _train(
-            data_dir=data_dir, out_dir=out_dir, config_name=config_name, steps=steps, batch_size=batch_size, lr=lr,
-            seed=seed, resume=resume, val_every=val_every, ckpt_every=ckpt_every, amp=amp, weight_decay=weight_decay,
-            warmup_steps=warmup_steps, min_lr_ratio=min_lr_ratio, grad_clip=grad_clip, ema_decay=ema_decay,
-            val_batches=val_batches, sample_eval_windows=sample_eval_windows, cfg_scale=cfg_scale,
-            log_every=log_every, config_overrides=config_overrides, extra=extra, stop_at=stop_at,
-            overwrite=overwrite, progress=progress, world=world, rank=rank, distributed=distributed, dev=dev,
-            is_main=is_main,
+            Path(data_dir), out_dir, config, _Run(world=world, rank=rank, dev=dev), resume=resume,
+            overwrite=overwrite, stop_at=stop_at, extra=extra, progress=progress,
         )
     finally:
         torch.set_rng_state(prev_rng)
@@ -357,22 +458,60 @@ def train_prior(
             dist.destroy_process_group()
 
 
-def _train(
-    *, data_dir, out_dir, config_name, steps, batch_size, lr, seed, resume, val_every, ckpt_every, amp, weight_decay,
-    warmup_steps, min_lr_ratio, grad_clip, ema_decay, val_batches, sample_eval_windows, cfg_scale, log_every,
-    config_overrides, extra, stop_at, overwrite, progress, world, rank, distributed, dev, is_main,
-) -> TrainResult:
+@dataclass(frozen=True)
+class _Run:
+    """Where this process trains: its rank among ``world`` processes, its device."""
+
+    world: int
+    rank: int
+    dev: torch.device
+
+    @property
+    def distributed(self) -> bool:
+        return self.world > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def _run_config(out_dir: Path, config: TrainConfig | None, resume: bool) -> TrainConfig:
+    """The config to train with: the given one, or on resume the saved one
+    (a given one must then agree with it in every fixed field)."""
+    saved = load_train_config(out_dir) if resume else None
+    if saved is None or config is None:
+        return saved or config or TrainConfig()
+    changed = saved.changed_fixed_fields(config)
+    if changed:
+        def show(c: TrainConfig, name: str):
+            return c.config_label if name == "config" else getattr(c, name)
+
+        was = ", ".join(f"{n}={show(saved, n)!r}" for n in changed)
+        given = ", ".join(f"{n}={show(config, n)!r}" for n in changed)
+        raise ValueError(f"{out_dir / CONFIG_FILE}: the run was started with {was}; resuming cannot change "
+                         f"{'it' if len(changed) == 1 else 'them'} (given {given}); train into another "
+                         "output directory, or start over with overwrite (--overwrite)")
+    return config
+
+
+def _check_data_dir(data_dir: Path) -> None:
+    if not data_dir.is_dir():
+        raise FileNotFoundError(f"{data_dir}: no such data directory (make one with `handprior data build`)")
+    missing = [f for f in ("body.npy", "hands.npy", "windows_train.npy") if not (data_dir / f).is_file()]
+    if missing:
+        raise ValueError(f"{data_dir}: not a data directory written by `handprior data build` "
+                         f"(no {', '.join(missing)})")
+
+
+def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: bool, overwrite: bool,
+           stop_at: int | None, extra: dict | None, progress: bool) -> TrainResult:
     from tqdm import tqdm
 
-    cfg = get_config(config_name)
-    if config_overrides:
-        cfg = cfg.replace(**config_overrides)
-    cfg_label = config_name if isinstance(config_name, str) else "custom"
-    amp_dtype = _resolve_amp(amp, dev)
-    if steps < 1:
-        raise ValueError("steps must be >= 1")
-    if warmup_steps is None:
-        warmup_steps = min(1000, max(1, steps // 20))
+    cfg = c.prior_config
+    dev, is_main = run.dev, run.is_main
+    amp_dtype = _resolve_amp(c.amp, dev)
+    warmup_steps = c.warmup_steps if c.warmup_steps is not None else min(1000, max(1, c.steps // 20))
+    _check_data_dir(data_dir)
 
     state_dir = out_dir / STATE_DIR
     log_path, curve_path = out_dir / LOG_FILE, out_dir / CURVE_FILE
@@ -393,13 +532,13 @@ def _train(
     if len(train_ds) == 0:
         raise ValueError(f"{data_dir}: the train split has no windows")
 
-    torch.manual_seed(seed)
+    torch.manual_seed(c.seed)
     model = HandPrior(cfg).to(dev)
     ema = None
-    if ema_decay > 0 and is_main:
+    if c.ema_decay > 0 and is_main:
         ema = copy.deepcopy(model).eval()
         ema.requires_grad_(False)
-    opt = torch.optim.AdamW(_param_groups(model, weight_decay), lr=lr, betas=(0.9, 0.99), eps=1e-8)
+    opt = torch.optim.AdamW(_param_groups(model, c.weight_decay), lr=c.lr, betas=(0.9, 0.99), eps=1e-8)
     scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16) if dev.type == "cuda" else None
     schedule = CosineSchedule(cfg.diffusion_steps).to(dev)
 
@@ -408,7 +547,8 @@ def _train(
         saved_cfg = json.loads((state_dir / "trainer.json").read_text())["config"]
         if saved_cfg != cfg.to_dict():
             raise ValueError(
-                f"{state_dir}: the saved run used another model config ({saved_cfg}); cannot resume with {cfg_label!r}"
+                f"{state_dir}: the saved run used another model config ({saved_cfg}); cannot resume with "
+                f"{c.config_label!r}"
             )
         info = _load_state(state_dir, model, ema, opt, scaler, dev)
         start_step, best_val = int(info["step"]), info.get("best_val_loss")
@@ -417,12 +557,14 @@ def _train(
     elif is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
         log_path.write_text("")
-    if start_step >= steps:
+    if is_main:
+        _save_train_config(out_dir, c)
+    if start_step >= c.steps:
         if is_main:
-            tqdm.write(f"{out_dir}: already trained for {start_step} of {steps} steps")
+            tqdm.write(f"{out_dir}: already trained for {start_step} of {c.steps} steps")
 
     train_model = model
-    if distributed:
+    if run.distributed:
         from torch.nn.parallel import DistributedDataParallel as DDP
 
         train_model = DDP(model, device_ids=[dev.index] if dev.type == "cuda" else None)
@@ -431,14 +573,14 @@ def _train(
     stats = train_ds.stats
     meta_base = {
         "training": {
-            "config_name": cfg_label,
-            "data_dir": str(Path(data_dir).resolve()),
-            "batch_size": batch_size,
-            "world_size": world,
-            "lr": lr,
-            "seed": seed,
-            "total_steps": steps,
-            "ema_decay": ema_decay,
+            "config_name": c.config_label,
+            "data_dir": str(data_dir.resolve()),
+            "batch_size": c.batch_size,
+            "world_size": run.world,
+            "lr": c.lr,
+            "seed": c.seed,
+            "total_steps": c.steps,
+            "ema_decay": c.ema_decay,
             "parameters": count_parameters(model),
             "train_windows": len(train_ds),
         },
@@ -446,7 +588,7 @@ def _train(
     }
 
     def run_info(step: int) -> dict:
-        return {"step": step, "config": cfg.to_dict(), "best_val_loss": best_val, "seed": seed, "batch_size": batch_size}
+        return {"step": step, "config": cfg.to_dict(), "best_val_loss": best_val, "seed": c.seed, "batch_size": c.batch_size}
 
     def save_all(step: int, val: float | None) -> None:
         weights = ema if ema is not None else model
@@ -466,8 +608,8 @@ def _train(
         if test_ds is None:
             return None
         res = evaluate(
-            ema if ema is not None else model, test_ds, schedule, batch_size, val_batches, seed, dev,
-            sample_windows=sample_eval_windows, cfg_scale=cfg_scale,
+            ema if ema is not None else model, test_ds, schedule, c.batch_size, c.val_batches, c.seed, dev,
+            sample_windows=c.sample_eval_windows, cfg_scale=c.cfg_scale,
         )
         log({"kind": "val", "step": step, **res})
         if best_val is None or res["loss"] < best_val:
@@ -477,8 +619,8 @@ def _train(
             save_checkpoint(out_dir / BEST_DIR, ema if ema is not None else model, stats, meta)
         return res["loss"]
 
-    end_step = steps if stop_at is None else min(steps, stop_at)
-    bar = tqdm(total=steps, initial=start_step, disable=not (is_main and progress), dynamic_ncols=True, mininterval=0.5, desc="prior")
+    end_step = c.steps if stop_at is None else min(c.steps, stop_at)
+    bar = tqdm(total=c.steps, initial=start_step, disable=not (is_main and progress), dynamic_ncols=True, mininterval=0.5, desc="prior")
     autocast = (lambda: torch.autocast("cuda", dtype=amp_dtype)) if amp_dtype is not None else contextlib.nullcontext
     acc = torch.zeros(4, device=dev)  # summed (loss, rec, geo, sym) since the last log; synced only when logging
     acc_n, last_loss, wps = 0, None, 0.0
@@ -489,12 +631,12 @@ def _train(
         while step < end_step:
             s = step
             for group in opt.param_groups:
-                group["lr"] = lr_at(s, lr, steps, warmup_steps, min_lr_ratio)
-            idx = batch_indices(len(train_ds), batch_size, s, seed, rank, world)
+                group["lr"] = lr_at(s, c.lr, c.steps, warmup_steps, c.min_lr_ratio)
+            idx = batch_indices(len(train_ds), c.batch_size, s, c.seed, run.rank, run.world)
             b = _window_batch(train_ds, idx, dev)
             B = len(idx)
-            g = torch.Generator().manual_seed(_derived_seed(seed, s, rank, 1))
-            torch.manual_seed(_derived_seed(seed, s, rank, 2))  # dropout
+            g = torch.Generator().manual_seed(_derived_seed(c.seed, s, run.rank, 1))
+            torch.manual_seed(_derived_seed(c.seed, s, run.rank, 2))  # dropout
             t = torch.randint(0, schedule.num_steps, (B,), generator=g).to(dev)
             noise = torch.randn(b["hands"].shape, generator=g).to(dev)
             keep, keep_hist, known = sample_condition_masks(cfg, B, g, dev)
@@ -507,33 +649,33 @@ def _train(
             if scaler is not None and scaler.is_enabled():
                 scaler.scale(loss).backward()
                 scaler.unscale_(opt)
-                torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+                torch.nn.utils.clip_grad_norm_(model.parameters(), c.grad_clip)
                 scaler.step(opt)
                 scaler.update()
             else:
                 loss.backward()
-                if grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+                if c.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), c.grad_clip)
                 opt.step()
             step = s + 1
             if ema is not None:
-                decay = min(ema_decay, (1 + step) / (10 + step))
+                decay = min(c.ema_decay, (1 + step) / (10 + step))
                 with torch.no_grad():
                     for pe, pm in zip(ema.parameters(), model.parameters()):
                         pe.lerp_(pm, 1.0 - decay)
 
             acc += torch.stack([loss.detach(), terms["rec"], terms["geo"], terms["sym"]])
             acc_n += 1
-            if step % log_every == 0 or step == end_step:
+            if step % c.log_every == 0 or step == end_step:
                 mean = acc / acc_n
-                if distributed:
+                if run.distributed:
                     import torch.distributed as dist
 
                     dist.all_reduce(mean)
-                    mean /= world
+                    mean /= run.world
                 mean = mean.tolist()  # syncs the device
                 now = time.perf_counter()
-                wps = acc_n * B * world / max(now - t_log - paused, 1e-9)
+                wps = acc_n * B * run.world / max(now - t_log - paused, 1e-9)
                 t_log, paused, acc_n = now, 0.0, 0
                 acc.zero_()
                 last_loss = mean[0]
@@ -546,9 +688,9 @@ def _train(
             if is_main:
                 bar.set_postfix(loss=f"{last_loss:.4f}" if last_loss is not None else "-", wps=f"{wps:.0f}", refresh=False)
                 t_pause = time.perf_counter()
-                if step % val_every == 0 or step == steps:
+                if step % c.val_every == 0 or step == c.steps:
                     val_loss = validate(step)
-                if step % ckpt_every == 0 or step == end_step:
+                if step % c.ckpt_every == 0 or step == end_step:
                     save_all(step, val_loss)
                 paused += time.perf_counter() - t_pause
     except KeyboardInterrupt:
@@ -560,7 +702,7 @@ def _train(
         bar.close()
     if is_main and step == start_step and not (out_dir / CHECKPOINT_DIR).is_dir():
         save_all(step, val_loss)
-    if distributed:
+    if run.distributed:
         import torch.distributed as dist
 
         dist.barrier()

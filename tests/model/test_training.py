@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -22,10 +23,11 @@ from handprior_runtime.data.dataset import (
     make_synthetic_dataset,
 )
 from handprior_runtime.core.features import normalize_body
-from handprior_runtime.model.training import lr_at, train_prior
+from handprior_runtime.model.network import CONFIGS
+from handprior_runtime.model.training import TrainConfig, load_train_config, lr_at, train_prior
 
 REPO = Path(__file__).resolve().parents[2]
-FAST = dict(val_batches=1, sample_eval_windows=0, log_every=1, progress=False)
+FAST = dict(config="tiny", val_batches=1, sample_eval_windows=0, log_every=1)
 
 
 @pytest.fixture(scope="module")
@@ -86,8 +88,8 @@ def _log(run: Path, kind="train"):
 
 def test_train_prior_writes_loadable_checkpoint_and_curve(data_dir, tmp_path):
     run = tmp_path / "run"
-    res = train_prior(data_dir, run, "tiny", steps=6, batch_size=4, val_every=3, ckpt_every=3,
-                      extra={"licence": "test licence"}, **{**FAST, "sample_eval_windows": 2})
+    config = TrainConfig(steps=6, batch_size=4, val_every=3, ckpt_every=3, **{**FAST, "sample_eval_windows": 2})
+    res = train_prior(data_dir, run, config, extra={"licence": "test licence"}, progress=False)
     assert res.step == 6 and res.checkpoint_dir == run / "checkpoint" and res.best_dir == run / "best"
     assert (run / "loss_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     train, val = _log(run), _log(run, "val")
@@ -101,16 +103,17 @@ def test_train_prior_writes_loadable_checkpoint_and_curve(data_dir, tmp_path):
     assert load_checkpoint(res.checkpoint_dir).meta["training"]["step"] == 6
     # an existing run is not overwritten silently
     with pytest.raises(FileExistsError, match="resume"):
-        train_prior(data_dir, run, "tiny", steps=6, batch_size=4, **FAST)
+        train_prior(data_dir, run, config, progress=False)
+    assert load_train_config(run) == config  # saved with the run
 
 
 def test_resume_follows_the_uninterrupted_trajectory(data_dir, tmp_path):
-    kw = dict(steps=8, batch_size=4, val_every=100, ckpt_every=100, seed=3, **FAST)
-    full = train_prior(data_dir, tmp_path / "full", "tiny", **kw)
-    part = train_prior(data_dir, tmp_path / "part", "tiny", stop_at=4, **kw)
+    config = TrainConfig(steps=8, batch_size=4, val_every=100, ckpt_every=100, seed=3, **FAST)
+    full = train_prior(data_dir, tmp_path / "full", config, progress=False)
+    part = train_prior(data_dir, tmp_path / "part", config, stop_at=4, progress=False)
     assert part.step == 4
     assert [r["step"] for r in _log(tmp_path / "part")] == [1, 2, 3, 4]
-    resumed = train_prior(data_dir, tmp_path / "part", "tiny", resume=True, **kw)
+    resumed = train_prior(data_dir, tmp_path / "part", resume=True, progress=False)  # with the saved config
     assert resumed.step == 8
     a = [r["loss"] for r in _log(tmp_path / "full")]
     b = [r["loss"] for r in _log(tmp_path / "part")]
@@ -120,17 +123,24 @@ def test_resume_follows_the_uninterrupted_trajectory(data_dir, tmp_path):
     wb = load_checkpoint(resumed.checkpoint_dir).model.state_dict()
     for k in wa:
         torch.testing.assert_close(wb[k], wa[k], rtol=1e-4, atol=1e-5)
-    # a different model config cannot resume this run
-    with pytest.raises(ValueError, match="config"):
-        train_prior(data_dir, tmp_path / "part", "tiny", resume=True, config_overrides={"num_layers": 3}, **kw)
+    # a different model config or learning rate cannot resume this run; more steps can
+    deeper = replace(config, config=CONFIGS["tiny"].replace(num_layers=3))
+    with pytest.raises(ValueError, match=r"train_config\.json: the run was started with config='tiny'.*cannot change it"):
+        train_prior(data_dir, tmp_path / "part", deeper, resume=True, progress=False)
+    with pytest.raises(ValueError, match=r"started with lr=0\.0003.*given lr=0\.001"):
+        train_prior(data_dir, tmp_path / "part", replace(config, lr=1e-3), resume=True, progress=False)
+    longer = train_prior(data_dir, tmp_path / "part", replace(config, steps=9, log_every=3), resume=True, progress=False)
+    assert longer.step == 9 and load_train_config(tmp_path / "part").steps == 9
 
 
 def test_ddp_two_gloo_processes(data_dir, tmp_path):
     run = tmp_path / "ddp"
     code = (
         "import sys; from handprior_runtime.model.training import train_prior; "
-        "r = train_prior(sys.argv[1], sys.argv[2], 'tiny', steps=4, batch_size=4, val_every=2, ckpt_every=2, "
-        "device='cpu', val_batches=1, sample_eval_windows=0, log_every=1, progress=False); "
+        "from handprior_runtime.model.training import TrainConfig; "
+        "c = TrainConfig(config='tiny', steps=4, batch_size=4, val_every=2, ckpt_every=2, device='cpu', "
+        "val_batches=1, sample_eval_windows=0, log_every=1); "
+        "r = train_prior(sys.argv[1], sys.argv[2], c, progress=False); "
         "print('RANK_DONE', r.step)"
     )
     script = tmp_path / "ddp_main.py"
@@ -161,8 +171,34 @@ def test_amp_is_cuda_only():
 @pytest.mark.requires_cuda
 @pytest.mark.parametrize("amp", ["auto", "fp16"])
 def test_train_prior_on_cuda_with_amp(data_dir, tmp_path, amp):
-    res = train_prior(data_dir, tmp_path / amp, "tiny", steps=3, batch_size=4, val_every=3, ckpt_every=3,
-                      device="cuda", amp=amp, **FAST)
+    config = TrainConfig(steps=3, batch_size=4, val_every=3, ckpt_every=3, device="cuda", amp=amp, **FAST)
+    res = train_prior(data_dir, tmp_path / amp, config, progress=False)
     assert res.step == 3 and np.isfinite(res.train_loss)
     loaded = load_checkpoint(res.checkpoint_dir)
     assert next(loaded.model.parameters()).device.type == "cpu"
+
+
+def test_train_config_round_trips_through_json(tmp_path):
+    for config in (TrainConfig(), TrainConfig(config=CONFIGS["tiny"].replace(use_kcca=False), lr=1e-3, threads=2)):
+        doc = json.loads(json.dumps(config.to_json()))
+        assert TrainConfig.from_json(doc) == config
+    with pytest.raises(ValueError, match=r"x\.json: unknown TrainConfig field\(s\) learning_rate"):
+        TrainConfig.from_json({"learning_rate": 1.0}, "x.json")
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(steps=0), "steps must be >= 1"), (dict(config="huge"), "config must be one of paper, default, tiny"),
+    (dict(amp="fp8"), "amp must be one of"), (dict(lr=0.0), "need lr > 0"), (dict(threads=0), "threads must be >= 1"),
+])
+def test_train_config_names_a_bad_field(bad, match):
+    with pytest.raises(ValueError, match=match):
+        TrainConfig(**bad)
+
+
+def test_training_refuses_a_folder_that_is_no_data_build(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no such data directory"):
+        train_prior(tmp_path / "none", tmp_path / "run", TrainConfig(**FAST), progress=False)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match=r"empty: not a data directory written by `handprior data build` \(no body\.npy"):
+        train_prior(tmp_path / "empty", tmp_path / "run", TrainConfig(**FAST), progress=False)
+    assert not (tmp_path / "run").exists()
