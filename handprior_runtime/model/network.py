@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields, replace
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -497,11 +497,15 @@ class HandPrior(nn.Module):
 
     # ------------------------------------------------------------------ denoiser
 
-    def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition, return_gates: bool = False):
+    def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition, return_gates: bool = False,
+                adapter: "Callable[[int, torch.Tensor], torch.Tensor] | None" = None):
         """One denoiser call.
 
         x_t: (B, L, 192) noisy hands; t: (B,) long diffusion step in [0, T);
         cond: from :meth:`encode_condition` (batch B).
+        adapter: optional control hook (paper 3.5), ``adapter(i, h) -> h`` called on
+            the tokens after block i (the hand tokens are the last L); see
+            :mod:`handprior_runtime.model.adapters`. None: the prior alone.
         Returns x0_hat (B, L, 192), and with ``return_gates`` also the list of the
         per-layer KCCA gate weights alpha (B, L, 5) (None entries without KCCA).
         """
@@ -518,6 +522,8 @@ class HandPrior(nn.Module):
         for i, blk in enumerate(self.blocks):
             m = mod[:, i * Block.NUM_MOD : (i + 1) * Block.NUM_MOD]
             h, alpha = blk(h, m, cond.cross_k[i], cond.cross_v[i], cond.gate_root[i], last=(i == n - 1))
+            if adapter is not None:
+                h = adapter(i, h)
             gates.append(alpha)
         h = _modulate(self.final_norm(h), mod[:, -2], mod[:, -1])
         x0 = self.out_proj(h)
