@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
-import sys
+import socket
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -43,38 +43,27 @@ def settings_from_args(args: argparse.Namespace):
 
 
 def run_serve(args: argparse.Namespace) -> int:
-    from pydantic import ValidationError
-
-    try:
-        settings = settings_from_args(args)
-        settings.check_bind()
-    except ValidationError as exc:
-        print(f"handprior serve: error: invalid settings: {exc}", file=sys.stderr)
-        return 2
-    except ValueError as exc:
-        print(f"handprior serve: error: {exc}", file=sys.stderr)
-        return 2
-    try:  # a missing or broken model: one clear line now, not a traceback from the app's startup
-        from handprior_runtime.model.checkpoint import CheckpointError, read_checkpoint_config
-        from handprior_runtime.engine.core import BUNDLED_MODEL
-
-        read_checkpoint_config(settings.model or BUNDLED_MODEL)
-    except CheckpointError as exc:
-        print(f"handprior serve: error: {exc}", file=sys.stderr)
-        return 2
+    """Check everything a start needs (settings, bind, the model, the port) before
+    uvicorn runs: a bad one raises here and ``handprior``'s main() reports it as
+    one line, not as a startup traceback from inside the server."""
+    settings = settings_from_args(args)  # pydantic's ValidationError names the setting
+    settings.check_bind()
     serve(settings)
     return 0
 
 
 def serve(settings) -> None:
-    """Run ``create_app(settings)`` under uvicorn until SIGINT/SIGTERM."""
+    """Load the model, bind the port, then run ``create_app(settings)`` under
+    uvicorn until SIGINT/SIGTERM."""
     import uvicorn
 
-    from .app import create_app
+    from .app import build_engine, create_app
 
+    engine = build_engine(settings)  # a missing or broken model: CheckpointError, before anything listens
+    sock = _listen(settings.host, settings.port)
     logging.basicConfig(level=settings.log_level.upper() if settings.log_level != "trace" else "DEBUG",
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    app = create_app(settings)
+    app = create_app(settings, engine_factory=lambda _settings: engine)
     config = uvicorn.Config(
         app, host=settings.host, port=settings.port, log_level=settings.log_level, lifespan="on",
         # Frames between max_message_bytes and ws_max_size get a typed 'message_too_large' error;
@@ -83,10 +72,31 @@ def serve(settings) -> None:
         timeout_graceful_shutdown=int(settings.shutdown_timeout_s) + 5,
     )
     try:
-        _DrainingServer(config, app).run()
+        _DrainingServer(config, app).run(sockets=[sock])
     except KeyboardInterrupt:
         # uvicorn re-raises the SIGINT it handled once it has shut down cleanly.
         pass
+    finally:
+        sock.close()
+
+
+def _listen(host: str, port: int) -> socket.socket:
+    """A socket bound to (host, port); a port in use is an OSError naming it
+    (uvicorn would log it and exit by itself)."""
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+        family, kind, proto, _, address = infos[0]
+        sock = socket.socket(family, kind, proto)
+    except OSError as exc:
+        raise OSError(f"{host}:{port}: cannot listen there ({exc.strerror or exc})") from None
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(address)
+    except OSError as exc:
+        sock.close()
+        raise OSError(f"{host}:{port}: cannot listen there ({exc.strerror or exc})") from None
+    sock.set_inheritable(True)
+    return sock
 
 
 class _DrainingServer:

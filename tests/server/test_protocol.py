@@ -138,16 +138,11 @@ def test_public_bind_needs_a_key_or_explicit_consent(monkeypatch):
 
 
 def test_serve_cli_refuses_public_bind_without_key(monkeypatch, capsys):
-    import argparse
-
-    from handprior_server.cli import register
+    from handprior_runtime.cli import main
 
     monkeypatch.delenv("HANDPRIOR_API_KEY", raising=False)
     monkeypatch.delenv("HANDPRIOR_ALLOW_PUBLIC", raising=False)
-    parser = argparse.ArgumentParser()
-    register(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["serve", "--host", "0.0.0.0"])
-    assert args.func(args) == 2
+    assert main(["serve", "--host", "0.0.0.0"]) == 2
     assert "API key" in capsys.readouterr().err
 
 
@@ -157,27 +152,21 @@ def test_dockerfile_runs_the_documented_commands(monkeypatch, capsys):
     without a key as documented."""
     from pathlib import Path
 
-    from handprior_runtime.cli import build_parser
+    from handprior_runtime.cli import main
 
     text = (Path(__file__).resolve().parents[2] / "Dockerfile").read_text()
     steps = [line for line in text.splitlines() if line and not line.startswith("#")]
     assert "RUN pip install --no-cache-dir ." in steps
     cmd = json.loads(next(s for s in steps if s.startswith("CMD "))[4:])
     assert cmd[:2] == ["handprior", "serve"] and "0.0.0.0" in cmd
-    args = build_parser().parse_args(cmd[1:])
     monkeypatch.delenv("HANDPRIOR_API_KEY", raising=False)
     monkeypatch.delenv("HANDPRIOR_ALLOW_PUBLIC", raising=False)
-    assert args.func(args) == 2  # refused: no key
+    assert main(cmd[1:]) == 2  # refused: no key
     assert "HANDPRIOR_API_KEY" in capsys.readouterr().err
 
 
 def test_serve_cli_names_a_missing_model(capsys):
-    import argparse
+    from handprior_runtime.cli import main
 
-    from handprior_server.cli import register
-
-    parser = argparse.ArgumentParser()
-    register(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["serve", "--model", "/nonexistent/model"])
-    assert args.func(args) == 2
+    assert main(["serve", "--model", "/nonexistent/model"]) == 2
     assert "/nonexistent/model" in capsys.readouterr().err
