@@ -18,7 +18,9 @@ from typing import Annotated, Any, Literal, Union
 
 import msgpack
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, Strict, TypeAdapter, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, Strict, TypeAdapter, ValidationError, create_model
+
+from handprior_runtime.engine import options as O
 
 PROTOCOL_VERSION = 1
 
@@ -72,10 +74,13 @@ class JointSpec(_Msg):
     offset: Vec3 = Field(description="offset from the parent, in the rig's units")
 
 
+RigPreset = Literal["bandai", "mixamo", "smplx", "auto"]
+
+
 class RigIn(_Msg):
     """The character's skeleton: a BVH HIERARCHY text or a joint list, plus how to map it."""
 
-    preset: Literal["bandai", "mixamo", "smplx", "auto"] | None = Field(
+    preset: RigPreset | None = Field(
         None, description="joint-name preset; null or 'auto' detects it")
     joint_map: dict[str, str | list[str]] | None = Field(
         None, description="template joint -> rig joint name(s); overrides the preset")
@@ -88,20 +93,32 @@ class Controls(_Msg):
     text: str | None = Field(None, max_length=1000, description="a text prompt")
 
 
-class OpenMsg(_Msg):
+def option_fields(*names: str, **defaults: Any) -> dict[str, Any]:
+    """pydantic field definitions of the session options ``names``, derived from
+    ``engine.options.SessionOptions``: its type, default (``defaults`` may override
+    one, e.g. whole clips' commit) and description. The schema checks types only;
+    ranges are ``SessionOptions.validate``'s, so a bad value is a ``bad_options``
+    error naming the range, the same from every entry point."""
+    return {n: (O.type_of(n), Field(defaults.get(n, O.default(n)), description=O.describe(n))) for n in names}
+
+
+# The options a stream sets in its 'open' (max_pending is the server's, capped below).
+STREAM_OPTIONS = ("fps", "commit", "steps", "sampler", "guidance", "eta", "seed", "blend")
+_StreamOptions = create_model("_StreamOptions", __base__=_Msg, **option_fields(*STREAM_OPTIONS))
+
+
+class OpenMsg(_StreamOptions):
     type: Literal["open"]
     session: SessionId | None = Field(None, description="client-chosen id; omitted: the server assigns one")
     rig: RigIn
-    fps: float = Field(30.0, description="input frame rate")
-    commit: int = Field(15, description="frames emitted per window (1..45); lower = less latency")
-    steps: int = Field(8, description="sampler steps")
-    sampler: Literal["ddim", "ddpm"] = "ddim"
-    guidance: float = Field(1.5, description="classifier-free guidance scale")
-    seed: int = Field(0, ge=-(2**63), lt=2**63)
     max_pending: int | None = Field(None, ge=1, description="lower the server's per-session frame limit")
     arrays: Literal["nested", "f32"] = Field(
         "nested", description="how 'hands' replies carry rotations: nested lists, or msgpack bin float32")
     controls: Controls | None = None
+
+    def session_options(self, max_pending: int) -> O.SessionOptions:
+        """The engine's options for this stream (not yet validated)."""
+        return O.SessionOptions(**self.model_dump(include=set(STREAM_OPTIONS)), max_pending=max_pending)
 
 
 class FramesMsg(_Msg):

@@ -11,12 +11,12 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
 from handprior_runtime.core.bvh import BvhError, parse_bvh
-from handprior_runtime.engine.complete import BATCH_COMMIT
 from handprior_runtime.core.retarget import RetargetError
-from handprior_runtime.engine.session import RigSpec, SessionError, SessionOptions
+from handprior_runtime.engine.options import BATCH_COMMIT, DEFAULTS, SessionOptions
+from handprior_runtime.engine.session import RigSpec, SessionError
 
 from . import protocol as P
 from .deps import EngineDep, MetricsDep, SettingsDep
@@ -29,21 +29,32 @@ class ErrorResponse(BaseModel):
     detail: list[dict[str, Any]] | None = Field(None, description="validation errors, where there are several")
 
 
-class CompleteOptions(BaseModel):
+# The options a whole-clip request sets (fps is the clip's own); whole clips commit whole windows.
+CLIP_OPTIONS = ("steps", "guidance", "seed", "sampler", "commit", "eta", "blend")
+_CLIP_FIELDS = P.option_fields(*CLIP_OPTIONS, commit=BATCH_COMMIT)
+
+
+class _Forbid(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    steps: int = Field(8, description="sampler steps (1..50)")
-    guidance: float = Field(1.5, description="classifier-free guidance scale (0..20)")
-    seed: int = Field(0, ge=0, lt=2**63)
-    sampler: Literal["ddim", "ddpm"] = "ddim"
-    commit: int = Field(BATCH_COMMIT, description="frames per window (1..45); 45 = the paper's whole windows")
 
 
-class CompleteJsonRequest(BaseModel):
+CompleteOptions = create_model("CompleteOptions", __base__=_Forbid, __doc__="Options of a JSON completion request.",
+                               **_CLIP_FIELDS)
+# The query string of a BVH completion: the same options, and the rig preset.
+CompleteQuery = create_model(
+    "CompleteQuery", __doc__="Options of a BVH completion request (query string).", **_CLIP_FIELDS,
+    rig=(P.RigPreset, Field("auto", description="joint-name preset; 'auto' detects it")))
+
+
+def clip_options(given: BaseModel, fps: float = DEFAULTS.fps, max_pending: int = DEFAULTS.max_pending) -> SessionOptions:
+    """The engine's options for one request (not yet validated)."""
+    return SessionOptions(**given.model_dump(include=set(CLIP_OPTIONS)), fps=fps, max_pending=max_pending)
+
+
+class CompleteJsonRequest(create_model("_ClipRate", __base__=_Forbid, **P.option_fields("fps"))):
     """A clip as arrays: the rig, then per frame root translation + quaternions, or BVH channel values."""
 
-    model_config = ConfigDict(extra="forbid")
     rig: P.RigIn
-    fps: float = Field(30.0, description="frame rate of the clip (1..240)")
     root: list[list[float]] | None = Field(None, description="(T, 3) root translation")
     rotations: list[list[list[float]]] | None = Field(
         None, description="(T, J, 4) local quaternions w, x, y, z of the rig's joints, in hierarchy order")
@@ -165,12 +176,7 @@ async def complete(
     engine: EngineDep,
     settings: SettingsDep,
     m: MetricsDep,
-    steps: Annotated[int, Query(description="sampler steps (1..50)")] = 8,
-    guidance: Annotated[float, Query(description="classifier-free guidance scale (0..20)")] = 1.5,
-    seed: Annotated[int, Query(ge=0, lt=2**63)] = 0,
-    sampler: Annotated[Literal["ddim", "ddpm"], Query()] = "ddim",
-    commit: Annotated[int, Query(description="frames per window (1..45)")] = BATCH_COMMIT,
-    rig: Annotated[Literal["auto", "bandai", "mixamo", "smplx"], Query(description="joint-name preset")] = "auto",
+    query: Annotated[CompleteQuery, Query()],
 ) -> Response:
     ctype = request.headers.get("content-type", "text/plain").split(";")[0].strip().lower()
     is_json = ctype == "application/json" or ctype.endswith("+json")
@@ -197,11 +203,11 @@ async def complete(
         m.error("clip_too_long")
         return error_response(413, "clip_too_long", f"the clip has {frames.group(1)} frames; at most "
                                                     f"{settings.max_clip_frames} are accepted")
-    options = SessionOptions(commit=commit, steps=steps, sampler=sampler, guidance=guidance, seed=seed)
+    options = clip_options(query)
     try:
-        options.validate()
+        options.validate(max_steps=settings.max_steps)
         async with sem:
-            out = await asyncio.to_thread(_complete_text, engine, text, rig, options, settings.max_clip_frames)
+            out = await asyncio.to_thread(_complete_text, engine, text, query.rig, options, settings.max_clip_frames)
     except SessionError as exc:
         m.completions.labels(outcome="rejected").inc()
         m.error(exc.code)
@@ -257,10 +263,9 @@ async def _complete_json(body: bytes, engine, settings, m, sem: asyncio.Semaphor
     try:
         msg = P.FramesMsg(type="frames", root=req.root, rotations=req.rotations, channels=req.channels)
         form, arrays = P.frames_from_message(msg, 0, 0)
-        o = req.options
-        options = SessionOptions(commit=o.commit, steps=o.steps, sampler=o.sampler, guidance=o.guidance,
-                                 seed=o.seed, fps=req.fps, max_pending=max(900, T + 1))
-        options.validate()
+        # The whole clip is pushed at once: it must fit under the pending limit.
+        options = clip_options(req.options, fps=req.fps, max_pending=max(DEFAULTS.max_pending, T))
+        options.validate(max_steps=settings.max_steps)
         spec = RigSpec(preset=req.rig.preset, joint_map=req.rig.joint_map, hierarchy=req.rig.hierarchy,
                        joints=None if req.rig.joints is None else [j.model_dump() for j in req.rig.joints])
         async with sem:

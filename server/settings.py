@@ -13,6 +13,8 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from handprior_runtime.core.constants import DIFFUSION_STEPS
+
 LOOPBACK_NAMES = {"localhost", "ip6-localhost", "ip6-loopback"}
 
 
@@ -60,8 +62,9 @@ class Settings(BaseSettings):
     max_clip_frames: int = Field(36000, ge=1, description="longest clip POST /v1/complete takes")
     max_concurrent_completions: int = Field(2, ge=1, description="REST completions run at once (others wait)")
 
-    # --- defaults of session options (each open / request may override) ----------------
-    max_steps: int = Field(100, ge=1, description="largest 'steps' a client may ask for")
+    # --- bounds of session options (engine.options holds their defaults) ---------------
+    max_steps: int = Field(DIFFUSION_STEPS, ge=1, le=DIFFUSION_STEPS,
+                           description="largest 'steps' a client may ask for (at most the trained schedule's)")
 
     log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = "info"
 

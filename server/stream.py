@@ -39,7 +39,7 @@ from fastapi import APIRouter, WebSocket
 from starlette.responses import JSONResponse
 from starlette.websockets import WebSocketDisconnect
 
-from handprior_runtime.engine.session import HandFrames, RigSpec, SessionError, SessionOptions
+from handprior_runtime.engine.session import HandFrames, RigSpec, SessionError
 
 from . import protocol as P
 from .deps import key_matches, presented_key
@@ -448,11 +448,9 @@ class Connection:
                                                "JSON sessions use nested lists", session=sid, request="open")
             return
         limit = self.settings.max_pending_frames
-        options = SessionOptions(commit=msg.commit, steps=msg.steps, sampler=msg.sampler, guidance=msg.guidance,
-                                 seed=msg.seed, fps=msg.fps,
-                                 max_pending=min(limit, msg.max_pending) if msg.max_pending else limit)
+        options = msg.session_options(max_pending=min(limit, msg.max_pending) if msg.max_pending else limit)
         try:
-            options.validate()
+            options.validate(max_steps=self.settings.max_steps)
         except SessionError as exc:
             self._error(binary, exc.code, exc.message, session=sid, request="open")
             return
@@ -502,9 +500,7 @@ class Connection:
             "channels": layout,
             "num_channels": sum(len(ch) for _, ch in layout),
             "hand_joints": hand_joints,
-            "options": {"fps": options.fps, "commit": options.commit, "steps": options.steps,
-                        "sampler": options.sampler, "guidance": options.guidance, "seed": options.seed,
-                        "arrays": msg.arrays},
+            "options": {**{k: getattr(options, k) for k in P.STREAM_OPTIONS}, "arrays": msg.arrays},
             "max_pending": options.max_pending,
             "controls_available": False,
         }, binary)

@@ -19,9 +19,8 @@ from tqdm import tqdm
 
 from handprior_runtime.core import rotations as rot
 from handprior_runtime.core.bvh import BvhData, format_bvh, parse_bvh
-from handprior_runtime.engine.session import HandFrames, RigSpec, SessionOptions
-
-BATCH_COMMIT = 45  # whole clips: the paper's non-overlapping 45-frame windows
+from handprior_runtime.engine.options import SessionOptions
+from handprior_runtime.engine.session import HandFrames, RigSpec
 
 
 def read_rig_map(path: str | Path) -> dict:

@@ -178,3 +178,17 @@ def test_closing_a_session_releases_its_engine_slot(engine, clip_text):
         s.flush()
     assert err.value.code == "closed"
     engine.close_session(s.id)  # closing again is harmless
+
+
+def test_eta_is_a_session_option(engine, clip, clip_text):
+    def hands(**opts):
+        s, got = _open(engine, clip_text, commit=15, steps=3, seed=4, **opts)
+        s.push_channels(clip.motion[:30])
+        s.flush()
+        engine.run_until_idle()
+        engine.close_session(s.id)
+        return np.concatenate([f.rotations for f in got])
+
+    deterministic, stochastic = hands(eta=0.0), hands(eta=1.0)
+    assert np.abs(stochastic - deterministic).max() > 1e-3  # eta reaches the sampler
+    np.testing.assert_allclose(hands(eta=1.0), stochastic, atol=1e-5)  # and its noise is the seed's

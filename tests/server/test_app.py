@@ -17,6 +17,7 @@ from .helpers import TestClient, WebSocketDenialResponse, quiet_engine_factory
 from .helpers import clip, header, model_dir  # noqa: F401  (fixtures)
 
 MAX_FRAMES = 100
+MAX_STEPS = 20  # the server's cap, below the trained schedule's 50
 
 
 def short_clip(clip: BvhData, frames: int) -> BvhData:
@@ -26,7 +27,7 @@ def short_clip(clip: BvhData, frames: int) -> BvhData:
 @pytest.fixture(scope="module")
 def client(model_dir):
     settings = Settings(model=model_dir, device="cpu", max_request_bytes=400_000, max_clip_frames=MAX_FRAMES,
-                        max_sessions=4)
+                        max_sessions=4, max_steps=MAX_STEPS)
     with TestClient(create_app(settings, engine_factory=quiet_engine_factory)) as c:
         yield c
 
@@ -163,6 +164,27 @@ def test_websocket_in_process_json_and_msgpack(client, clip, header):
         np.testing.assert_allclose(np.linalg.norm(f32, axis=-1), 1.0, atol=1e-4)
         ws.send_text(json.dumps({"type": "close", "session": "j"}))
         assert json.loads(ws.receive_text())["type"] == "closed"
+
+
+def test_options_reach_the_session_and_the_step_cap_is_the_settings(client, clip, header):
+    with client.websocket_connect("/v1/stream") as ws:
+        ws.send_text(json.dumps({"type": "open", "session": "e", "rig": {"hierarchy": header}, "steps": MAX_STEPS,
+                                 "eta": 0.5, "blend": 0, "sampler": "ddim"}))
+        opened = json.loads(ws.receive_text())
+        assert opened["type"] == "opened", opened
+        assert opened["options"]["eta"] == 0.5 and opened["options"]["blend"] == 0
+        assert opened["options"]["steps"] == MAX_STEPS and opened["options"]["guidance"] == 1.5  # the default
+        for bad, words in ((dict(steps=MAX_STEPS + 1), f"[1, {MAX_STEPS}]"), (dict(eta=2.0), "eta"),
+                           (dict(blend=-1), "blend")):
+            ws.send_text(json.dumps({"type": "open", "session": "x", "rig": {"hierarchy": header}, **bad}))
+            err = json.loads(ws.receive_text())
+            assert err["type"] == "error" and err["code"] == "bad_options" and words in err["message"], err
+    text = format_bvh(short_clip(clip, 10))
+    r = client.post(f"/v1/complete?steps={MAX_STEPS + 1}", content=text, headers={"content-type": "text/plain"})
+    assert r.status_code == 422 and r.json()["error"] == "bad_options" and f"[1, {MAX_STEPS}]" in r.json()["message"]
+    r = client.post("/v1/complete", json={"rig": {"hierarchy": header}, "channels": clip.motion[:5].tolist(),
+                                          "options": {"steps": 1, "eta": 3.0}})
+    assert r.status_code == 422 and r.json()["error"] == "bad_options" and "eta" in r.json()["message"]
 
 
 def test_metrics_after_work(client):

@@ -110,6 +110,61 @@ def test_every_error_code_is_documented():
         assert f'"type": "{kind}"' in text, kind
 
 
+def test_every_options_model_derives_from_the_one_options_model():
+    """The websocket 'open', both REST request forms, the Python client and the
+    docs take each option's default from engine.options.SessionOptions."""
+    import inspect
+    import re
+    from pathlib import Path
+
+    from handprior_client import Client
+    from handprior_runtime.engine import options as O
+    from handprior_server import rest
+
+    for name in P.STREAM_OPTIONS:
+        assert P.OpenMsg.model_fields[name].default == O.default(name), name
+    for model in (rest.CompleteOptions, rest.CompleteQuery):
+        for name in rest.CLIP_OPTIONS:
+            want = O.BATCH_COMMIT if name == "commit" else O.default(name)
+            assert model.model_fields[name].default == want, (model, name)
+    assert rest.CompleteJsonRequest.model_fields["fps"].default == O.DEFAULTS.fps
+    params = inspect.signature(Client.open).parameters
+    for name in P.STREAM_OPTIONS:
+        assert params[name].default == O.default(name), name
+    # Every stream option is in docs/protocol.md's 'open' table, with its default.
+    text = (Path(P.__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+    for name in P.STREAM_OPTIONS:
+        row = re.search(rf"^\| `{name}` \| [^|]+ \| ([^|]+) \|", text, re.MULTILINE)
+        assert row, name
+        documented = row.group(1).strip().strip('`"')
+        assert documented == str(O.default(name)) or float(documented) == O.default(name), (name, documented)
+
+
+def test_open_options_are_checked_by_the_engine_rules():
+    # Types are the schema's (malformed); ranges are SessionOptions.validate's (bad_options).
+    ok = P.parse({"type": "open", "rig": {"hierarchy": "x"}, "eta": 0.25, "blend": 3})
+    opts = ok.session_options(max_pending=100)
+    assert (opts.eta, opts.blend, opts.max_pending, opts.commit) == (0.25, 3, 100, 15)
+    with pytest.raises(P.ProtocolError) as e:
+        P.parse({"type": "open", "rig": {"hierarchy": "x"}, "sampler": "euler"})
+    assert e.value.code == "malformed" and "sampler" in e.value.message
+    from handprior_runtime.engine.session import SessionError
+
+    with pytest.raises(SessionError) as err:
+        P.parse({"type": "open", "rig": {"hierarchy": "x"}, "commit": 0}).session_options(100).validate()
+    assert err.value.code == "bad_options" and "commit" in err.value.message
+
+
+def test_the_step_cap_setting_cannot_pass_the_trained_schedule():
+    from pydantic import ValidationError
+
+    from handprior_runtime.core.constants import DIFFUSION_STEPS
+
+    assert Settings().max_steps == DIFFUSION_STEPS
+    with pytest.raises(ValidationError):
+        Settings(max_steps=DIFFUSION_STEPS + 1)
+
+
 def test_settings_from_environment(monkeypatch):
     monkeypatch.setenv("HANDPRIOR_MAX_SESSIONS", "7")
     monkeypatch.setenv("HANDPRIOR_API_KEY", "s3cret")

@@ -22,6 +22,7 @@ import numpy as np
 
 from handprior_runtime.core import rotations as rot
 from handprior_runtime.core.bvh import BvhData, add_joint, read_bvh, write_bvh
+from handprior_runtime.engine import options as O
 
 from .client import Client, HandpriorError
 
@@ -41,10 +42,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--url", default="ws://127.0.0.1:8000/v1/stream", help="the server's websocket")
     p.add_argument("-o", "--output", required=True, metavar="OUT.bvh", help="where to write the completed clip")
     p.add_argument("--realtime", action="store_true", help="send at the clip's frame rate")
-    p.add_argument("--commit", type=int, default=15, help="frames per window (1..45); lower: less latency")
-    p.add_argument("--steps", type=int, default=8)
-    p.add_argument("--guidance", type=float, default=1.5)
-    p.add_argument("--seed", type=int, default=0)
+    for name in ("commit", "steps", "guidance", "seed"):
+        p.add_argument(f"--{name}", type=O.type_of(name), default=O.default(name), help=O.describe(name))
     p.add_argument("--rig", default=None, help="joint-name preset (bandai, mixamo, smplx) or a JSON joint map file; "
                                                 "default: detected")
     p.add_argument("--api-key", default=None, help="API key (default: $HANDPRIOR_API_KEY)")
@@ -84,8 +83,9 @@ def rig_message(header: str, rig: str | None) -> dict:
     return out
 
 
-async def stream_file(src: str | Path, dst: str | Path, *, url: str, realtime: bool = False, commit: int = 15,
-                      steps: int = 8, guidance: float = 1.5, seed: int = 0, rig: str | None = None,
+async def stream_file(src: str | Path, dst: str | Path, *, url: str, realtime: bool = False,
+                      commit: int = O.DEFAULTS.commit, steps: int = O.DEFAULTS.steps,
+                      guidance: float = O.DEFAULTS.guidance, seed: int = O.DEFAULTS.seed, rig: str | None = None,
                       api_key: str | None = None, encoding: str = "msgpack") -> dict:
     text = Path(src).read_text(encoding="utf-8-sig")
     clip = read_bvh(src)

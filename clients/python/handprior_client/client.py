@@ -25,6 +25,8 @@ import msgpack
 import numpy as np
 import websockets
 
+from handprior_runtime.engine.options import DEFAULTS
+
 __all__ = ["Client", "Session", "HandFrames", "HandpriorError"]
 
 
@@ -204,13 +206,16 @@ class Client:
         payload = msgpack.packb(msg, use_bin_type=True) if self.binary else json.dumps(msg)
         await self.ws.send(payload)
 
-    async def open(self, rig: dict, *, fps: float = 30.0, commit: int = 15, steps: int = 8, guidance: float = 1.5,
-                   seed: int = 0, sampler: str = "ddim", session: str | None = None, max_pending: int | None = None,
-                   controls: dict | None = None, timeout: float = 60.0) -> Session:
-        """Open a session; raises :class:`HandpriorError` if the server refuses it."""
+    async def open(self, rig: dict, *, fps: float = DEFAULTS.fps, commit: int = DEFAULTS.commit,
+                   steps: int = DEFAULTS.steps, guidance: float = DEFAULTS.guidance, eta: float = DEFAULTS.eta,
+                   seed: int = DEFAULTS.seed, sampler: str = DEFAULTS.sampler, blend: int = DEFAULTS.blend,
+                   session: str | None = None, max_pending: int | None = None, controls: dict | None = None,
+                   timeout: float = 60.0) -> Session:
+        """Open a session; raises :class:`HandpriorError` if the server refuses it.
+        The options' defaults and ranges are ``handprior_runtime.engine.options.SessionOptions``'."""
         sid = session or f"c{self._prefix}-{next(self._ids)}"
         msg = {"type": "open", "session": sid, "rig": rig, "fps": float(fps), "commit": commit, "steps": steps,
-               "guidance": float(guidance), "seed": seed, "sampler": sampler,
+               "guidance": float(guidance), "eta": float(eta), "seed": seed, "sampler": sampler, "blend": blend,
                "arrays": "f32" if self.binary else "nested"}
         if max_pending is not None:
             msg["max_pending"] = max_pending
