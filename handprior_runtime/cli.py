@@ -34,17 +34,18 @@ KNOWN_ERRORS: tuple[str, ...] = (
 )
 
 
-def _data_build(args: argparse.Namespace) -> int:
-    from handprior_runtime.data.build import DataBuildError, build_dataset
+def _progress() -> bool:
+    """Progress bars on a terminal only: piped into a log they are noise."""
+    return sys.stderr.isatty()
 
-    try:
-        manifest = build_dataset(
-            args.bvh, args.out, rig=args.rig, mirror=args.mirror, synthetic_hands=args.synthetic_hands,
-            skip_bad=args.skip_bad, seed=args.seed,
-        )
-    except DataBuildError as exc:
-        print(f"handprior data build: error: {exc}", file=sys.stderr)
-        return 2
+
+def _data_build(args: argparse.Namespace) -> int:
+    from handprior_runtime.data.build import build_dataset
+
+    manifest = build_dataset(
+        args.bvh, args.out, rig=args.rig, mirror=args.mirror, synthetic_hands=args.synthetic_hands,
+        skip_bad=args.skip_bad, seed=args.seed, progress=_progress(),
+    )
     s = manifest["split"]
     print(
         f"{manifest['clips']} clips ({manifest['hours_source']:.2f} h; {manifest['hours_total']:.2f} h with mirrors), "
@@ -79,7 +80,7 @@ def _train_prior(args: argparse.Namespace) -> int:
     saved = load_train_config(args.out) if args.resume else None
     config = replace(saved, **flags) if saved else TrainConfig(**flags)
     result = train_prior(args.data, args.out, config, resume=args.resume, overwrite=args.overwrite,
-                         extra=model_metadata(args.data))
+                         extra=model_metadata(args.data), progress=_progress())
     print(f"trained to step {result.step}; checkpoint {result.checkpoint}")
     return 0
 
@@ -110,7 +111,8 @@ def _complete(args: argparse.Namespace) -> int:
     opts = SessionOptions(commit=args.commit, steps=args.steps, sampler=args.sampler, guidance=args.guidance, seed=args.seed)
     opts.validate()
     t0 = time.perf_counter()
-    n = complete_file(engine, args.input, args.output, args.rig, opts, progress=not args.quiet, rig_map=args.rig_map)
+    n = complete_file(engine, args.input, args.output, args.rig, opts, progress=not args.quiet and _progress(),
+                      rig_map=args.rig_map)
     dt = time.perf_counter() - t0
     print(f"wrote {args.output}: {n} frames in {dt:.2f} s ({n / dt:.0f} frames/s, {engine.backend.name} on {engine.backend.device})")
     return 0
@@ -257,9 +259,18 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def is_known_error(exc: BaseException) -> bool:
+def _is_a(exc: BaseException, *qualified_names: str) -> bool:
     names = {f"{c.__module__}.{c.__qualname__}" for c in type(exc).__mro__}
-    return not names.isdisjoint(KNOWN_ERRORS)
+    return not names.isdisjoint(qualified_names)
+
+
+def is_known_error(exc: BaseException) -> bool:
+    return _is_a(exc, *KNOWN_ERRORS)
+
+
+def _is_rig_error(exc: BaseException) -> bool:
+    """A rig that cannot be mapped: the retargeter's error, or a session's refusal of the rig."""
+    return _is_a(exc, "handprior_runtime.core.retarget.RetargetError") or getattr(exc, "code", None) == "bad_rig"
 
 
 def describe_error(exc: BaseException) -> str:
@@ -274,6 +285,12 @@ def describe_error(exc: BaseException) -> str:
     return " ".join(line.strip() for line in text.splitlines() if line.strip())
 
 
+def _input_of(args: argparse.Namespace) -> str | None:
+    """The input file of a command that reads one (its positional ``input`` or ``clip``)."""
+    path = getattr(args, "input", None) or getattr(args, "clip", None)
+    return str(path) if isinstance(path, (str, Path)) else None
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -284,7 +301,11 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:
         if args.debug or not is_known_error(exc):
             raise
-        print(f"{args.command_name}: error: {describe_error(exc)}", file=sys.stderr)
+        text = describe_error(exc)
+        source = _input_of(args)
+        if source and source not in text and _is_rig_error(exc):
+            text = f"{source}: {text}"  # a rig problem is the input clip's; the retargeter sees no files
+        print(f"{args.command_name}: error: {text}", file=sys.stderr)
         return 2
 
 

@@ -7,8 +7,16 @@ Output directory layout (read by :mod:`handprior_runtime.data.dataset`):
     windows_train.npy  (W,) int64           first frame of each P+L-frame window
     windows_test.npy   (W',) int64
     stats.json         body mean/std over the training frames
-    clips.json         per clip: source, frame range, split, labels, hand segments
-    manifest.json      sources, counts, hours, licence notes, how hands were made
+    clips.json         per clip: source, frame range, split, labels, which hand
+                       parts are captured, generator segments
+    manifest.json      sources, counts, hours, licence notes, which parts are
+                       captured and which generated
+
+What is captured stays captured: the body and the wrists are always the clip's
+own rotations (Bandai-Namco's Hand_L / Hand_R included), and a rig with finger
+joints keeps its captured fingers. Only a rig without fingers gets synthetic
+fingers (``--synthetic-hands``), generated on its captured body and wrists; a
+wrist that the clip never rotates was not captured, and is generated with them.
 
 Frames of all clips are concatenated; a window never crosses a clip boundary.
 The split is by clip (8:2, fixed seed) and a mirrored copy always lands in the
@@ -33,18 +41,35 @@ from handprior_runtime.core.kinematics import Motion
 from handprior_runtime.core.constants import WINDOW_FRAMES  # frames generated per window
 from handprior_runtime.core.constants import HISTORY_FRAMES  # hand history given to each window
 from handprior_runtime.core.retarget import RetargetError, RigMap, get_rig, load_motion
-from handprior_runtime.core.skeleton import FINGER_JOINTS
+from handprior_runtime.core.skeleton import FINGER_JOINTS, TEMPLATE
+from handprior_runtime.data.labels import clip_labels
 
 SPAN = HISTORY_FRAMES + WINDOW_FRAMES  # 55 consecutive frames per training example
 TEST_FRACTION = 0.2  # clip-level 8:2 split (paper sec. 4.1)
 SPLIT_SEED = 1234
 TEST_STRIDE = 15  # test windows every 0.5 s are plenty for validation
 
-SYNTHETIC_NOTE = (
-    "Hand motion in this dataset is SYNTHETIC: generated procedurally by "
-    "handprior_runtime.data.synthetic_hands on the real body motion, standing in for "
-    "finger capture until real finger data is imported."
-)
+CAPTURED, SYNTHETIC = "captured", "synthetic"
+STILL_WRIST_DEG = 0.1  # a wrist that never turns further than this from its mean was not captured
+
+
+def hands_note(wrists: dict[str, int], fingers: dict[str, int]) -> str:
+    """What the hand targets of a build are, in words: counts of clips (mirrors
+    included) per source of the wrists and of the fingers."""
+    def part(counts: dict[str, int], what: str) -> str:
+        if set(counts) == {CAPTURED}:
+            return f"{what} are captured (the clips' own rotations)"
+        if set(counts) == {SYNTHETIC}:
+            return f"{what} are SYNTHETIC"
+        return f"{what} are captured in {counts.get(CAPTURED, 0)} clips and SYNTHETIC in {counts.get(SYNTHETIC, 0)}"
+
+    note = f"Body motion is captured. {part(wrists, 'Wrist rotations').capitalize()}. {part(fingers, 'Finger rotations').capitalize()}."
+    if SYNTHETIC in fingers or SYNTHETIC in wrists:
+        note += (
+            " SYNTHETIC parts are generated procedurally by handprior_runtime.data.synthetic_hands on the "
+            "captured body (and captured wrists), standing in for finger capture until real finger data is imported."
+        )
+    return note
 
 
 class DataBuildError(RuntimeError):
@@ -59,7 +84,8 @@ class ClipRecord:
     length: int
     split: str
     mirrored: bool
-    hands: str  # "synthetic" or "captured"
+    wrists: str  # "captured" or "synthetic"
+    fingers: str  # "captured" or "synthetic"
     content: str | None = None
     style: str | None = None
     segments: list[dict] = field(default_factory=list)
@@ -76,24 +102,6 @@ def find_bvh_files(dirs: list[str | Path]) -> list[Path]:
         else:
             raise DataBuildError(f"{d}: not a BVH file or a folder")
     return files
-
-
-def clip_labels(path: Path) -> tuple[str | None, str | None]:
-    """Content and style labels: a Bandai-style sidecar JSON with ids resolved
-    through cfg/{content,style}_label.txt, else the file name
-    ``<set>_<content>_<style>_<take>``, else none."""
-    sidecar = path.with_suffix(".json")
-    cfg = path.parent.parent / "cfg"
-    if sidecar.is_file() and cfg.is_dir():
-        try:
-            ids = json.loads(sidecar.read_text())
-            content = (cfg / "content_label.txt").read_text().split()[int(ids["content"])]
-            style = (cfg / "style_label.txt").read_text().split()[int(ids["style"])]
-            return content.split("_", 1)[-1], style.split("_", 1)[-1]
-        except (OSError, ValueError, KeyError, IndexError, json.JSONDecodeError):
-            pass
-    m = re.match(r"^[^_]+_(?P<content>[^_]+)_(?P<style>[^_]+)_\d+$", path.stem)
-    return (m["content"], m["style"]) if m else (None, None)
 
 
 def _split_of(name: str) -> str:
@@ -113,22 +121,37 @@ def _licence_notes(files: list[Path]) -> list[str]:
     return [f"{p}: {first}" for p, first in seen.items()]
 
 
-def prepare_clip(path: Path, rig: RigMap | str | None, synthetic: bool, seed: int) -> tuple[Motion, str, list[dict]]:
-    """One clip on the template at 30 FPS with hands: (motion, how hands were made, segments)."""
-    motion, rt, _ = load_motion(path, rig)
-    content, style = clip_labels(path)
-    if synthetic:
-        from handprior_runtime.data.synthetic_hands import synthesize_hands
+def wrists_captured(motion: Motion) -> bool:
+    """Do the clip's wrists turn at all (on the template)? A wrist held at one
+    rotation for the whole clip was not animated, so it is no capture to keep."""
+    for side in ("left", "right"):
+        R = motion.rotations[:, TEMPLATE.index(f"{side}_wrist")]
+        mean = np.linalg.svd(R.mean(axis=0))
+        mean = mean[0] @ mean[2]
+        cos = (np.einsum("ij,tij->t", mean, R) - 1.0) / 2.0
+        if np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))).max() > STILL_WRIST_DEG:
+            return True
+    return False
 
-        motion, segments = synthesize_hands(motion, content=content, style=style, seed=seed)
-        return motion, "synthetic", [asdict(s) for s in segments]
-    missing = [j for j in FINGER_JOINTS if j not in rt.mapping]
-    if missing:
+
+def prepare_clip(path: Path, rig: RigMap | str | None, synthetic: bool, seed: int) -> tuple[Motion, dict, list[dict]]:
+    """One clip on the template at 30 FPS with hands: (motion, {"wrists": source,
+    "fingers": source}, generator segments). Captured parts are kept as read."""
+    motion, rt, _ = load_motion(path, rig)
+    if rt.has_fingers:
+        return motion, {"wrists": CAPTURED, "fingers": CAPTURED}, []
+    if not synthetic:
+        missing = [j for j in FINGER_JOINTS if j not in rt.mapping]
         raise RetargetError(
             f"{path}: the rig has no finger joints for {', '.join(missing[:4])}... "
             "(real hands need a finger rig; pass --synthetic-hands to generate them)"
         )
-    return motion, "captured", []
+    from handprior_runtime.data.synthetic_hands import synthesize_hands
+
+    content, style = clip_labels(path)
+    wrists = CAPTURED if wrists_captured(motion) else SYNTHETIC
+    motion, segments = synthesize_hands(motion, content=content, style=style, seed=seed, wrists=wrists)
+    return motion, {"wrists": wrists, "fingers": SYNTHETIC}, [asdict(s) for s in segments]
 
 
 def _mirror_segments(segments: list[dict]) -> list[dict]:
@@ -166,10 +189,11 @@ def build_dataset(
     cursor = 0
     for i, path in enumerate(tqdm(files, desc="data build", unit="clip", disable=not progress)):
         try:
-            motion, how, segments = prepare_clip(path, rig_map, synthetic_hands, seed=seed * 100003 + i)
+            motion, parts, segments = prepare_clip(path, rig_map, synthetic_hands, seed=seed * 100003 + i)
         except (BvhError, RetargetError) as exc:
             if not skip_bad:
-                raise DataBuildError(f"{exc}\n(pass --skip-bad to skip bad files and report them)") from None
+                problem = str(exc) if str(path) in str(exc) else f"{path}: {exc}"  # a rig error names no file
+                raise DataBuildError(f"{problem} (pass --skip-bad to skip bad files and report them)") from None
             bad.append({"file": str(path), "error": str(exc)})
             continue
         if motion.num_frames < SPAN:
@@ -186,7 +210,7 @@ def build_dataset(
             clips.append(
                 ClipRecord(
                     name=path.stem + ("#mirror" if mirrored else ""), source=str(path), start=cursor,
-                    length=m.num_frames, split=split, mirrored=mirrored, hands=how,
+                    length=m.num_frames, split=split, mirrored=mirrored, **parts,
                     content=content, style=style, segments=segs,
                 )
             )
@@ -212,7 +236,8 @@ def build_dataset(
 
     fps = 30.0
     originals = [c for c in clips if not c.mirrored]
-    hand_sources = sorted({c.hands for c in clips})
+    wrist_counts = {k: sum(1 for c in clips if c.wrists == k) for k in sorted({c.wrists for c in clips})}
+    finger_counts = {k: sum(1 for c in clips if c.fingers == k) for k in sorted({c.fingers for c in clips})}
     manifest = {
         "format": "handprior-data/1",
         "sources": [str(Path(d)) for d in bvh_dirs],
@@ -233,8 +258,9 @@ def build_dataset(
         },
         "window": {"history": HISTORY_FRAMES, "length": WINDOW_FRAMES, "test_stride": TEST_STRIDE},
         "mirrored": mirror,
-        "hands": hand_sources,
-        "hands_note": SYNTHETIC_NOTE if "synthetic" in hand_sources else "Hand targets are the clips' captured finger rotations.",
+        "hands": sorted(finger_counts),  # where the fingers come from
+        "parts": {"body": CAPTURED, "wrists": wrist_counts, "fingers": finger_counts},  # clips (mirrors included) per source
+        "hands_note": hands_note(wrist_counts, finger_counts),
         "licences": _licence_notes(files),
         "skipped": bad,
         "build_seconds": round(time.time() - t0, 1),
