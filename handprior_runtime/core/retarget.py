@@ -13,6 +13,33 @@ rigs whose joint frames differ):
 T-pose by swinging every mapped bone onto the template's bone direction (pelvis
 and chest use two directions, up and left, so the torso's facing is fixed too).
 
+A bone direction leaves the *roll* about the bone open, and a rest pose only
+settles it where it already is a T-pose: on a rig whose zero pose lays every
+bone along +X (Bandai-Namco) the minimal swing rolls each arm by 90 degrees and
+each leg by 180, and the right side differently from the left, so the same
+elbow bend reads as a different rotation on every such rig (and the wrist the
+prior learned from them is off by that roll on a T-pose rig). Two facts fix the
+roll wherever the rest pose cannot:
+
+- a limb's hinge: the elbow (knee) flexes about one axis of the upper arm
+  (thigh), which on the template is -Y/+Y (+X) with the forearm (shank)
+  bending forward (backward). The rig map may state the axis (the ``bandai``
+  preset does); otherwise it is measured from the clip's own motion, when the
+  limb bends enough, one way, to tell. The whole limb, from its collar (hip)
+  down, is rolled so its hinge is the template's.
+- a hand with fingers: its palm (wrist -> middle knuckle, and the knuckle line
+  index -> pinky) gives the wrist its full frame.
+
+A measured roll within 20 degrees of a multiple of 90 is taken as that multiple:
+rigs differ from the template by axis conventions, and what is left over is
+the motion's own carrying angle or a solver's noise, not the rig.
+
+Rigs also split the forearm's twist (pronation) differently: Mixamo rigs keep
+it all in the hand joint, the Bandai-Namco rig mostly in the lower arm. On the
+template the elbow only swings and the wrist carries the twist (as
+:mod:`handprior_runtime.data.anatomy`'s wrist limits say), so the same arm gives
+the same elbow and wrist rotations whatever the rig did.
+
 A rig without fingers gets the template hand attached at its wrist: on the
 template side the hand hangs off the retargeted wrist, and
 :func:`add_template_hands` adds the finger joints to the user's rig with offsets
@@ -24,7 +51,7 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -53,12 +80,32 @@ class RetargetError(ValueError):
 _BODY_REQUIRED = ("pelvis", "left_shoulder", "left_elbow", "left_wrist", "right_shoulder", "right_elbow", "right_wrist")
 
 
+# The limb hinges that fix each limb's roll: hinge joint -> (upper joint, lower
+# joint, direction the lower bone bends toward on the template).
+_FORWARD, _BACKWARD = np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, -1.0])
+HINGES: dict[str, tuple[str, str, np.ndarray]] = {
+    "left_elbow": ("left_shoulder", "left_wrist", _FORWARD),
+    "right_elbow": ("right_shoulder", "right_wrist", _FORWARD),
+    "left_knee": ("left_hip", "left_ankle", _BACKWARD),
+    "right_knee": ("right_hip", "right_ankle", _BACKWARD),
+}
+_LIMB_TOP = {"left_elbow": ("left_collar", "left_shoulder"), "right_elbow": ("right_collar", "right_shoulder"),
+             "left_knee": ("left_hip",), "right_knee": ("right_hip",)}
+SNAP_DEG = 20.0  # a measured roll this close to a multiple of 90 degrees is that multiple
+
+
 @dataclass(frozen=True)
 class RigMap:
-    """Template joint name -> candidate joint names on the source rig (first found wins)."""
+    """Template joint name -> candidate joint names on the source rig (first found wins).
+
+    ``hinges``: for rigs whose rest pose is no T-pose, the flexion axis of an
+    elbow or knee (template joint name) in the rig's upper arm (thigh) frame,
+    pointing so that flexion is a positive rotation about it. Left out, it is
+    measured from the clip's motion."""
 
     name: str
     joints: dict[str, tuple[str, ...]]
+    hinges: dict[str, tuple[float, float, float]] = field(default_factory=dict)
 
     @classmethod
     def from_json(cls, path: str | Path) -> "RigMap":
@@ -71,6 +118,7 @@ class RigMap:
     @classmethod
     def from_mapping(cls, raw: dict, name: str = "custom") -> "RigMap":
         joints = raw.get("joints", raw) if isinstance(raw, dict) else None
+        hinges = raw.get("hinges", {}) if isinstance(raw, dict) and "joints" in raw else {}
         if not isinstance(joints, dict) or not joints:
             raise RetargetError(f"rig map {name!r}: expected an object of template joint -> rig joint name(s)")
         out: dict[str, tuple[str, ...]] = {}
@@ -81,7 +129,17 @@ class RigMap:
             if not names or not all(isinstance(n, str) for n in names):
                 raise RetargetError(f"rig map {name!r}: joint {t!r} must map to a name or a list of names")
             out[t] = names
-        return cls(name, out)
+        if not isinstance(hinges, dict):
+            raise RetargetError(f"rig map {name!r}: 'hinges' must be an object of hinge joint -> [x, y, z]")
+        axes: dict[str, tuple[float, float, float]] = {}
+        for t, v in hinges.items():
+            a = np.asarray(v, dtype=np.float64) if isinstance(v, (list, tuple)) else np.zeros(0)
+            if t not in HINGES or a.shape != (3,) or not np.isfinite(a).all() or np.linalg.norm(a) < 1e-6:
+                raise RetargetError(
+                    f"rig map {name!r}: hinge {t!r} must be one of {', '.join(HINGES)} with a non-zero [x, y, z] axis"
+                )
+            axes[t] = tuple(float(x) for x in a / np.linalg.norm(a))
+        return cls(name, out, axes)
 
 
 def _sided(left: dict[str, tuple[str, ...]], l_tag: str, r_tag: str) -> dict[str, tuple[str, ...]]:
@@ -116,6 +174,10 @@ PRESETS: dict[str, RigMap] = {
             }, "_L", "_R"),
             **_template_finger_names("left"), **_template_finger_names("right"),
         },
+        # Measured on the whole dataset: every elbow bends about its upper arm's
+        # -Y and every knee about its thigh's +Y, within 0.2 degrees.
+        hinges={"left_elbow": (0.0, -1.0, 0.0), "right_elbow": (0.0, -1.0, 0.0),
+                "left_knee": (0.0, 1.0, 0.0), "right_knee": (0.0, 1.0, 0.0)},
     ),
     # Mixamo ("mixamorig:" prefix optional): fingers LeftHandIndex1..4 (4 = tip).
     "mixamo": RigMap(
@@ -261,6 +323,7 @@ class Retargeter:
     align: np.ndarray  # A (Js, 3, 3): source globals in the T-pose, template world
     scale: float  # template cm per source unit
     has_fingers: bool
+    rolls: dict[str, float] = field(default_factory=dict)  # limb top joint -> roll (rad) about its bone, see module docstring
 
 
 def _bone_length(skel: Skeleton, a: int, b: int) -> float:
@@ -284,9 +347,12 @@ def _scale(skel: Skeleton, m: dict[str, int]) -> float:
     return tmpl / src
 
 
-def tpose_alignment(skel: Skeleton, mapping: dict[str, int], world: np.ndarray) -> np.ndarray:
+def tpose_alignment(skel: Skeleton, mapping: dict[str, int], world: np.ndarray,
+                    rolls: dict[str, float] | None = None) -> np.ndarray:
     """Global orientation of every source joint with the rig posed in the
-    template's T-pose, in the template world (see module docstring)."""
+    template's T-pose, in the template world (see module docstring).
+    ``rolls``: template joint -> angle (rad) by which that joint, and with it
+    everything below, is rolled about its template bone direction."""
     inv = {s: t for t, s in mapping.items()}
     mapped = set(mapping.values())
     g_rot = np.zeros((len(skel), 3, 3))
@@ -298,6 +364,8 @@ def tpose_alignment(skel: Skeleton, mapping: dict[str, int], world: np.ndarray) 
         t_name = inv.get(j)
         if t_name is not None:
             g = _aligned(skel, j, t_name, g, mapping, mapped, zero_pos)
+            if rolls and t_name in rolls:
+                g = _roll(_bone_axis(t_name), rolls[t_name]) @ g
         g_rot[j] = g
     return g_rot
 
@@ -325,6 +393,10 @@ def _aligned(skel, j, t_name, g, mapping, mapped, zero_pos) -> np.ndarray:
             left = g @ (vec(mapping[l_t]) - vec(mapping[r_t]))
             frame = rot.frame_from_two_vectors(up, left, primary_axis=1, secondary_axis=0)
             return frame.T @ g
+    if t_name.endswith("_wrist"):
+        palm = _palm_aligned(skel, j, t_name, g, mapping, vec)
+        if palm is not None:
+            return palm
     child_t = _template_child(t_name)
     if child_t is None:
         return g
@@ -341,6 +413,113 @@ def _aligned(skel, j, t_name, g, mapping, mapped, zero_pos) -> np.ndarray:
         return g
     target = _template_dir(t_name, child_t)
     return rot.rotation_between(g @ v, target) @ g
+
+
+def _palm_vectors(side: str, vec) -> tuple[np.ndarray, np.ndarray] | None:
+    """Wrist -> middle knuckle and the knuckle line index -> pinky (ring if no
+    pinky), from ``vec(name)``: None where the hand lacks those fingers."""
+    middle, index = vec(f"{side}_middle1"), vec(f"{side}_index1")
+    little = vec(f"{side}_pinky1")
+    little = vec(f"{side}_ring1") if little is None else little
+    if middle is None or index is None or little is None:
+        return None
+    return middle, index - little
+
+
+def _palm_aligned(skel, j, t_name, g, mapping, vec) -> np.ndarray | None:
+    side = t_name.split("_")[0]
+
+    def source_vec(name: str) -> np.ndarray | None:
+        s = mapping.get(name)
+        return vec(s) if s is not None and _is_below(skel, j, s) else None
+
+    def template_vec(name: str) -> np.ndarray:
+        return _TEMPLATE_REST_POS[TEMPLATE.index(name)] - _TEMPLATE_REST_POS[TEMPLATE.index(t_name)]
+
+    src, tmpl = _palm_vectors(side, source_vec), _palm_vectors(side, template_vec)
+    if src is None or min(np.linalg.norm(src[0]), np.linalg.norm(np.cross(*src))) < 1e-8:
+        return None
+    # The swing puts the middle finger on the template's; the palm says how far
+    # to roll about it.
+    swung = rot.rotation_between(g @ src[0], tmpl[0]) @ g
+    frame_s = rot.frame_from_two_vectors(swung @ src[0], swung @ src[1], primary_axis=0, secondary_axis=2)
+    frame_t = rot.frame_from_two_vectors(tmpl[0], tmpl[1], primary_axis=0, secondary_axis=2)
+    roll = rot.matrix_to_axis_angle(frame_t @ frame_s.T)
+    axis = tmpl[0] / np.linalg.norm(tmpl[0])
+    return _roll(axis, snap_roll(float(roll @ axis))) @ swung
+
+
+def snap_roll(angle: float) -> float:
+    """A roll (rad) within SNAP_DEG of a multiple of 90 degrees, as that multiple."""
+    k = round(angle / (np.pi / 2))
+    return k * np.pi / 2 if abs(angle - k * np.pi / 2) < np.radians(SNAP_DEG) else angle
+
+
+def _roll(axis: np.ndarray, angle: float) -> np.ndarray:
+    return rot.axis_angle_to_matrix(np.asarray(axis, dtype=np.float64) * angle)
+
+
+def _bone_axis(t_name: str) -> np.ndarray:
+    d = _template_dir(t_name, _template_child(t_name))
+    return d / np.linalg.norm(d)
+
+
+def _hinge_axis_template(hinge: str) -> np.ndarray:
+    """The template's flexion axis of an elbow or knee, in its upper joint's frame
+    (= world, in the T-pose): the upper bone crossed with where the lower bends."""
+    upper, _, toward = HINGES[hinge]
+    n = np.cross(_bone_axis(upper), toward)
+    return n / np.linalg.norm(n)
+
+
+def measure_hinge(source: Motion, mapping: dict[str, int], hinge: str) -> np.ndarray | None:
+    """A hinge's flexion axis in the rig's upper-limb frame, from the clip's
+    motion: the mean of (upper bone x lower bone), which points along the axis
+    whenever the limb bends one way. None when the clip cannot tell: too few
+    frames, the limb held (nearly) straight, or bends that do not share an axis."""
+    upper, lower, _ = HINGES[hinge]
+    if source.num_frames < 10 or any(t not in mapping for t in (upper, hinge, lower)):
+        return None
+    g, p = source.fk()
+    a, b, c = mapping[upper], mapping[hinge], mapping[lower]
+    g_t = rot.transpose(g[:, a])
+    u = np.einsum("tij,tj->ti", g_t, p[:, b] - p[:, a])
+    d = np.einsum("tij,tj->ti", g_t, p[:, c] - p[:, b])
+    u /= np.maximum(np.linalg.norm(u, axis=-1, keepdims=True), 1e-9)
+    d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
+    cross = np.cross(u, d)
+    mean = cross.mean(axis=0)
+    size = float(np.linalg.norm(mean))
+    # About 6 degrees of mean bend, 80% of it about one axis.
+    if size < 0.1 or size < 0.8 * float(np.linalg.norm(cross, axis=-1).mean()):
+        return None
+    return mean / size
+
+
+def limb_rolls(source: Motion, rig: RigMap, mapping: dict[str, int], world: np.ndarray) -> dict[str, float]:
+    """Roll (rad) per limb top joint that turns each hinge onto the template's
+    (module docstring); limbs whose hinge is neither stated nor measurable keep
+    their rest pose's roll."""
+    align = tpose_alignment(source.skeleton, mapping, world)
+    out: dict[str, float] = {}
+    for hinge, (upper, _, _) in HINGES.items():
+        n_src = rig.hinges.get(hinge)
+        n_src = measure_hinge(source, mapping, hinge) if n_src is None else np.asarray(n_src, dtype=np.float64)
+        if n_src is None or upper not in mapping:
+            continue
+        axis = _bone_axis(upper)
+        n = align[mapping[upper]] @ n_src
+        n -= (n @ axis) * axis
+        if np.linalg.norm(n) < 1e-6:
+            continue  # the stated hinge runs along the bone: says nothing about roll
+        ref = _hinge_axis_template(hinge)
+        angle = snap_roll(float(np.arctan2(np.cross(n, ref) @ axis, n @ ref)))
+        if angle == 0.0:
+            continue
+        top = next(t for t in _LIMB_TOP[hinge] if t in mapping and (t == upper or _is_below(
+            source.skeleton, mapping[t], mapping[upper])))
+        out[top] = angle
+    return out
 
 
 def _first_mapped(skel, j, mapping, names) -> int | None:
@@ -381,14 +560,16 @@ def build_retargeter(source: Motion, rig: RigMap | None = None, up_axis: np.ndar
     up = _up_axis(source, mapping) if up_axis is None else np.asarray(up_axis, dtype=np.float64)
     world = rot.rotation_between(up, np.array([0.0, 1.0, 0.0]))
     has_fingers = all(finger_joint_name(s, f, 1) in mapping for s in ("left", "right") for f in FINGERS)
+    rolls = limb_rolls(source, rig, mapping, world)
     return Retargeter(
         source=source.skeleton,
         rig=rig,
         mapping=mapping,
         world=world,
-        align=tpose_alignment(source.skeleton, mapping, world),
+        align=tpose_alignment(source.skeleton, mapping, world, rolls),
         scale=_scale(source.skeleton, mapping),
         has_fingers=has_fingers,
+        rolls=rolls,
     )
 
 
@@ -407,10 +588,26 @@ def to_template(source: Motion, rt: Retargeter) -> Motion:
             g_t[:, j] = rt.world @ g_src[:, s] @ rt.align[s].T
         else:
             g_t[:, j] = g_t[:, p] if p >= 0 else np.eye(3)
-    local = global_to_local(TEMPLATE.parents, g_t)
+    local = forearm_twist_to_wrist(global_to_local(TEMPLATE.parents, g_t))
     pos = np.broadcast_to(TEMPLATE.offsets, (T, len(TEMPLATE), 3)).copy()
     pos[:, 0] = (p_src[:, rt.mapping["pelvis"]] @ rt.world.T) * rt.scale
     return Motion(TEMPLATE, local, pos, source.fps)
+
+
+_ELBOWS = [(TEMPLATE.index(f"{s}_elbow"), TEMPLATE.index(f"{s}_wrist")) for s in ("left", "right")]
+
+
+def forearm_twist_to_wrist(local: np.ndarray) -> np.ndarray:
+    """(..., J, 3, 3) template local rotations with each elbow's twist about
+    the forearm moved into its wrist (module docstring); no global changes
+    but the forearm's own roll."""
+    out = local.copy()
+    for e, w in _ELBOWS:
+        b = TEMPLATE.offsets[w] / np.linalg.norm(TEMPLATE.offsets[w])
+        swing = rot.rotation_between(np.broadcast_to(b, local.shape[:-3] + (3,)), local[..., e, :, :] @ b)
+        out[..., e, :, :] = swing
+        out[..., w, :, :] = rot.transpose(swing) @ local[..., e, :, :] @ local[..., w, :, :]
+    return out
 
 
 def add_template_hands(data: BvhData, rt: Retargeter) -> tuple[BvhData, Retargeter]:
@@ -447,9 +644,10 @@ def add_template_hands(data: BvhData, rt: Retargeter) -> tuple[BvhData, Retarget
         rig=rt.rig,
         mapping=mapping,
         world=rt.world,
-        align=tpose_alignment(src.skeleton, mapping, rt.world),
+        align=tpose_alignment(src.skeleton, mapping, rt.world, rt.rolls),
         scale=rt.scale,
         has_fingers=True,
+        rolls=rt.rolls,
     )
     return out, rt2
 
@@ -489,15 +687,13 @@ def resample(motion: Motion, fps: float = TARGET_FPS) -> Motion:
     # relative as the same rate rather than dropping a frame to rounding.
     if abs(motion.fps - fps) < 1e-4 * fps or motion.num_frames < 2:
         return Motion(motion.skeleton, motion.rotations, motion.positions, fps)
+    from handprior_runtime.core.interpolation import interpolate
+
     duration = (motion.num_frames - 1) / motion.fps
     n_out = int(np.floor(duration * fps + 1e-6)) + 1
     t = np.arange(n_out) / fps * motion.fps
-    i0 = np.clip(np.floor(t).astype(int), 0, motion.num_frames - 2)
-    w = (t - i0)[:, None]
-    q = rot.matrix_to_quat(motion.rotations)
-    q_out = rot.quat_slerp(q[i0], q[i0 + 1], np.broadcast_to(w, q[i0].shape[:-1]))
-    pos = motion.positions[i0] * (1 - w[..., None]) + motion.positions[i0 + 1] * w[..., None]
-    return Motion(motion.skeleton, rot.quat_to_matrix(q_out), pos, fps)
+    R, pos = interpolate(t, motion.num_frames, motion.rotations, motion.positions)
+    return Motion(motion.skeleton, R, pos, fps)
 
 
 # --- convenience ---------------------------------------------------------------------

@@ -779,8 +779,11 @@ def _plan(body: _Body, content: str, style: _Style, rng: np.random.Generator) ->
     return plans
 
 
-def _side_hands(body: _Body, side: str, plan: _SidePlan, style: _Style, rng: np.random.Generator):
-    """Per-frame local rotations (T, 16, 3, 3) and curls (T, 5) of one hand."""
+def _side_hands(body: _Body, side: str, plan: _SidePlan, style: _Style, rng: np.random.Generator,
+                captured_wrist: np.ndarray | None = None):
+    """Per-frame local rotations (T, 16, 3, 3) and curls (T, 5) of one hand.
+    ``captured_wrist`` (T, 3, 3): the clip's own wrist rotations, kept as they
+    are and driving the fingers; None: the wrist is generated too."""
     T, fps = body.T, body.fps
     a = body.arms[side]
     k30 = fps / 30.0
@@ -847,7 +850,10 @@ def _side_hands(body: _Body, side: str, plan: _SidePlan, style: _Style, rng: np.
     wrist[:, flap_axis] += rng.uniform(10.0, 20.0) * amp * wave_env * (1.0 - arm_osc) * flap
 
     # Hand motion (with the wrist) drives the fingers.
-    R_wrist = ha.wrist_local_rotation(side, wrist[:, 0], wrist[:, 1], wrist[:, 2])
+    if captured_wrist is None:
+        R_wrist = ha.wrist_local_rotation(side, wrist[:, 0], wrist[:, 1], wrist[:, 2])
+    else:
+        R_wrist = captured_wrist
     R_hand = a.R_fa @ R_wrist
     om_h = _smooth(_angular_velocity(R_hand, fps), 1.0 * k30) * mir_axial
     al_h = _smooth(om_h, 1.5 * k30, order=1) * fps
@@ -882,20 +888,29 @@ def _side_hands(body: _Body, side: str, plan: _SidePlan, style: _Style, rng: np.
     lim = ha.LIMITS_DEG
     angles = _soft_clip(angles, lim[..., 0], lim[..., 1], np.minimum(6.0, (lim[..., 1] - lim[..., 0]) / 4.0))
     angles = ha.clamp_angles(angles)  # exact limits (a no-op after the soft clip, kept as the guarantee)
-    return ha.hand_rotations(side, angles), curl
+    R = ha.hand_rotations(side, angles)
+    if captured_wrist is not None:
+        R[:, 0] = captured_wrist  # what was captured is kept, limits or not
+    return R, curl
 
 
-def synthesize_hands(motion: Motion, *, content: str | None = None, style: str | None = None, seed: int = 0) -> tuple[Motion, list[HandSegment]]:
-    """Put SYNTHETIC hands on a body clip (see the module docstring).
+def synthesize_hands(motion: Motion, *, content: str | None = None, style: str | None = None, seed: int = 0,
+                     wrists: str = "captured") -> tuple[Motion, list[HandSegment]]:
+    """Put SYNTHETIC fingers on a body clip (see the module docstring).
 
     motion: on ``skeleton.TEMPLATE`` (62 joints), any fps (normally 30), body
-    joint rotations filled in; its hand joints (wrists, fingers) are ignored.
+    joint rotations filled in; its finger joints are ignored.
     content / style: optional Bandai-style labels ('wave-right-hand',
     'dataset-1_punch', 'angry', ...), used as priors only.
-    Returns a copy with the wrist local rotations (relative to the elbow) and
-    all finger local rotations set, and the segments it chose: per side they
-    cover every frame without overlap (a 'both' segment counts for each hand).
+    wrists: 'captured' keeps the clip's own wrist rotations (they drive the
+    fingers); 'synthetic' generates them too (the spring model), for bodies
+    whose wrists were not captured.
+    Returns a copy with the finger local rotations (and, if generated, the
+    wrists' relative to the elbow) set, and the segments it chose: per side
+    they cover every frame without overlap (a 'both' segment counts for each hand).
     """
+    if wrists not in ("captured", "synthetic"):
+        raise ValueError(f"wrists must be 'captured' or 'synthetic', got {wrists!r}")
     if motion.skeleton.names != TEMPLATE.names:
         raise ValueError("synthesize_hands expects a clip on skeleton.TEMPLATE; retarget it first")
     T = motion.num_frames
@@ -914,7 +929,8 @@ def synthesize_hands(motion: Motion, *, content: str | None = None, style: str |
     plans = _plan(body, content_key, style_p, rng_plan)
     curls = {}
     for side, rng in (("left", rng_l), ("right", rng_r)):
-        R16, curls[side] = _side_hands(body, side, plans[side], style_p, rng)
+        kept = motion.rotations[:, TEMPLATE.index(f"{side}_wrist")] if wrists == "captured" else None
+        R16, curls[side] = _side_hands(body, side, plans[side], style_p, rng, kept)
         out.rotations[:, TEMPLATE.indices(hand_rot_joints(side))] = R16
 
     segments: list[HandSegment] = []

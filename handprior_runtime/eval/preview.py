@@ -91,7 +91,7 @@ def draw_motions(
 
 def preview_clip(path: str | Path, out: str | Path, rig: str | None = None, seed: int = 0, num_frames: int = 6) -> Path:
     """Draw a BVH clip on the template with its hands (synthetic where the rig has no fingers)."""
-    from handprior_runtime.data.build import clip_labels
+    from handprior_runtime.data.labels import clip_labels
     from handprior_runtime.core.retarget import load_motion
     from handprior_runtime.core.skeleton import FINGER_JOINTS
 

@@ -180,7 +180,7 @@ def test_real_clip_within_limits_body_untouched_and_covered(wave_clip):
     out, segs = synthesize_hands(wave_clip, content="wave-right-hand", style="normal", seed=0)
     np.testing.assert_array_equal(wave_clip.rotations, before)  # input not modified
     assert out.rotations.shape == wave_clip.rotations.shape and out.fps == wave_clip.fps
-    body = [j for j in range(22) if not TEMPLATE.names[j].endswith("_wrist")]
+    body = list(range(22))  # the captured wrists included: only fingers are generated
     np.testing.assert_array_equal(out.rotations[:, body], wave_clip.rotations[:, body])
     np.testing.assert_array_equal(out.positions, wave_clip.positions)
     for side in SIDES:
@@ -287,8 +287,8 @@ def test_fingers_respond_to_wrist_acceleration():
     t = np.arange(T)
     theta = 40.0 * np.exp(-(((t - 50) / 4.0) ** 2))  # about the forearm's Z (toward the back of the hand)
     flick.rotations[:, ix("left_elbow")] = flick.rotations[:, ix("left_elbow")] @ _rz(theta)
-    a0, s0 = synthesize_hands(base, seed=5)
-    a1, s1 = synthesize_hands(flick, seed=5)
+    a0, s0 = synthesize_hands(base, seed=5, wrists="synthetic")
+    a1, s1 = synthesize_hands(flick, seed=5, wrists="synthetic")
     assert [(s.start, s.end, s.pose) for s in s0] == [(s.start, s.end, s.pose) for s in s1]
     d = _angles(a1, "left") - _angles(a0, "left")
     alpha = np.gradient(np.gradient(np.radians(theta))) * 30.0**2
