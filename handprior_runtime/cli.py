@@ -244,7 +244,8 @@ def build_parser() -> argparse.ArgumentParser:
     eo.add_argument("--model", default=None, help="checkpoint directory (default: the bundled model)")
     eo.set_defaults(func=_export_onnx)
 
-    for module in ("handprior_runtime.eval.evaluate", "handprior_server.cli", "handprior_client.cli"):
+    for module in ("handprior_runtime.eval.evaluate", "handprior_server.cli", "handprior_client.cli",
+                   "handprior_runtime.integrations.vmc"):
         try:
             register = __import__(module, fromlist=["register"]).register
         except ImportError as exc:
