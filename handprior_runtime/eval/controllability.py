@@ -27,7 +27,8 @@ from scipy.stats import spearmanr
 
 from handprior_runtime.data import attributes as attr
 from handprior_runtime.data.dataset import HandWindowDataset
-from handprior_runtime.engine.samplers import SamplerOptions, sample
+from handprior_runtime.engine.options import SessionOptions
+from handprior_runtime.engine.samplers import sample
 from handprior_runtime.model import adapters as ad
 
 DEFAULT_LEVELS = (0.1, 0.3, 0.5, 0.7, 0.9)
@@ -41,6 +42,14 @@ TEXT_PROMPTS: dict[str, str] = {
     "stands with both hands open, fingers spread": "open",
     "holds both hands flat, fingers together": "open",
 }
+
+
+def _spearman(x, y) -> float:
+    """Spearman's rho; NaN where either side is constant (no relation to rank, e.g. closed gates)."""
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    if np.ptp(x) == 0 or np.ptp(y) == 0:
+        return float("nan")
+    return float(spearmanr(x, y).statistic)
 
 
 @dataclass
@@ -80,7 +89,7 @@ def _test_windows(data_dir: str | Path, prior_config, num_windows: int) -> tuple
 
 
 @torch.no_grad()
-def _generate(prior, batch: dict, adapter, controls, opts: SamplerOptions, control_scale: float, seed: int) -> torch.Tensor:
+def _generate(prior, batch: dict, adapter, controls, opts: SessionOptions, control_scale: float, seed: int) -> torch.Tensor:
     """(B, L, 32, 6) hands sampled for the batch's bodies with the given per-row controls."""
     B = batch["body"].shape[0]
     dev = next(prior.parameters()).device
@@ -94,7 +103,7 @@ def _generate(prior, batch: dict, adapter, controls, opts: SamplerOptions, contr
 
 def attribute_controllability(prior, loaded_adapter: ad.LoadedAdapter, data_dir: str | Path,
                               attribute: str = "fist", levels=DEFAULT_LEVELS, num_windows: int = 32,
-                              opts: SamplerOptions = SamplerOptions(), control_scale: float = 1.0,
+                              opts: SessionOptions = SessionOptions(), control_scale: float = 1.0,
                               seed: int = 0) -> AttributeControllability:
     """Measured ``attribute`` of hands generated at each requested level (see the module docstring)."""
     cfg = loaded_adapter.config
@@ -122,7 +131,7 @@ def attribute_controllability(prior, loaded_adapter: ad.LoadedAdapter, data_dir:
     return AttributeControllability(
         attribute=attribute, levels=[float(v) for v in levels], measured_mean=means,
         measured_std=[float(m.std()) for m in per_level], prior_mean=float(base.mean()),
-        spearman_levels=float(spearmanr(levels, means).statistic), spearman_samples=float(spearmanr(xs, ys).statistic),
+        spearman_levels=_spearman(levels, means), spearman_samples=_spearman(xs, ys),
         windows=B, settings={"sampler": asdict(opts), "control_scale": control_scale, "seed": seed},
     )
 
@@ -152,7 +161,7 @@ def plot_attribute_controllability(result: AttributeControllability, path: str |
 
 def text_controllability(prior, loaded_adapter: ad.LoadedAdapter, data_dir: str | Path,
                          prompts: dict[str, str] | None = None, num_windows: int = 32,
-                         opts: SamplerOptions = SamplerOptions(), control_scale: float = 1.0,
+                         opts: SessionOptions = SessionOptions(), control_scale: float = 1.0,
                          seed: int = 0) -> TextControllability:
     """Match rate of the prompts' hand behaviour, adapter against the prior alone."""
     from handprior_runtime.model import text_encoder

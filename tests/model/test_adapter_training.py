@@ -1,0 +1,81 @@
+"""Adapter training: the prior stays frozen, the adapter learns, resume follows the same path."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from handprior_runtime.data.dataset import make_synthetic_dataset
+from handprior_runtime.model import adapters as ad
+from handprior_runtime.model import text_encoder
+from handprior_runtime.model.adapter_training import (
+    AdapterTrainConfig, prior_fingerprint, register_adapter, train_adapter)
+from handprior_runtime.model.checkpoint import load_checkpoint
+
+CFG = AdapterTrainConfig(steps=6, batch_size=4, fraction=1.0, clusters=2, log_every=2, ckpt_every=3, lr=1e-2)
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    d = make_synthetic_dataset(tmp_path_factory.mktemp("data") / "d", num_frames=300, seed=0)
+    clips = [
+        {"name": f"clip{i}", "start": i * 100, "length": 100, "split": "train", "mirrored": False, "hands": "synthetic",
+         "content": "wave-right-hand", "style": "happy",
+         "segments": [{"start": 0, "end": 100, "side": "both", "pose": p, "gesture": "wave",
+                       "caption": f"waves both hands with {p}", "tightness": 0.5}]}
+        for i, p in enumerate(["a clenched fist", "the fingers spread open", "relaxed fingers"])
+    ]
+    (d / "clips.json").write_text(json.dumps(clips))
+    return d
+
+
+def test_prior_is_frozen_and_adapter_learns(tiny_checkpoint, data_dir, tmp_path, one_thread):
+    before = (tiny_checkpoint / "model.safetensors").read_bytes()
+    fp = prior_fingerprint(load_checkpoint(tiny_checkpoint).model)
+    res = train_adapter(tiny_checkpoint, data_dir, "attribute", tmp_path / "run", CFG, progress=False)
+    assert (tiny_checkpoint / "model.safetensors").read_bytes() == before
+    loaded = load_checkpoint(tiny_checkpoint)
+    assert prior_fingerprint(loaded.model) == fp
+    a = ad.load_adapter(res.adapter_dir, loaded.meta["checksum"])
+    assert a.config.layers == (0, 1)  # tiny prior: 2 layers, the last two
+    assert (a.adapter.gamma.abs() > 0).all()  # the gates opened
+    assert set(a.calibration) == {"fist", "spread"}
+    assert (tmp_path / "run" / "loss_curve.png").stat().st_size > 1000
+    log = [json.loads(l) for l in (tmp_path / "run" / "train_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [2, 4, 6]
+    with pytest.raises(FileExistsError, match="already holds"):
+        train_adapter(tiny_checkpoint, data_dir, "attribute", tmp_path / "run", CFG, progress=False)
+
+
+def test_resume_reproduces_the_uninterrupted_run(tiny_checkpoint, data_dir, tmp_path, one_thread):
+    full = train_adapter(tiny_checkpoint, data_dir, "attribute", tmp_path / "full", CFG, progress=False)
+    part = train_adapter(tiny_checkpoint, data_dir, "attribute", tmp_path / "part", CFG, stop_at=3, progress=False)
+    assert part.step == 3
+    resumed = train_adapter(tiny_checkpoint, data_dir, "attribute", tmp_path / "part", None, resume=True, progress=False)
+    assert resumed.step == 6
+    a = load_file(str(full.adapter_dir / ad.WEIGHTS_FILE))
+    b = load_file(str(resumed.adapter_dir / ad.WEIGHTS_FILE))
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-6)
+
+
+@pytest.mark.skipif(not text_encoder.available(), reason="the text extra (handprior[text]) is not installed")
+def test_text_adapter_trains_on_captions(tiny_checkpoint, data_dir, tmp_path, one_thread):
+    res = train_adapter(tiny_checkpoint, data_dir, "text", tmp_path / "text", CFG, progress=False)
+    a = ad.load_adapter(res.adapter_dir, load_checkpoint(tiny_checkpoint).meta["checksum"])
+    assert a.config.kind == "text" and a.config.layers == (0, 1) and a.meta["captions"] == 3
+
+
+def test_cli_parser_and_readable_errors(tiny_checkpoint, tmp_path, capsys):
+    parser = argparse.ArgumentParser()
+    register_adapter(parser.add_subparsers())
+    args = parser.parse_args(["adapter", "--prior", str(tiny_checkpoint), "--data", str(tmp_path / "none"),
+                              "--control", "attribute", "--out", str(tmp_path / "o"), "--steps", "3"])
+    assert args.steps == 3
+    assert args.func(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("handprior train adapter: error:") and "\n" not in err
