@@ -29,6 +29,11 @@ roll wherever the rest pose cannot:
   down, is rolled so its hinge is the template's.
 - a hand with fingers: its palm (wrist -> middle knuckle, and the knuckle line
   index -> pinky) gives the wrist its full frame.
+- the spine faces where the pelvis faces: each spine, neck and head joint is
+  rolled so that the axis of it which points forward while the character
+  stands (stated by the rig map, or measured against the pelvis' heading over
+  the clip) is the template's forward. Bandai-Namco's Spine, Chest, Neck and
+  Head face their +Y and its Hips its +Z, which a zero pose cannot show.
 
 A measured roll within 20 degrees of a multiple of 90 is taken as that multiple:
 rigs differ from the template by axis conventions, and what is left over is
@@ -92,20 +97,28 @@ HINGES: dict[str, tuple[str, str, np.ndarray]] = {
 _LIMB_TOP = {"left_elbow": ("left_collar", "left_shoulder"), "right_elbow": ("right_collar", "right_shoulder"),
              "left_knee": ("left_hip",), "right_knee": ("right_hip",)}
 SNAP_DEG = 20.0  # a measured roll this close to a multiple of 90 degrees is that multiple
+SPINE = ("spine1", "spine2", "spine3", "neck", "head")  # rolled to face where the pelvis faces
 
 
 @dataclass(frozen=True)
 class RigMap:
     """Template joint name -> candidate joint names on the source rig (first found wins).
 
-    ``hinges``: for rigs whose rest pose is no T-pose, the flexion axis of an
-    elbow or knee (template joint name) in the rig's upper arm (thigh) frame,
-    pointing so that flexion is a positive rotation about it. Left out, it is
-    measured from the clip's motion."""
+    For rigs whose rest pose is no T-pose (module docstring), and so that
+    streams without frames need not measure them:
+
+    ``hinges``: the flexion axis of an elbow or knee (template joint name) in
+    the rig's upper arm (thigh) frame, pointing so that flexion is a positive
+    rotation about it.
+    ``facing``: the axis of a spine, neck or head joint's own frame that points
+    forward while the character stands.
+
+    What is left out is measured from the clip's motion."""
 
     name: str
     joints: dict[str, tuple[str, ...]]
     hinges: dict[str, tuple[float, float, float]] = field(default_factory=dict)
+    facing: dict[str, tuple[float, float, float]] = field(default_factory=dict)
 
     @classmethod
     def from_json(cls, path: str | Path) -> "RigMap":
@@ -118,7 +131,7 @@ class RigMap:
     @classmethod
     def from_mapping(cls, raw: dict, name: str = "custom") -> "RigMap":
         joints = raw.get("joints", raw) if isinstance(raw, dict) else None
-        hinges = raw.get("hinges", {}) if isinstance(raw, dict) and "joints" in raw else {}
+        hints = {k: raw.get(k, {}) for k in ("hinges", "facing")} if isinstance(raw, dict) and "joints" in raw else {}
         if not isinstance(joints, dict) or not joints:
             raise RetargetError(f"rig map {name!r}: expected an object of template joint -> rig joint name(s)")
         out: dict[str, tuple[str, ...]] = {}
@@ -129,17 +142,21 @@ class RigMap:
             if not names or not all(isinstance(n, str) for n in names):
                 raise RetargetError(f"rig map {name!r}: joint {t!r} must map to a name or a list of names")
             out[t] = names
-        if not isinstance(hinges, dict):
-            raise RetargetError(f"rig map {name!r}: 'hinges' must be an object of hinge joint -> [x, y, z]")
-        axes: dict[str, tuple[float, float, float]] = {}
-        for t, v in hinges.items():
-            a = np.asarray(v, dtype=np.float64) if isinstance(v, (list, tuple)) else np.zeros(0)
-            if t not in HINGES or a.shape != (3,) or not np.isfinite(a).all() or np.linalg.norm(a) < 1e-6:
-                raise RetargetError(
-                    f"rig map {name!r}: hinge {t!r} must be one of {', '.join(HINGES)} with a non-zero [x, y, z] axis"
-                )
-            axes[t] = tuple(float(x) for x in a / np.linalg.norm(a))
-        return cls(name, out, axes)
+        axes = {k: _axes(name, k, hints.get(k, {}), valid) for k, valid in (("hinges", HINGES), ("facing", SPINE))}
+        return cls(name, out, axes["hinges"], axes["facing"])
+
+
+def _axes(name: str, key: str, raw: object, valid) -> dict[str, tuple[float, float, float]]:
+    if not isinstance(raw, dict):
+        raise RetargetError(f"rig map {name!r}: {key!r} must be an object of template joint -> [x, y, z]")
+    out = {}
+    for t, v in raw.items():
+        a = np.asarray(v, dtype=np.float64) if isinstance(v, (list, tuple)) else np.zeros(0)
+        if t not in valid or a.shape != (3,) or not np.isfinite(a).all() or np.linalg.norm(a) < 1e-6:
+            raise RetargetError(f"rig map {name!r}: {key} {t!r} must be one of {', '.join(valid)} "
+                                "with a non-zero [x, y, z] axis")
+        out[t] = tuple(float(x) for x in a / np.linalg.norm(a))
+    return out
 
 
 def _sided(left: dict[str, tuple[str, ...]], l_tag: str, r_tag: str) -> dict[str, tuple[str, ...]]:
@@ -175,9 +192,11 @@ PRESETS: dict[str, RigMap] = {
             **_template_finger_names("left"), **_template_finger_names("right"),
         },
         # Measured on the whole dataset: every elbow bends about its upper arm's
-        # -Y and every knee about its thigh's +Y, within 0.2 degrees.
+        # -Y and every knee about its thigh's +Y, within 0.2 degrees; Spine,
+        # Chest, Neck and Head face their +Y (the Hips their +Z).
         hinges={"left_elbow": (0.0, -1.0, 0.0), "right_elbow": (0.0, -1.0, 0.0),
                 "left_knee": (0.0, 1.0, 0.0), "right_knee": (0.0, 1.0, 0.0)},
+        facing={t: (0.0, 1.0, 0.0) for t in ("spine1", "spine3", "neck", "head")},
     ),
     # Mixamo ("mixamorig:" prefix optional): fingers LeftHandIndex1..4 (4 = tip).
     "mixamo": RigMap(
@@ -460,7 +479,13 @@ def _roll(axis: np.ndarray, angle: float) -> np.ndarray:
 
 
 def _bone_axis(t_name: str) -> np.ndarray:
-    d = _template_dir(t_name, _template_child(t_name))
+    """A template joint's bone direction in the T-pose: toward its child, or for
+    an end joint (the head) on from its parent."""
+    child = _template_child(t_name)
+    if child is None:
+        d = -_template_dir(t_name, TEMPLATE.names[TEMPLATE.parents[TEMPLATE.index(t_name)]])
+    else:
+        d = _template_dir(t_name, child)
     return d / np.linalg.norm(d)
 
 
@@ -472,15 +497,18 @@ def _hinge_axis_template(hinge: str) -> np.ndarray:
     return n / np.linalg.norm(n)
 
 
-def measure_hinge(source: Motion, mapping: dict[str, int], hinge: str) -> np.ndarray | None:
+MIN_MEASURE_FRAMES = 10  # fewer frames say nothing about how a rig moves
+
+
+def measure_hinge(g: np.ndarray, p: np.ndarray, mapping: dict[str, int], hinge: str) -> np.ndarray | None:
     """A hinge's flexion axis in the rig's upper-limb frame, from the clip's
-    motion: the mean of (upper bone x lower bone), which points along the axis
-    whenever the limb bends one way. None when the clip cannot tell: too few
-    frames, the limb held (nearly) straight, or bends that do not share an axis."""
+    global rotations ``g`` and positions ``p`` (source FK): the mean of (upper
+    bone x lower bone), which points along the axis whenever the limb bends one
+    way. None when the clip cannot tell: the limb held (nearly) straight, or
+    bends that do not share an axis."""
     upper, lower, _ = HINGES[hinge]
-    if source.num_frames < 10 or any(t not in mapping for t in (upper, hinge, lower)):
+    if any(t not in mapping for t in (upper, hinge, lower)):
         return None
-    g, p = source.fk()
     a, b, c = mapping[upper], mapping[hinge], mapping[lower]
     g_t = rot.transpose(g[:, a])
     u = np.einsum("tij,tj->ti", g_t, p[:, b] - p[:, a])
@@ -496,30 +524,73 @@ def measure_hinge(source: Motion, mapping: dict[str, int], hinge: str) -> np.nda
     return mean / size
 
 
-def limb_rolls(source: Motion, rig: RigMap, mapping: dict[str, int], world: np.ndarray) -> dict[str, float]:
-    """Roll (rad) per limb top joint that turns each hinge onto the template's
-    (module docstring); limbs whose hinge is neither stated nor measurable keep
-    their rest pose's roll."""
+def rest_rolls(source: Motion, rig: RigMap, mapping: dict[str, int], world: np.ndarray) -> dict[str, float]:
+    """Roll (rad) per template joint, about its bone, that the rest pose leaves
+    out (module docstring): each limb's from its hinge, applied at the limb's
+    top (collar or hip), and each spine joint's from where it faces. What the
+    rig map does not state is measured from ``source``'s frames; a roll that
+    is neither stated nor measurable stays the rest pose's."""
+    rolls: dict[str, float] = {}
     align = tpose_alignment(source.skeleton, mapping, world)
-    out: dict[str, float] = {}
+    g, p = source.fk() if source.num_frames >= MIN_MEASURE_FRAMES else (None, None)
     for hinge, (upper, _, _) in HINGES.items():
         n_src = rig.hinges.get(hinge)
-        n_src = measure_hinge(source, mapping, hinge) if n_src is None else np.asarray(n_src, dtype=np.float64)
+        if n_src is None:
+            n_src = None if g is None else measure_hinge(g, p, mapping, hinge)
         if n_src is None or upper not in mapping:
             continue
-        axis = _bone_axis(upper)
-        n = align[mapping[upper]] @ n_src
-        n -= (n @ axis) * axis
-        if np.linalg.norm(n) < 1e-6:
-            continue  # the stated hinge runs along the bone: says nothing about roll
-        ref = _hinge_axis_template(hinge)
-        angle = snap_roll(float(np.arctan2(np.cross(n, ref) @ axis, n @ ref)))
-        if angle == 0.0:
+        angle = _roll_onto(align[mapping[upper]] @ n_src, _hinge_axis_template(hinge), _bone_axis(upper))
+        if angle:
+            top = next(t for t in _LIMB_TOP[hinge] if t in mapping and (t == upper or _is_below(
+                source.skeleton, mapping[t], mapping[upper])))
+            rolls[top] = angle
+    for t in SPINE:  # top down: each sees the rolls above it
+        if t not in mapping or t == "spine3" and t not in rig.facing and _is_two_vector(source.skeleton, t, mapping):
             continue
-        top = next(t for t in _LIMB_TOP[hinge] if t in mapping and (t == upper or _is_below(
-            source.skeleton, mapping[t], mapping[upper])))
-        out[top] = angle
-    return out
+        align = tpose_alignment(source.skeleton, mapping, world, rolls)
+        stated = rig.facing.get(t)
+        if stated is not None:
+            forward = np.asarray(stated)
+        else:
+            forward = None if g is None else measure_facing(g, mapping, world, align, t)
+        if forward is None:
+            continue
+        angle = _roll_onto(align[mapping[t]] @ forward, _FORWARD, _bone_axis(t))
+        # Measured, only a rig convention counts (a multiple of 90 degrees): a
+        # smaller twist is how the clip stands.
+        if angle and (stated is not None or np.isclose(angle, round(angle / (np.pi / 2)) * np.pi / 2)):
+            rolls[t] = rolls.get(t, 0.0) + angle
+    return rolls
+
+
+def _roll_onto(v: np.ndarray, ref: np.ndarray, axis: np.ndarray) -> float:
+    """The roll about ``axis`` taking ``v`` onto ``ref`` (both projected off the
+    axis), snapped (:func:`snap_roll`); 0 where ``v`` runs along the axis."""
+    v = v - (v @ axis) * axis
+    if np.linalg.norm(v) < 1e-6:
+        return 0.0
+    return snap_roll(float(np.arctan2(np.cross(v, ref) @ axis, v @ ref)))
+
+
+def _is_two_vector(skel: Skeleton, t: str, mapping: dict[str, int]) -> bool:
+    # The chest's own frame comes from its neck and collars (see _aligned).
+    return all(k in mapping for k in ("left_collar", "right_collar")) and _first_mapped(
+        skel, mapping[t], mapping, ("neck", "head")) is not None
+
+
+def measure_facing(g: np.ndarray, mapping: dict[str, int], world: np.ndarray, align: np.ndarray,
+                   t: str) -> np.ndarray | None:
+    """The axis of the source joint mapped to ``t`` that points where the pelvis
+    faces, averaged over the clip's global rotations ``g`` (in that joint's
+    frame): None when the joint does not face one way."""
+    if "pelvis" not in mapping:
+        return None
+    from handprior_runtime.core.features import facing_rotation  # features builds on this module's output
+
+    pelvis = world @ g[:, mapping["pelvis"]] @ align[mapping["pelvis"]].T
+    forward = facing_rotation(pelvis)[:, :, 2] @ world  # the source world's forward, per frame
+    local = np.einsum("tji,tj->ti", g[:, mapping[t]], forward).mean(axis=0)
+    return local / np.linalg.norm(local) if np.linalg.norm(local) > 0.5 else None
 
 
 def _first_mapped(skel, j, mapping, names) -> int | None:
@@ -560,7 +631,7 @@ def build_retargeter(source: Motion, rig: RigMap | None = None, up_axis: np.ndar
     up = _up_axis(source, mapping) if up_axis is None else np.asarray(up_axis, dtype=np.float64)
     world = rot.rotation_between(up, np.array([0.0, 1.0, 0.0]))
     has_fingers = all(finger_joint_name(s, f, 1) in mapping for s in ("left", "right") for f in FINGERS)
-    rolls = limb_rolls(source, rig, mapping, world)
+    rolls = rest_rolls(source, rig, mapping, world)
     return Retargeter(
         source=source.skeleton,
         rig=rig,
