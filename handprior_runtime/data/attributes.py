@@ -12,10 +12,10 @@ the adapter's training windows and MEASURE controllability of generated hands.
 - finger spread: the mean angle (degrees) between the proximal segments of
   adjacent fingers (index-middle, middle-ring, ring-pinky).
 
-Raw values are mapped to [0, 1] by an :class:`AttributeCalibration`: the
-empirical CDF of the raw value over the training windows (a quantile table), so
-``fist=0.8`` means "tighter than 80% of the training hands", and K equal-width
-levels of the calibrated value are K equally populated classes.
+Raw values are mapped to [0, 1] by an :class:`AttributeCalibration`, linear
+between the 1st and 99th percentiles of the training windows, so ``fist=0.8``
+means four fifths of the way from the data's most open hands to its tightest
+fists; the K levels are K equal-width bins of that value.
 
 Hand states are (..., 32, 6) or (..., 192) r6d (``skeleton.HAND_JOINTS`` order).
 Finger geometry does not depend on where the wrist is, so FK runs from a wrist
@@ -24,6 +24,7 @@ at the origin and needs no body.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,7 +36,7 @@ from handprior_runtime.model.losses import hand_joint_positions
 ATTRIBUTES = ("fist", "spread")
 SIDES = sk.SIDES  # ("left", "right")
 DEFAULT_LEVELS = 5
-QUANTILES = 101  # entries of a calibration's quantile table
+PERCENTILE_LOW, PERCENTILE_HIGH = 1.0, 99.0  # the calibration's 0 and 1 (robust to outliers)
 
 # Positions within the 21 per-hand FK joints (losses.hand_joint_positions order:
 # wrist, thumb1..3, index1..3, middle1..3, ring1..3, pinky1..3, 5 tips).
@@ -111,17 +112,23 @@ def window_attribute(name: str, hands) -> torch.Tensor:
 
 @dataclass(frozen=True)
 class AttributeCalibration:
-    """Raw value -> [0, 1] through the empirical CDF of the training windows."""
+    """Raw value -> [0, 1], linear between the training windows' 1st and 99th percentiles.
+
+    Linear in the raw value (not its CDF), so equal steps of the level are equal
+    steps of the geometry: 0 the most open hands of the data, 1 its tightest fists,
+    0.8 four fifths of the way (most windows hold open or relaxed hands, so a CDF
+    would crowd the open poses, indistinguishable in shape, into most of [0, 1]).
+    """
 
     name: str
-    quantiles: tuple[float, ...]  # ascending raw values at probabilities linspace(0, 1, len)
+    low: float  # raw value mapped to 0
+    high: float  # raw value mapped to 1
 
     def __post_init__(self) -> None:
-        q = np.asarray(self.quantiles, dtype=np.float64)
         if self.name not in ATTRIBUTES:
             raise ValueError(f"unknown attribute {self.name!r}; known: {', '.join(ATTRIBUTES)}")
-        if q.ndim != 1 or q.size < 2 or not np.isfinite(q).all() or (np.diff(q) < 0).any():
-            raise ValueError(f"calibration of {self.name!r}: quantiles must be >= 2 finite ascending values")
+        if not (math.isfinite(self.low) and math.isfinite(self.high) and self.high > self.low):
+            raise ValueError(f"calibration of {self.name!r}: need finite low < high, got {self.low}, {self.high}")
 
     @classmethod
     def fit(cls, name: str, raw_values) -> "AttributeCalibration":
@@ -129,24 +136,23 @@ class AttributeCalibration:
         v = v[np.isfinite(v)]
         if v.size < 2:
             raise ValueError(f"calibration of {name!r} needs at least 2 finite values, got {v.size}")
-        q = np.quantile(v, np.linspace(0.0, 1.0, QUANTILES))
-        return cls(name, tuple(float(x) for x in np.maximum.accumulate(q)))
+        lo, hi = np.percentile(v, [PERCENTILE_LOW, PERCENTILE_HIGH])
+        if hi <= lo:
+            raise ValueError(f"calibration of {name!r}: the values do not vary ({lo})")
+        return cls(name, float(lo), float(hi))
 
     def __call__(self, raw):
         """Calibrated value in [0, 1] (numpy in, numpy out; torch in, torch out)."""
-        q = np.asarray(self.quantiles)
-        p = np.linspace(0.0, 1.0, q.size)
         if isinstance(raw, torch.Tensor):
-            out = np.interp(raw.detach().cpu().double().numpy(), q, p)
-            return torch.as_tensor(out, dtype=raw.dtype, device=raw.device)
-        return np.interp(np.asarray(raw, dtype=np.float64), q, p)
+            return ((raw - self.low) / (self.high - self.low)).clamp(0.0, 1.0)
+        return np.clip((np.asarray(raw, dtype=np.float64) - self.low) / (self.high - self.low), 0.0, 1.0)
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "quantiles": list(self.quantiles)}
+        return {"name": self.name, "low": self.low, "high": self.high}
 
     @classmethod
     def from_dict(cls, d: dict) -> "AttributeCalibration":
-        return cls(str(d["name"]), tuple(float(x) for x in d["quantiles"]))
+        return cls(str(d["name"]), float(d["low"]), float(d["high"]))
 
 
 def level_of(value, levels: int):

@@ -11,8 +11,10 @@
   adapter against the prior alone on the same bodies and noise.
 
 Sampling is the reference sampler (engine/samplers.py ``sample``) over the
-denoiser of :func:`handprior_runtime.model.adapters.adapted_denoiser`; one
-window per test body, conditioned on its ground-truth history.
+denoiser of :func:`handprior_runtime.model.adapters.adapted_denoiser`. Each
+test body streams ``rollout`` consecutive windows, the first from its ground-truth
+history, each next one from the hands generated before it (as the runtime does),
+and what is measured are the frames after the first window.
 """
 
 from __future__ import annotations
@@ -80,43 +82,63 @@ class TextControllability:
         return asdict(self)
 
 
-def _test_windows(data_dir: str | Path, prior_config, num_windows: int) -> tuple[HandWindowDataset, dict]:
+def _test_windows(data_dir: str | Path, prior_config, num_windows: int, rollout: int = 1) -> tuple[HandWindowDataset, list[dict]]:
+    """Up to ``num_windows`` test bodies, each ``rollout`` consecutive windows of one clip:
+    a list of ``rollout`` batches (window k of every body)."""
     ds = HandWindowDataset(data_dir, "test", prior_config.history_frames, prior_config.window_frames)
     if len(ds) == 0:
         raise ValueError(f"{data_dir}: the test split has no windows")
-    idx = np.unique(np.linspace(0, len(ds) - 1, min(num_windows, len(ds))).round().astype(np.int64))
-    return ds, ds.get_batch(idx)
+    # Window k of a body starts k * L frames later; windows never cross a clip, so
+    # every one of them being a test window keeps the body inside one clip.
+    pos = {int(s): i for i, s in enumerate(ds.starts)}
+    ok = [i for i, s in enumerate(ds.starts) if all(int(s) + k * ds.L in pos for k in range(rollout))]
+    if not ok:
+        raise ValueError(f"{data_dir}: no test clip is long enough for {rollout} consecutive windows")
+    pick = np.asarray(ok)[np.unique(np.linspace(0, len(ok) - 1, min(num_windows, len(ok))).round().astype(np.int64))]
+    return ds, [ds.get_batch([pos[int(ds.starts[i]) + k * ds.L] for i in pick]) for k in range(rollout)]
 
 
 @torch.no_grad()
-def _generate(prior, batch: dict, adapter, controls, opts: SessionOptions, control_scale: float, seed: int) -> torch.Tensor:
-    """(B, L, 32, 6) hands sampled for the batch's bodies with the given per-row controls."""
-    B = batch["body"].shape[0]
+def _generate(prior, batches: list[dict], adapter, controls, opts: SessionOptions, control_scale: float,
+              seed: int) -> torch.Tensor:
+    """(B, W * L, 32, 6) hands sampled autoregressively over W consecutive windows, as the
+    runtime streams them: window 0 from the ground-truth history, each next one from the
+    last P generated frames, every window with the given per-row controls."""
+    B = batches[0]["body"].shape[0]
     dev = next(prior.parameters()).device
-    cond = prior.encode_condition(batch["body"].to(dev), batch["history"].reshape(B, prior.P, -1).to(dev))
-    null = prior.null_condition(B, dev)
-    fn = ad.adapted_denoiser(prior, cond, null, adapter, controls, opts.guidance, control_scale)
     g = torch.Generator().manual_seed(seed)
-    x_T = torch.randn(B, prior.L, prior.config.hand_dim, generator=g).to(dev)
-    return sample(fn, x_T, opts, g).reshape(B, prior.L, -1, 6).cpu()
+    null = prior.null_condition(B, dev)
+    history = batches[0]["history"].reshape(B, prior.P, -1).to(dev)
+    out = []
+    for batch in batches:
+        cond = prior.encode_condition(batch["body"].to(dev), history)
+        fn = ad.adapted_denoiser(prior, cond, null, adapter, controls, opts.guidance, control_scale)
+        x_T = torch.randn(B, prior.L, prior.config.hand_dim, generator=g).to(dev)
+        x = sample(fn, x_T, opts, g)
+        history = x[:, -prior.P :]
+        out.append(x.reshape(B, prior.L, -1, 6).cpu())
+    return torch.cat(out, 1)
 
 
 def attribute_controllability(prior, loaded_adapter: ad.LoadedAdapter, data_dir: str | Path,
                               attribute: str = "fist", levels=DEFAULT_LEVELS, num_windows: int = 32,
                               opts: SessionOptions = SessionOptions(), control_scale: float = 1.0,
-                              seed: int = 0) -> AttributeControllability:
-    """Measured ``attribute`` of hands generated at each requested level (see the module docstring)."""
+                              seed: int = 0, rollout: int = 3) -> AttributeControllability:
+    """Measured ``attribute`` of hands generated at each requested level (see the module docstring),
+    over ``rollout`` streamed windows per test body (all measured frames after the first window
+    when rollout > 1: the first still continues the ground-truth history)."""
     cfg = loaded_adapter.config
     if cfg.kind != "attribute":
         raise ValueError("attribute controllability needs an attribute adapter")
     if attribute not in loaded_adapter.calibration:
         raise ValueError(f"the adapter carries no calibration for {attribute!r}")
     calib = loaded_adapter.calibration[attribute]
-    _, batch = _test_windows(data_dir, prior.config, num_windows)
-    B = batch["body"].shape[0]
+    _, batch = _test_windows(data_dir, prior.config, num_windows, rollout)
+    B = batch[0]["body"].shape[0]
+    skip = prior.L if rollout > 1 else 0
 
     def measure(hands: torch.Tensor) -> np.ndarray:
-        return calib(attr.window_attribute(attribute, hands).numpy()).mean(-1)  # (B,) both hands averaged
+        return calib(attr.window_attribute(attribute, hands[:, skip:]).numpy()).mean(-1)  # (B,) both hands
 
     base = measure(_generate(prior, batch, None, None, opts, control_scale, seed))
     per_level, xs, ys = [], [], []
@@ -132,7 +154,7 @@ def attribute_controllability(prior, loaded_adapter: ad.LoadedAdapter, data_dir:
         attribute=attribute, levels=[float(v) for v in levels], measured_mean=means,
         measured_std=[float(m.std()) for m in per_level], prior_mean=float(base.mean()),
         spearman_levels=_spearman(levels, means), spearman_samples=_spearman(xs, ys),
-        windows=B, settings={"sampler": asdict(opts), "control_scale": control_scale, "seed": seed},
+        windows=B, settings={"sampler": asdict(opts), "control_scale": control_scale, "seed": seed, "rollout": rollout},
     )
 
 
@@ -162,21 +184,22 @@ def plot_attribute_controllability(result: AttributeControllability, path: str |
 def text_controllability(prior, loaded_adapter: ad.LoadedAdapter, data_dir: str | Path,
                          prompts: dict[str, str] | None = None, num_windows: int = 32,
                          opts: SessionOptions = SessionOptions(), control_scale: float = 1.0,
-                         seed: int = 0) -> TextControllability:
+                         seed: int = 0, rollout: int = 3) -> TextControllability:
     """Match rate of the prompts' hand behaviour, adapter against the prior alone."""
     from handprior_runtime.model import text_encoder
 
     if loaded_adapter.config.kind != "text":
         raise ValueError("text controllability needs a text adapter")
     prompts = prompts or TEXT_PROMPTS
-    ds, batch = _test_windows(data_dir, prior.config, num_windows)
-    B = batch["body"].shape[0]
+    ds, batch = _test_windows(data_dir, prior.config, num_windows, rollout)
+    B = batch[0]["body"].shape[0]
+    skip = prior.L if rollout > 1 else 0
     # The measuring stick: the fist-tightness CDF of the test split's own hands.
     gt = ds.get_batch(np.arange(0, len(ds), max(1, len(ds) // 1000)))["hands"]
     calib = attr.AttributeCalibration.fit("fist", attr.window_attribute("fist", gt).numpy())
 
     def matches(hands: torch.Tensor, expect: str) -> np.ndarray:
-        m = calib(attr.window_attribute("fist", hands).numpy()).mean(-1)
+        m = calib(attr.window_attribute("fist", hands[:, skip:]).numpy()).mean(-1)
         return m >= 0.5 if expect == "clenched" else m < 0.5
 
     base = _generate(prior, batch, None, None, opts, control_scale, seed)
@@ -190,7 +213,7 @@ def text_controllability(prior, loaded_adapter: ad.LoadedAdapter, data_dir: str 
         a_all.append(a)
         p_all.append(p)
     return TextControllability(rows, float(np.concatenate(a_all).mean()), float(np.concatenate(p_all).mean()), B,
-                               {"sampler": asdict(opts), "control_scale": control_scale, "seed": seed})
+                               {"sampler": asdict(opts), "control_scale": control_scale, "seed": seed, "rollout": rollout})
 
 
 def write_report(result, path: str | Path) -> None:

@@ -52,13 +52,16 @@ def test_calibration_is_monotone_and_bounded():
     y = c(x)
     assert (np.diff(y) >= 0).all() and y.min() == 0.0 and y.max() == 1.0
     assert c(0.3) == pytest.approx(0.5, abs=0.05)
+    assert c(0.15) == pytest.approx(0.25, abs=0.05)  # linear in the raw value
     assert attr.AttributeCalibration.from_dict(c.to_dict()) == c
     t = c(torch.tensor([0.3]))
     assert isinstance(t, torch.Tensor)
     with pytest.raises(ValueError, match="unknown attribute"):
-        attr.AttributeCalibration("grip", (0.0, 1.0))
-    with pytest.raises(ValueError, match="ascending"):
-        attr.AttributeCalibration("fist", (1.0, 0.0))
+        attr.AttributeCalibration("grip", 0.0, 1.0)
+    with pytest.raises(ValueError, match="low < high"):
+        attr.AttributeCalibration("fist", 1.0, 0.0)
+    with pytest.raises(ValueError, match="do not vary"):
+        attr.AttributeCalibration.fit("fist", np.ones(10))
 
 
 def test_levels_and_soft_encoding():

@@ -37,7 +37,7 @@ def _loaded_adapter(loaded, kind, gate):
 def test_closed_gates_measure_the_prior_at_every_level(setup, one_thread, tmp_path):
     loaded, data = setup
     res = ctl.attribute_controllability(loaded.model, _loaded_adapter(loaded, "attribute", 0.0), data,
-                                        num_windows=4, opts=OPTS)
+                                        num_windows=4, opts=OPTS, rollout=1)
     assert len(res.measured_mean) == len(ctl.DEFAULT_LEVELS) and res.windows >= 2
     for m in res.measured_mean:  # zero gates: the adapter is the prior, whatever the level
         assert m == pytest.approx(res.prior_mean, abs=1e-6)
@@ -50,7 +50,7 @@ def test_closed_gates_measure_the_prior_at_every_level(setup, one_thread, tmp_pa
 def test_open_gates_move_the_measurement(setup, one_thread):
     loaded, data = setup
     res = ctl.attribute_controllability(loaded.model, _loaded_adapter(loaded, "attribute", 3.0), data,
-                                        num_windows=4, opts=OPTS)
+                                        num_windows=4, opts=OPTS, rollout=1)
     assert max(abs(m - res.prior_mean) for m in res.measured_mean) > 1e-3
     assert -1.0 <= res.spearman_samples <= 1.0
 
@@ -58,6 +58,6 @@ def test_open_gates_move_the_measurement(setup, one_thread):
 @pytest.mark.skipif(not text_encoder.available(), reason="the text extra (handprior[text]) is not installed")
 def test_text_match_rate_with_closed_gates_equals_the_prior(setup, one_thread):
     loaded, data = setup
-    res = ctl.text_controllability(loaded.model, _loaded_adapter(loaded, "text", 0.0), data, num_windows=4, opts=OPTS)
+    res = ctl.text_controllability(loaded.model, _loaded_adapter(loaded, "text", 0.0), data, num_windows=4, opts=OPTS, rollout=1)
     assert res.adapter_match_rate == res.prior_match_rate
     assert set(res.prompts) == set(ctl.TEXT_PROMPTS)
