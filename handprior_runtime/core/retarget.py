@@ -382,9 +382,9 @@ def tpose_alignment(skel: Skeleton, mapping: dict[str, int], world: np.ndarray,
         g = world.copy() if p < 0 else g_rot[p].copy()
         t_name = inv.get(j)
         if t_name is not None:
-            g = _aligned(skel, j, t_name, g, mapping, mapped, zero_pos)
+            g, bone = _aligned(skel, j, t_name, g, mapping, mapped, zero_pos)
             if rolls and t_name in rolls:
-                g = _roll(_bone_axis(t_name), rolls[t_name]) @ g
+                g = _roll(_bone_axis(t_name) if bone is None else bone, rolls[t_name]) @ g
         g_rot[j] = g
     return g_rot
 
@@ -396,7 +396,9 @@ def _template_dir(t_name: str, child_t: str) -> np.ndarray:
     return _TEMPLATE_REST_POS[TEMPLATE.index(child_t)] - _TEMPLATE_REST_POS[TEMPLATE.index(t_name)]
 
 
-def _aligned(skel, j, t_name, g, mapping, mapped, zero_pos) -> np.ndarray:
+def _aligned(skel, j, t_name, g, mapping, mapped, zero_pos) -> tuple[np.ndarray, np.ndarray | None]:
+    """The joint's aligned global, and the unit template direction its bone was
+    put on (None where it kept its parent's frame)."""
     # zero-pose vectors are in the source root frame; j's zero-pose global is
     # identity relative to the root, so (zero_pos[c] - zero_pos[j]) is already
     # in j's frame as long as every joint on the way keeps its zero-pose local.
@@ -406,32 +408,40 @@ def _aligned(skel, j, t_name, g, mapping, mapped, zero_pos) -> np.ndarray:
     two = {"pelvis": ("spine1", "left_hip", "right_hip"), "spine3": ("neck", "left_collar", "right_collar")}
     if t_name in two:
         up_t, l_t, r_t = two[t_name]
-        up_s = _first_mapped(skel, j, mapping, (up_t, "spine2", "spine3", "neck", "head"))
-        if up_s is not None and l_t in mapping and r_t in mapping:
-            up = g @ vec(up_s)
+        up_t = next((n for n in (up_t, "spine2", "spine3", "neck", "head") if _first_mapped(skel, j, mapping, (n,)) is not None), None)
+        if up_t is not None and l_t in mapping and r_t in mapping:
+            up = g @ vec(mapping[up_t])
             left = g @ (vec(mapping[l_t]) - vec(mapping[r_t]))
             frame = rot.frame_from_two_vectors(up, left, primary_axis=1, secondary_axis=0)
-            return frame.T @ g
+            # ... onto the template's own two directions (its spine leans 5.7 degrees).
+            frame_t = rot.frame_from_two_vectors(_template_dir(t_name, up_t), _template_dir(l_t, r_t) * -1.0,
+                                                 primary_axis=1, secondary_axis=0)
+            return frame_t @ frame.T @ g, None
     if t_name.endswith("_wrist"):
         palm = _palm_aligned(skel, j, t_name, g, mapping, vec)
         if palm is not None:
-            return palm
+            return palm, None
     child_t = _template_child(t_name)
     if child_t is None:
-        return g
+        return g, None
     child_s = mapping.get(child_t)
     if child_s is None or not _is_below(skel, j, child_s):
         child_s = _descendant_of(skel, j, mapped)
+        # A rig that skips a template joint (Bandai has no spine2): aim at the
+        # template joint the rig's next one stands for.
+        found = next((t for t, s in mapping.items() if s == child_s), None)
+        if found is not None and _is_below(TEMPLATE, TEMPLATE.index(t_name), TEMPLATE.index(found)):
+            child_t = found
     if child_s is not None:
         v = vec(child_s)
     elif skel.children(j):
         v = vec(skel.children(j)[0])
     else:
-        return g
+        return g, None
     if np.linalg.norm(v) < 1e-8:
-        return g
+        return g, None
     target = _template_dir(t_name, child_t)
-    return rot.rotation_between(g @ v, target) @ g
+    return rot.rotation_between(g @ v, target) @ g, target / np.linalg.norm(target)
 
 
 def _palm_vectors(side: str, vec) -> tuple[np.ndarray, np.ndarray] | None:
