@@ -22,11 +22,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from handprior_runtime.eval import baselines as BL# noqa: E402
-from handprior_runtime.model.checkpoint import load_checkpoint  # noqa: E402
 from handprior_runtime.engine.core import BUNDLED_MODEL  # noqa: E402
-from handprior_runtime.eval.evaluate import EvalSettings, generate, make_engine, select_clips, world_hand_positions  # noqa: E402
-from handprior_runtime.engine.session import SessionOptions  # noqa: E402
+from handprior_runtime.engine.options import SessionOptions  # noqa: E402
+from handprior_runtime.eval import baselines as BL  # noqa: E402
+from handprior_runtime.eval.clips import select_clips  # noqa: E402
+from handprior_runtime.eval.generate import generate, make_engine  # noqa: E402
+from handprior_runtime.eval.scoring import world_hand_positions  # noqa: E402
+from handprior_runtime.eval.settings import EvalSettings  # noqa: E402
+from handprior_runtime.model.checkpoint import load_checkpoint  # noqa: E402
 
 
 def boundary_split(positions: np.ndarray, commit: int) -> tuple[np.ndarray, np.ndarray]:

@@ -46,9 +46,6 @@ def add_fields(parser: argparse.ArgumentParser, cls: type, *, skip: tuple[str, .
                             metavar=metavar, help=text)
 
 
-_METAVARS = {int: "N", float: "X"}
-
-
 def given(args: argparse.Namespace, cls: type) -> dict[str, Any]:
     """The fields of ``cls`` that the command line set (see :func:`add_fields`)."""
     return {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if hasattr(args, f.name)}
@@ -59,6 +56,9 @@ def comma_list(text: str) -> tuple[str, ...]:
     if text.strip().lower() in ("", "none"):
         return ()
     return tuple(part.strip() for part in text.split(",") if part.strip())
+
+
+_METAVARS = {int: "N", float: "X", comma_list: "A,B,..."}
 
 
 def _scalar(hint: Any) -> tuple[Callable[[str], Any], tuple | None]:

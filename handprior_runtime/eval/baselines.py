@@ -22,8 +22,8 @@ same representation the prior produces, with ``fit(train clips)`` first:
   forearm, like Body2Hands' local joint rotations), trained with an L1 loss.
 
 The prior's own ablations (KCCA replaced by plain cross-attention, no
-lower-body features, and the unchanged recipe at the same budget) are trained
-with :func:`train.train_prior` by :func:`train_prior_variant`.
+lower-body features, and the unchanged recipe at the same budget) are in
+:mod:`ablations`.
 """
 
 from __future__ import annotations
@@ -418,42 +418,3 @@ class Body2HandsRegressor(Baseline):
         x = torch.from_numpy(_normalised(body, self.stats))[None]
         y = self.net(x)[0].numpy().reshape(len(body), 32, 6)
         return M.from_local_state(M.orthonormalize(y), body)
-
-
-# --------------------------------------------------------------------------- prior ablations
-
-# name -> (table label, PriorConfig overrides)
-PRIOR_VARIANTS: dict[str, tuple[str, dict]] = {
-    "same-budget": ("Ours (same recipe, {steps} steps)", {}),
-    "no-kcca": ("Ours w/o KCCA (plain attention, {steps} steps)", {"use_kcca": False}),
-    "no-lower-body": ("Ours w/o lower-body features ({steps} steps)", {"use_lower_body": False}),
-}
-
-
-def train_prior_variant(data_dir: str | Path, out_dir: str | Path, base_config, overrides: dict, steps: int,
-                        batch_size: int = 64, lr: float = 3e-4, seed: int = 0, device: str = "auto",
-                        num_threads: int | None = None) -> Path:
-    """Train (or resume / reuse, if ``out_dir`` already holds the same run) a
-    prior with ``base_config`` + ``overrides`` for ``steps`` steps; returns its
-    checkpoint directory."""
-    from handprior_runtime.model.network import get_config
-    from handprior_runtime.model.training import TrainConfig, load_train_config, train_prior
-
-    config = TrainConfig(config=get_config(base_config).replace(**overrides), steps=steps, batch_size=batch_size,
-                         lr=lr, seed=seed, val_every=steps, ckpt_every=steps, device=device, val_batches=2,
-                         sample_eval_windows=0, threads=num_threads)
-    extra = {"evaluation_variant": overrides, "licence": "evaluation only"}
-    state = Path(out_dir) / "state" / "trainer.json"
-    resume = False
-    if state.is_file():
-        try:
-            done = int(json.loads(state.read_text()).get("step", 0))
-            ckpt_meta = json.loads((Path(out_dir) / "checkpoint" / "config.json").read_text())["meta"]
-            same_data = ckpt_meta["training"]["data_dir"] == str(Path(data_dir).resolve())
-            saved = load_train_config(out_dir)
-        except (OSError, ValueError, KeyError, TypeError):
-            done, same_data, saved = steps + 1, False, None
-        # Resume only the same recipe on the same data, not past this budget; anything else starts over.
-        resume = done <= steps and same_data and saved is not None and not saved.changed_fixed_fields(config)
-    result = train_prior(data_dir, out_dir, config, resume=resume, overwrite=not resume, extra=extra, progress=False)
-    return result.checkpoint_dir

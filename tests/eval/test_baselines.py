@@ -1,9 +1,6 @@
-"""Baselines of the evaluation: rest / mean pose, NN retrieval, the regressor, prior variants."""
+"""Baselines of the evaluation: rest / mean pose, NN retrieval, the regressor."""
 
 from __future__ import annotations
-
-import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,38 +9,8 @@ from handprior_runtime.eval import baselines as BL
 from handprior_runtime.eval import metrics as M
 from handprior_runtime.core import rotations as rot
 from handprior_runtime.data.dataset import load_stats
-from handprior_runtime.core.features import body_features, body_stats, hand_state
 
-from ..rigs import smooth_template_motion
-
-
-def make_template_data_dir(directory: Path, clips: int = 6, frames: int = 120, test: int = 2, seed: int = 0) -> Path:
-    """A data directory in the `handprior data build` layout from smooth random
-    template clips (no BVH needed): the last ``test`` clips form the test split."""
-    directory.mkdir(parents=True, exist_ok=True)
-    bodies, hands, records, windows = [], [], [], {"train": [], "test": []}
-    cursor = 0
-    for k in range(clips):
-        m = smooth_template_motion(frames + 7 * k, seed=seed + k)
-        split = "test" if k >= clips - test else "train"
-        bodies.append(body_features(m))
-        hands.append(hand_state(m))
-        T = m.num_frames
-        records.append({"name": f"clip{k:02d}", "source": f"clip{k:02d}.bvh", "start": cursor, "length": T,
-                        "split": split, "mirrored": False, "hands": "captured", "content": None, "style": None,
-                        "segments": []})
-        windows[split].extend(range(cursor, cursor + T - 55 + 1, 1 if split == "train" else 15))
-        cursor += T
-    body, hand = np.concatenate(bodies), np.concatenate(hands)
-    train = np.concatenate([b for b, r in zip(bodies, records) if r["split"] == "train"])
-    np.save(directory / "body.npy", body)
-    np.save(directory / "hands.npy", hand)
-    for s, w in windows.items():
-        np.save(directory / f"windows_{s}.npy", np.asarray(w, dtype=np.int64))
-    (directory / "stats.json").write_text(json.dumps({k: v.tolist() for k, v in body_stats(train).items()}))
-    (directory / "clips.json").write_text(json.dumps(records))
-    (directory / "manifest.json").write_text(json.dumps({"hands": ["captured"], "clips": clips}))
-    return directory
+from .helpers import make_template_data_dir
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -158,19 +125,3 @@ def test_regressor_learns(data):
     mean = BL.MeanPose().fit(train, stats)
     c = train[0]
     assert M.mpjpe(reg.predict(np.asarray(c.body)), c.hands, c.body) < M.mpjpe(mean.predict(np.asarray(c.body)), c.hands, c.body)
-
-
-def test_prior_variant_training_applies_overrides_and_is_reused(data, tmp_path):
-    from handprior_runtime.model.checkpoint import load_checkpoint
-
-    d, *_ = data
-    out = tmp_path / "no-kcca"
-    ckpt = BL.train_prior_variant(d, out, "tiny", {"use_kcca": False}, steps=2, batch_size=8, device="cpu", num_threads=1)
-    loaded = load_checkpoint(ckpt)
-    assert loaded.config.use_kcca is False and loaded.meta["training"]["step"] == 2
-    log = (out / "train_log.jsonl").read_text()
-    again = BL.train_prior_variant(d, out, "tiny", {"use_kcca": False}, steps=2, batch_size=8, device="cpu", num_threads=1)
-    assert again == ckpt and (out / "train_log.jsonl").read_text() == log  # not retrained
-    # A shorter budget than the run on disk: trained afresh at that budget.
-    BL.train_prior_variant(d, out, "tiny", {"use_kcca": False}, steps=1, batch_size=8, device="cpu", num_threads=1)
-    assert load_checkpoint(ckpt).meta["training"]["step"] == 1
