@@ -19,10 +19,11 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.staticfiles import StaticFiles
 
 from handprior_runtime import __version__
 
-from . import rest, stream
+from . import rest, stream, viewer
 from .deps import require_api_key
 from .metrics import Metrics
 from .settings import Settings
@@ -89,6 +90,8 @@ def create_app(settings: Settings | None = None, engine_factory: EngineFactory |
     app.include_router(rest.public)
     app.include_router(rest.router, dependencies=protected)
     app.include_router(stream.router)  # checks the key itself (headers or ?api_key=)
+    # The browser viewer: static files, public (it asks for the key to call the API).
+    app.mount("/viewer", StaticFiles(directory=viewer.STATIC_DIR, html=True), name="viewer")
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request, exc: StarletteHTTPException) -> JSONResponse:
