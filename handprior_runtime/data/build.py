@@ -63,7 +63,7 @@ def hands_note(wrists: dict[str, int], fingers: dict[str, int]) -> str:
             return f"{what} are SYNTHETIC"
         return f"{what} are captured in {counts.get(CAPTURED, 0)} clips and SYNTHETIC in {counts.get(SYNTHETIC, 0)}"
 
-    note = f"Body motion is captured. {part(wrists, 'Wrist rotations').capitalize()}. {part(fingers, 'Finger rotations').capitalize()}."
+    note = f"Body motion is captured. {part(wrists, 'Wrist rotations')}. {part(fingers, 'Finger rotations')}."
     if SYNTHETIC in fingers or SYNTHETIC in wrists:
         note += (
             " SYNTHETIC parts are generated procedurally by handprior_runtime.data.synthetic_hands on the "

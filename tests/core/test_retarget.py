@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ from handprior_runtime.core.retarget import (
     detect_rig,
     forearm_twist_to_wrist,
     load_motion,
+    measure_hinge,
     motion_to_bvh,
     resample,
     to_source,
@@ -26,7 +28,7 @@ from handprior_runtime.core.retarget import (
 )
 from handprior_runtime.core.skeleton import HAND_JOINTS, TEMPLATE
 
-from ..rigs import mixamo_rig, smooth_template_motion
+from ..rigs import RIG_VARIANTS, mixamo_rig, smooth_template_motion, write_on_variant
 
 
 def _rig_clip(rig, frames):
@@ -152,3 +154,131 @@ Frame Time: 0.0333333
     np.testing.assert_allclose(m.rotations[:, 1], rot.euler_to_matrix(np.radians([[45.0, 0, 0], [-30.0, 0, 0]]), "XYZ"), atol=1e-12)
     back = motion_to_bvh(m, data)
     np.testing.assert_allclose(back.motion, data.motion, atol=1e-9)
+
+
+# --- one motion, many rigs ---------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def walk(shared_data):
+    """Four seconds of a real Bandai-Namco walk on the template, with its
+    captured wrists and generated fingers: the motion every rig variant carries."""
+    from handprior_runtime.data.synthetic_hands import synthesize_hands
+
+    motion, _, _ = load_motion(shared_data / "dataset-2" / "data" / "dataset-2_walk_normal_001.bvh")
+    motion, _ = synthesize_hands(motion.slice(0, 120), seed=0)
+    return motion
+
+
+def _read_back(text: str, v) -> tuple[Motion, object]:
+    data = parse_bvh(text, v.name)
+    src = bvh_to_motion(data)
+    rig_map = RigMap.from_mapping(v.rig_map()) if v.rig_map() else None
+    rt = build_retargeter(src, rig_map or detect_rig(data.names))
+    return resample(to_template(src, rt), 30.0), rt
+
+
+def _geodesic_deg(A, B):
+    return np.degrees(np.arccos(np.clip((np.einsum("...ij,...ij->...", A, B) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+@pytest.mark.parametrize("v", RIG_VARIANTS, ids=lambda v: v.name)
+def test_the_same_motion_reads_the_same_on_every_rig(walk, v):
+    text = format_bvh(write_on_variant(walk, v), precision=9)
+    back, rt = _read_back(text, v)
+    expected = resample(resample(walk, v.fps), 30.0)  # what the rig's frame rate leaves of the motion
+    T = min(back.num_frames, expected.num_frames)
+    assert T >= expected.num_frames - 1
+    g, p = back.fk()
+    g0, p0 = expected.fk()
+    rotating = [j for j, n in enumerate(TEMPLATE.names) if not n.endswith("_tip") and (v.fingers or j < 22 or n.endswith("_wrist"))]
+    assert _geodesic_deg(g[:T, rotating], g0[:T, rotating]).max() < 1e-3
+    np.testing.assert_allclose(p[:T, :22], p0[:T, :22], atol=1e-3)  # cm, whatever the rig's units
+    if v.rest in ("bandai", "other"):
+        # Bones along X: the rest pose alone would roll the arms, legs and spine.
+        assert {"left_collar", "right_collar", "spine1"} <= set(rt.rolls)
+
+
+@pytest.mark.parametrize("v", RIG_VARIANTS, ids=lambda v: v.name)
+def test_captured_hands_come_back_unchanged_through_every_rig(walk, v):
+    """Read a clip through its rig and write its own wrists and fingers back:
+    the channels are the ones it came with. Its wrists are Bandai-Namco's
+    captured ones, so the identity must hold for rotations that mean something."""
+    clip = write_on_variant(walk, v)
+    src = bvh_to_motion(clip)
+    rig_map = RigMap.from_mapping(v.rig_map()) if v.rig_map() else None
+    rt = build_retargeter(src, rig_map or detect_rig(clip.names))
+    on_template = to_template(src, rt)
+    wrists = TEMPLATE.indices(["left_wrist", "right_wrist"])
+    assert _geodesic_deg(on_template.rotations[:, wrists], np.eye(3)).mean() > 5.0  # no straight wrists here
+    out = motion_to_bvh(to_source(on_template, src, rt, HAND_JOINTS), clip)
+    hand = [i for i, n in enumerate(clip.names) if rt.mapping.get("left_wrist") == i or rt.mapping.get("right_wrist") == i
+            or any(rt.mapping.get(t) == i for t in HAND_JOINTS)]
+    assert len(hand) == (32 if v.fingers else 2)
+    R_in, R_out = bvh_to_motion(clip).rotations[:, hand], bvh_to_motion(out).rotations[:, hand]
+    assert _geodesic_deg(R_out, R_in).max() < 1e-4  # degrees: arccos resolution
+
+
+def test_rig_maps_state_hinges_and_facing():
+    m = RigMap.from_mapping({"joints": {"pelvis": "Hips"}, "hinges": {"left_elbow": [0, -2, 0]},
+                             "facing": {"spine1": [0, 1, 0]}})
+    assert m.hinges == {"left_elbow": (0.0, -1.0, 0.0)} and m.facing == {"spine1": (0.0, 1.0, 0.0)}
+    with pytest.raises(RetargetError, match="hinges 'left_wrist' must be one of left_elbow"):
+        RigMap.from_mapping({"joints": {"pelvis": "Hips"}, "hinges": {"left_wrist": [0, 1, 0]}})
+    with pytest.raises(RetargetError, match="non-zero"):
+        RigMap.from_mapping({"joints": {"pelvis": "Hips"}, "facing": {"neck": [0, 0, 0]}})
+
+
+def test_a_limb_held_straight_tells_nothing_about_its_hinge():
+    T = 40
+    m = smooth_template_motion(T, seed=2, amplitude=0.0)
+    mapping = {t: TEMPLATE.index(t) for t in TEMPLATE.names}
+    g, p = m.fk()
+    assert measure_hinge(g, p, mapping, "left_elbow") is None  # straight arm
+    bend = rot.axis_angle_to_matrix(np.array([0.0, -1.0, 0.0]) * np.linspace(0.2, 1.2, T)[:, None])
+    m.rotations[:, TEMPLATE.index("left_elbow")] = bend
+    g, p = m.fk()
+    np.testing.assert_allclose(measure_hinge(g, p, mapping, "left_elbow"), [0.0, -1.0, 0.0], atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def bundled_engine():
+    import torch
+
+    from handprior_runtime.engine.core import EngineConfig, load_engine
+
+    torch.set_num_threads(1)
+    return load_engine(None, EngineConfig(backend="torch", device="cpu"))
+
+
+def test_the_same_motion_gets_the_same_hands_on_every_rig(walk, bundled_engine):
+    """`handprior complete` with the bundled model and one seed, on the same
+    motion written onto every rig variant: read back onto the template, the
+    hands are the same (wrists in the facing frame, fingers local)."""
+    from handprior_runtime.core.features import hand_state
+    from handprior_runtime.engine.complete import complete_bvh_text
+    from handprior_runtime.engine.session import SessionOptions
+
+    opts = SessionOptions(steps=2, commit=45, seed=3)
+    clip = walk.slice(0, 45)  # one window
+
+    def hands(v) -> np.ndarray:
+        out = complete_bvh_text(bundled_engine, format_bvh(write_on_variant(clip, v), precision=9), None, opts,
+                                progress=False, joint_map=v.rig_map())
+        back, _ = _read_back(out, v)
+        return rot.r6d_to_matrix(hand_state(back).astype(np.float64))
+
+    reference = {30.0: hands(RIG_VARIANTS[0])}
+    for v in RIG_VARIANTS[1:]:
+        if v.fps not in reference:  # the same rig at that frame rate: what resampling alone changes
+            reference[v.fps] = hands(replace(RIG_VARIANTS[0], fps=v.fps))
+        got = hands(v)
+        for fps in {v.fps, 30.0}:
+            ref = reference[fps]
+            T = min(len(ref), len(got))
+            err = _geodesic_deg(got[:T], ref[:T])
+            fingers = np.delete(err, [0, 16], axis=1)
+            if fps == v.fps or v.fps == 60.0:  # 60 FPS holds every 30 FPS frame exactly
+                assert err.max() < 0.05, (v.name, fps, err.max())
+            else:  # 24 FPS keeps the motion but not its 30 FPS frames
+                assert fingers.mean() < 1.0 and err[:, [0, 16]].mean() < 6.0, (v.name, fingers.mean(), err[:, [0, 16]].mean())

@@ -12,7 +12,15 @@ from handprior_runtime.core.bvh import format_bvh
 from handprior_runtime.cli import main
 from handprior_runtime.data.build import SPAN, build_dataset
 from handprior_runtime.core.features import hand_state
-from handprior_runtime.core.retarget import build_retargeter, bvh_to_motion, detect_rig, motion_to_bvh, to_source
+from handprior_runtime.core.kinematics import Motion
+from handprior_runtime.core.retarget import (
+    build_retargeter,
+    bvh_to_motion,
+    detect_rig,
+    forearm_twist_to_wrist,
+    motion_to_bvh,
+    to_source,
+)
 from handprior_runtime.core.skeleton import TEMPLATE
 
 from ..rigs import mixamo_rig, smooth_template_motion
@@ -90,3 +98,55 @@ def test_preview_draws_a_png(real_bvh, tmp_path):
     out = tmp_path / "p.png"
     assert main(["data", "preview", str(real_bvh), "--out", str(out), "--frames", "3"]) == 0
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 5000
+
+
+def test_captured_wrists_survive_the_build(bandai_dir, tmp_path):
+    """The wrist targets of a build are Bandai-Namco's captured Hand_L / Hand_R:
+    written back onto each clip's own rig from hands.npy, they are its channels."""
+    from handprior_runtime.core import rotations as rot
+    from handprior_runtime.core.bvh import read_bvh
+    from handprior_runtime.core.features import apply_hands
+    from handprior_runtime.core.retarget import load_motion
+
+    out = tmp_path / "data"
+    m = build_dataset([bandai_dir], out, synthetic_hands=True, mirror=False, progress=False)
+    assert m["parts"] == {"body": "captured", "wrists": {"captured": m["clips"]}, "fingers": {"synthetic": m["clips"]}}
+    assert m["hands_note"].startswith("Body motion is captured. Wrist rotations are captured")
+    assert "Finger rotations are SYNTHETIC" in m["hands_note"]
+    hands = np.load(out / "hands.npy")
+    for c in json.loads((out / "clips.json").read_text()):
+        assert (c["wrists"], c["fingers"]) == ("captured", "synthetic")
+        data = read_bvh(c["source"])
+        motion, rt, _ = load_motion(c["source"])  # 30 FPS already: frames line up with the file's
+        stored = apply_hands(motion, hands[c["start"] : c["start"] + c["length"]])
+        back = bvh_to_motion(data)
+        written = to_source(stored, back, rt, ["left_wrist", "right_wrist"])
+        for name in ("Hand_L", "Hand_R"):
+            j = data.names.index(name)
+            captured, kept = back.rotations[:, j], written.rotations[:, j]
+            err = np.degrees(np.linalg.norm(rot.matrix_to_axis_angle(rot.transpose(captured) @ kept), axis=-1))
+            assert err.max() < 0.05, (c["name"], name, err.max())  # float32 storage
+            moving = np.degrees(np.linalg.norm(rot.matrix_to_axis_angle(captured), axis=-1))
+            assert moving.max() > 5.0  # the capture's wrists do turn
+
+
+def test_a_rig_with_fingers_keeps_them_even_when_others_need_synthetic_ones(bandai_dir, tmp_path):
+    rig = mixamo_rig(fingers=True)
+    template = smooth_template_motion(80, seed=5, amplitude=0.3)
+    src = bvh_to_motion(rig)
+    rest = src.__class__(src.skeleton, np.broadcast_to(np.eye(3), (80, len(rig.joints), 3, 3)).copy(),
+                         np.broadcast_to(src.skeleton.offsets, (80, len(rig.joints), 3)).copy(), 30.0)
+    rt = build_retargeter(rest, detect_rig(rig.names))
+    clip = motion_to_bvh(to_source(template, rest, rt, TEMPLATE.names), rig)
+    clip.frame_time = 1 / 30
+    (bandai_dir / "studio_take_002.bvh").write_text(format_bvh(clip, precision=8))
+    out = tmp_path / "mixed"
+    m = build_dataset([bandai_dir], out, synthetic_hands=True, mirror=False, progress=False, rig="auto")
+    clips = {c["name"]: c for c in json.loads((out / "clips.json").read_text())}
+    assert (clips["studio_take_002"]["wrists"], clips["studio_take_002"]["fingers"]) == ("captured", "captured")
+    assert m["parts"]["fingers"] == {"captured": 1, "synthetic": m["clips"] - 1}
+    assert "Finger rotations are captured in 1 clips and SYNTHETIC in" in m["hands_note"]
+    c = clips["studio_take_002"]
+    got = np.load(out / "hands.npy")[c["start"] : c["start"] + c["length"]]
+    expected = hand_state(Motion(TEMPLATE, forearm_twist_to_wrist(template.rotations), template.positions, 30.0))
+    np.testing.assert_allclose(got[:, 1:16], expected[:, 1:16], atol=2e-3)  # the left fingers, as captured
