@@ -71,6 +71,9 @@ def serve(settings) -> None:
         ws_max_size=max(4 * settings.max_message_bytes, 1 << 20),
         timeout_graceful_shutdown=int(settings.shutdown_timeout_s) + 5,
     )
+    # uvicorn says where it listens only for sockets it binds itself.
+    logging.getLogger("uvicorn.error").info("Uvicorn running on http://%s:%d (Press CTRL+C to quit)",
+                                            settings.host, sock.getsockname()[1])
     try:
         _DrainingServer(config, app).run(sockets=[sock])
     except KeyboardInterrupt:

@@ -19,34 +19,23 @@ import pytest
 import torch
 
 from handprior_runtime.cli import KNOWN_ERRORS
+from handprior_runtime.core.bvh import BvhData, BvhJoint, format_bvh
 from handprior_runtime.model.checkpoint import save_checkpoint
 from handprior_runtime.model.network import HandPrior
 
 pytestmark = pytest.mark.timeout(120)
 
 BAD_BVH = "HIERARCHY\nROOT Hips\n"  # ends inside the hierarchy
-# A valid BVH whose joints no rig preset names (and with no arms to map by hand).
-ODD_RIG_BVH = """HIERARCHY
-ROOT Pelvis_x
-{
-  OFFSET 0 0 0
-  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
-  JOINT Knee_x
-  {
-    OFFSET 0 -40 0
-    CHANNELS 3 Zrotation Xrotation Yrotation
-    End Site
-    {
-      OFFSET 0 -40 0
-    }
-  }
-}
-MOTION
-Frames: 2
-Frame Time: 0.033333
-0 90 0 0 0 0 0 0 0
-0 90 0 0 0 0 0 0 0
-"""
+
+
+def odd_rig_bvh() -> str:
+    """A valid BVH whose joints no rig preset names (a pelvis and one leg: no arms to map by hand either)."""
+    joints = [BvhJoint("Pelvis_x", -1, (0, 0, 0), ("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation",
+                                                    "Yrotation")),
+              BvhJoint("Knee_x", 0, (0, -40, 0), ("Zrotation", "Xrotation", "Yrotation"), end_site=(0, -40, 0))]
+    motion = np.zeros((2, 9))
+    motion[:, 1] = 90.0
+    return format_bvh(BvhData(joints, 1 / 30, motion))
 
 
 def handprior() -> list[str]:
@@ -67,7 +56,7 @@ def files(tmp_path_factory, tiny_checkpoint) -> dict[str, Path]:
     d = tmp_path_factory.mktemp("bad")
     out = {"dir": d, "good_model": tiny_checkpoint}
     (d / "bad.bvh").write_text(BAD_BVH)
-    (d / "odd_rig.bvh").write_text(ODD_RIG_BVH)
+    (d / "odd_rig.bvh").write_text(odd_rig_bvh())
     out["bad_bvh"], out["odd_rig"] = d / "bad.bvh", d / "odd_rig.bvh"
 
     corrupted = shutil.copytree(tiny_checkpoint, d / "corrupted")
