@@ -105,11 +105,12 @@ def _complete(args: argparse.Namespace) -> int:
     from handprior_runtime.engine.core import load_engine
     from handprior_runtime.engine.session import SessionOptions
 
+    # Everything that can be checked is checked before the model loads, not after the work.
     input_file(args.input)
-    output_file(args.output)  # before the work, not after it
-    engine = load_engine(args.model, _engine_config(args))
+    output_file(args.output)
     opts = SessionOptions(commit=args.commit, steps=args.steps, sampler=args.sampler, guidance=args.guidance, seed=args.seed)
     opts.validate()
+    engine = load_engine(args.model, _engine_config(args))
     t0 = time.perf_counter()
     n = complete_file(engine, args.input, args.output, args.rig, opts, progress=not args.quiet and _progress(),
                       rig_map=args.rig_map)

@@ -97,11 +97,11 @@ CASES = [
     ("complete-unmappable-rig", "complete", ["{odd_rig}", "-o", "{dir}/o.bvh", "--model", "{good_model}"],
      ["odd_rig.bvh", "could not recognise the rig"]),
     ("complete-missing-input", "complete", ["{dir}/nothing.bvh", "-o", "{dir}/o.bvh"], ["nothing.bvh", "no such file"]),
-    # The output folder is checked before the model is even loaded (the model here is broken too).
+    # The output folder and the options are checked before the model is even loaded (the model here is broken).
     ("complete-no-output-folder", "complete", ["{odd_rig}", "-o", "/no/such/dir/x.bvh", "--model", "{corrupted}"],
      ["/no/such/dir/x.bvh", "folder /no/such/dir does not exist"]),
-    ("complete-bad-option", "complete", ["{odd_rig}", "-o", "{dir}/o.bvh", "--model", "{good_model}", "--steps", "0"],
-     ["steps must be an integer in [1, "]),
+    ("complete-bad-option", "complete", ["{odd_rig}", "-o", "{dir}/o.bvh", "--model", "{corrupted}", "--steps", "0"],
+     ["steps must be an integer in [1, "]),  # checked before the (broken) model loads
     ("complete-unparsable-option", "complete", ["{odd_rig}", "-o", "{dir}/o.bvh", "--steps", "many"],
      ["argument --steps: invalid int value: 'many'"]),
     ("data-build-bad-folder", "data build", ["--bvh", "{dir}/no_folder", "--out", "{dir}/data"],
