@@ -252,6 +252,10 @@ def clamp_angles(angles: np.ndarray, margin_deg: float = 0.0) -> np.ndarray:
 
 CURL_MIN = -0.17  # negative curl hyperextends the MCP only (-15 degrees)
 _MCP_FULL, _PIP_FULL, DIP_PIP_RATIO = 88.0, 105.0, 2.0 / 3.0
+# Captured relaxed fingers bend the PIP 1.1-1.5 times the MCP (real-fingers
+# clips, arms hanging, wrists slow: MCP 24-40, PIP 27-61 degrees), more than a
+# linear curl gives (105 / 88 = 1.2): PIP follows curl ** PIP_CURL_POWER.
+PIP_CURL_POWER = 0.8
 # MCP spread (degrees, ulnar positive) per unit spread for index..pinky: away
 # from the middle finger; the middle finger's own spread leans ulnar (V sign).
 _SPREAD_DEG = np.array([-20.0, 10.0, 13.0, 20.0])
@@ -294,7 +298,7 @@ def finger_angles(curl, spread, thumb_opp, hook=None) -> np.ndarray:
     c, s, h = curl[..., 1:], spread[..., 1:], hook[..., 1:]
     cpos = np.clip(c, 0.0, 1.0)
     mcp = _MCP_FULL * np.clip(c - 0.6 * h, CURL_MIN, 1.0)
-    pip = _PIP_FULL * np.clip(c + 0.35 * h, 0.0, 1.0)
+    pip = _PIP_FULL * np.clip(c + 0.35 * h, 0.0, 1.0) ** PIP_CURL_POWER
     dip = DIP_PIP_RATIO * pip
     dev = _SPREAD_DEG * s * (1.0 - 0.7 * cpos) + _CONVERGE_DEG * cpos
     j = np.arange(4) * 3 + 3  # index of each MCP in the 15
@@ -311,7 +315,10 @@ def finger_angles(curl, spread, thumb_opp, hook=None) -> np.ndarray:
     out[..., 0, 1] = -(50.0 * opp + 12.0 * c0p) + 6.0 * np.clip(-s0, 0.0, 1.0)
     out[..., 0, 2] = 40.0 * opp + 8.0 * c0p
     out[..., 1, 0] = 50.0 * np.clip(c0, -0.2, 1.0) + 12.0 * opp
-    out[..., 2, 0] = 70.0 * np.clip(c0, -0.25, 1.0) + 8.0 * opp - 8.0 * np.clip(s0, 0.0, 1.0)
+    # The thumb's IP stays straight in a relaxed hand (captured: -12..2 degrees,
+    # arms hanging) and bends only as the hand closes (51 in a captured grip).
+    ip_c = np.clip(c0, -0.25, 1.0)
+    out[..., 2, 0] = 90.0 * ip_c * np.abs(ip_c) - 8.0 + 8.0 * opp - 8.0 * np.clip(s0, 0.0, 1.0)
     return out
 
 
