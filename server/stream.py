@@ -39,6 +39,7 @@ from fastapi import APIRouter, WebSocket
 from starlette.responses import JSONResponse
 from starlette.websockets import WebSocketDisconnect
 
+from handprior_runtime.engine.frames import check_frames, check_order
 from handprior_runtime.engine.session import HandFrames, RigSpec, SessionError
 
 from . import protocol as P
@@ -541,29 +542,12 @@ class Connection:
             refuse(exc.code, exc.message)
             return
         T = int(arrays[0].shape[0])
-        if form == "quaternions":
-            root, rots = arrays
-            if rots.shape[1] != st.num_joints:
-                refuse("wrong_joint_count", f"expected {st.num_joints} joint rotations per frame (the rig's joints, "
-                                            f"in 'opened.joints' order), got {rots.shape[1]}", count=T)
-                return
-        elif arrays[0].shape[1] != st.num_channels:
-            refuse("wrong_joint_count", f"expected {st.num_channels} channel values per frame (the rig's BVH "
-                                        f"channels), got {arrays[0].shape[1]}", count=T)
-            return
-        for a in arrays:
-            if not np.isfinite(a).all():
-                bad = int(np.argwhere(~np.isfinite(a))[0][0])
-                refuse("non_finite", f"non-finite value (NaN or inf) in frame {bad} of the message "
-                                     f"(frame index {st.accepted + bad}); nothing was accepted", count=T)
-                return
-        if form == "quaternions" and (np.linalg.norm(arrays[1], axis=-1) < 1e-6).any():
-            refuse("bad_frame", "a rotation quaternion has zero length", count=T)
-            return
-        if first is not None and first != st.accepted:
-            refuse("out_of_order", f"session {st.sid!r} expects frame {st.accepted} next, the message starts at "
-                                   f"{first}; frames must be sent in order, once each (nothing was accepted)",
-                   count=T, expected_frame=st.accepted)
+        try:  # the session's own checks, run here so a refusal is immediate and changes nothing
+            check_frames(form, arrays, st.num_joints, st.num_channels, first_index=st.accepted)
+            check_order(st.accepted, first)
+        except SessionError as exc:
+            extra = {"expected_frame": st.accepted} if exc.code == "out_of_order" else {}
+            refuse(exc.code, f"session {st.sid!r}: {exc.message}", count=T, **extra)
             return
         if st.in_flight + T > st.max_pending:
             self._backpressure(st, binary, T, first)

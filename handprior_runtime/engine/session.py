@@ -41,11 +41,15 @@ from handprior_runtime.core.retarget import (
 )
 from handprior_runtime.core.skeleton import HAND_JOINTS, TEMPLATE
 
-from handprior_runtime.core.constants import HISTORY_FRAMES, MODEL_FPS, WINDOW_FRAMES
+from handprior_runtime.core.constants import BODY_FEAT_DIM, HISTORY_FRAMES, MODEL_FPS, NUM_BODY_JOINTS, WINDOW_FRAMES
+from handprior_runtime.core.interpolation import interpolate
 from handprior_runtime.engine.errors import SessionError
+from handprior_runtime.engine.frames import check_frames, check_order
 from handprior_runtime.engine.options import SessionOptions
+from handprior_runtime.engine.timeline import FrameRows, Timeline
 
 MAX_JOINTS = 512
+_HAND_IDX = TEMPLATE.indices(HAND_JOINTS)  # the hand joints' rows in a template pose
 
 _UP_AXES = {"bandai": np.array([0.0, 1.0, 0.0])}  # presets whose zero pose does not stand up
 
@@ -201,22 +205,16 @@ class StreamSession:
         self._on_close = on_close
         self._lock = threading.RLock()
         self.state = SessionState.OPEN
-        self.next_frame = 0  # input frames accepted
-        self._emitted_out = 0  # input frames answered
-        # Source-rate input frames not yet answered (and the one before, for interpolation).
-        self._src_rot = np.zeros((0, len(rig.data.joints), 3, 3))
-        self._src_pos = np.zeros((0, len(rig.data.joints), 3))
-        self._src_base = 0  # stream index of _src_rot[0]
-        # Model-rate (30 FPS) frames: template motion, features, and hands once generated.
-        self._tm_rot = np.zeros((0, len(TEMPLATE), 3, 3))
-        self._tm_pos = np.zeros((0, len(TEMPLATE), 3))
-        self._feat = np.zeros((0, 22, 12), dtype=np.float32)
-        self._hands_local = np.zeros((0, len(HAND_JOINTS), 3, 3))
-        self._m_base = 0  # model-frame index of the first kept row
-        self._m_made = 0  # model frames created from input
-        self._m_done = 0  # model frames with hands
-        self._history: np.ndarray | None = None  # (<=P, 32, 6)
-        self._prev_world: np.ndarray | None = None
+        self.timeline = Timeline(options.fps)
+        J = len(rig.data.joints)
+        # Input frames (the extended rig's local rotations and positions) not yet answered.
+        self._input = FrameRows(rot=np.zeros((0, J, 3, 3)), pos=np.zeros((0, J, 3)))
+        # Model (30 FPS) frames: template pose, body features, and hands (local) once generated.
+        self._model = FrameRows(rot=np.zeros((0, len(TEMPLATE), 3, 3)), pos=np.zeros((0, len(TEMPLATE), 3)),
+                                feat=np.zeros((0, NUM_BODY_JOINTS, BODY_FEAT_DIM), dtype=np.float32),
+                                hands=np.zeros((0, len(HAND_JOINTS), 3, 3)))
+        self._history: np.ndarray | None = None  # (<=P, 32, 6) hand state last emitted
+        self._prev_world: np.ndarray | None = None  # body joint positions of the last model frame (velocities)
         self._in_flight = False
         self._windows = 0
         self._flush = False
@@ -236,8 +234,17 @@ class StreamSession:
         return [(j.name, list(j.channels)) for j in self.rig.source.joints]
 
     @property
+    def num_channels(self) -> int:
+        return self.rig.source.motion.shape[1]
+
+    @property
+    def next_frame(self) -> int:
+        """Input frames accepted: the index the next frame gets."""
+        return self.timeline.received
+
+    @property
     def pending(self) -> int:
-        return self.next_frame - self._emitted_out
+        return self.timeline.pending
 
     # --- input ---------------------------------------------------------------
 
@@ -245,16 +252,7 @@ class StreamSession:
         rotations = np.asarray(rotations, dtype=np.float64)
         root_translation = np.asarray(root_translation, dtype=np.float64)
         J = len(self.rig.source.joints)
-        if rotations.ndim != 3 or rotations.shape[2] != 4:
-            raise SessionError("bad_frame", f"rotations must have shape (frames, joints, 4) wxyz, got {rotations.shape}")
-        if rotations.shape[1] != J:
-            raise SessionError("wrong_joint_count", f"expected {J} joint rotations per frame (the rig's joints), got {rotations.shape[1]}")
-        if root_translation.shape != (rotations.shape[0], 3):
-            raise SessionError("bad_frame", f"root_translation must have shape ({rotations.shape[0]}, 3), got {root_translation.shape}")
-        self._check_values(rotations, root_translation)
-        norms = np.linalg.norm(rotations, axis=-1)
-        if (norms < 1e-6).any():
-            raise SessionError("bad_frame", "a rotation quaternion has zero length")
+        check_frames("quaternions", (root_translation, rotations), J, self.num_channels, first_index=self.next_frame)
         R = rot.quat_to_matrix(rotations)
         pos = np.broadcast_to(self.rig.source.offsets, (rotations.shape[0], J, 3)).copy()
         for r in np.flatnonzero(self.rig.source.parents < 0):
@@ -263,28 +261,16 @@ class StreamSession:
 
     def push_channels(self, values, first_frame: int | None = None) -> None:
         values = np.asarray(values, dtype=np.float64)
-        C = self.rig.source.motion.shape[1]
-        if values.ndim != 2:
-            raise SessionError("bad_frame", f"channels must have shape (frames, {C}), got {values.shape}")
-        if values.shape[1] != C:
-            raise SessionError("wrong_joint_count", f"expected {C} channel values per frame (the rig's BVH channels), got {values.shape[1]}")
-        self._check_values(values)
+        check_frames("channels", (values,), len(self.rig.source.joints), self.num_channels, first_index=self.next_frame)
         src = self.rig.source
         m = bvh_to_motion(BvhData(src.joints, src.frame_time, values))
         self._accept(m.rotations, m.positions, first_frame)
-
-    def _check_values(self, *arrays: np.ndarray) -> None:
-        for a in arrays:
-            if not np.isfinite(a).all():
-                bad = np.argwhere(~np.isfinite(a))[0]
-                raise SessionError("non_finite", f"non-finite value (NaN or inf) at frame {int(bad[0])} of this message")
 
     def _accept(self, R: np.ndarray, pos: np.ndarray, first_frame: int | None) -> None:
         with self._lock:
             if self.state is not SessionState.OPEN:
                 raise SessionError("closed", f"session {self.id} is {self.state.value}; frames need an open session")
-            if first_frame is not None and first_frame != self.next_frame:
-                raise SessionError("out_of_order", f"expected frame {self.next_frame} next, got {first_frame}")
+            check_order(self.timeline.received, first_frame)
             T = R.shape[0]
             if T == 0:
                 return
@@ -301,9 +287,8 @@ class StreamSession:
             idx = self.rig.source_index
             Rx[:, idx] = R
             Px[:, idx] = pos
-            self._src_rot = np.concatenate([self._src_rot, Rx])
-            self._src_pos = np.concatenate([self._src_pos, Px])
-            self.next_frame += T
+            self._input.append(rot=Rx, pos=Px)
+            self.timeline.received += T
             self._stats["frames_in"] = self._stats.get("frames_in", 0) + T
             self._maybe_submit()
 
@@ -323,56 +308,43 @@ class StreamSession:
 
     # --- resampling to the model rate ---------------------------------------
 
-    def _model_time_to_src(self, k: np.ndarray) -> np.ndarray:
-        return k / MODEL_FPS * self.options.fps
-
-    def _model_frames_available(self) -> int:
-        """Model frames the source frames so far allow: model frame k sits at
-        source position k*fps/30 and is interpolated from the two source frames
-        around it, so every one at or before the newest source frame can be made."""
-        if self.next_frame == 0:
-            return 0
-        return int(np.floor((self.next_frame - 1) * MODEL_FPS / self.options.fps + 1e-9)) + 1
-
     def _make_model_frames(self) -> None:
-        last_src = self.next_frame - 1
-        ks = np.arange(self._m_made, self._model_frames_available())
+        """Template poses and body features of every model frame the input allows."""
+        tl = self.timeline
+        ks = np.arange(tl.made, tl.makeable())
         if len(ks) == 0:
             return
-        u = self._model_time_to_src(ks.astype(np.float64))
-        i0 = np.clip(np.floor(u + 1e-9).astype(int), 0, last_src)
-        i1 = np.minimum(i0 + 1, last_src)
-        w = np.clip(u - i0, 0.0, 1.0)
-        a, b = i0 - self._src_base, i1 - self._src_base
-        q0, q1 = rot.matrix_to_quat(self._src_rot[a]), rot.matrix_to_quat(self._src_rot[b])
-        wq = np.broadcast_to(w[:, None], q0.shape[:-1])
-        R = rot.quat_to_matrix(rot.quat_slerp(q0, q1, wq))
-        P = self._src_pos[a] * (1 - w[:, None, None]) + self._src_pos[b] * w[:, None, None]
-        src = Motion(self.rig.retargeter.source, R, P, MODEL_FPS)
-        tm = to_template(src, self.rig.retargeter)
+        R, P = interpolate(tl.input_time(ks), tl.received, self._input["rot"], self._input["pos"],
+                           first=self._input.base)
+        tm = to_template(Motion(self.rig.retargeter.source, R, P, MODEL_FPS), self.rig.retargeter)
         feats = body_features(tm, previous=self._prev_world)
         self._prev_world = body_world_positions(tm)[-1]
-        self._tm_rot = np.concatenate([self._tm_rot, tm.rotations])
-        self._tm_pos = np.concatenate([self._tm_pos, tm.positions])
-        self._feat = np.concatenate([self._feat, feats])
-        self._m_made = int(ks[-1]) + 1
+        self._model.append(rot=tm.rotations, pos=tm.positions, feat=feats)
+        tl.made = int(ks[-1]) + 1
 
     # --- windows ----------------------------------------------------------------
 
     def _maybe_submit(self) -> None:
         if self._in_flight or self.state is SessionState.CLOSED:
             return
+        tl, commit = self.timeline, self.options.commit
         # Frames are converted to the template only when a window is due: one
         # batched conversion per window instead of one per pushed message.
-        due = self._model_frames_available() - self._m_done
-        if due > 0 and (due >= self.options.commit or self._flush):
+        due = tl.makeable() - tl.done
+        if due > 0 and (due >= commit or self._flush):
             self._make_model_frames()
-        waiting = self._m_made - self._m_done
-        if waiting <= 0 or (waiting < self.options.commit and not self._flush):
+        waiting = tl.waiting
+        if waiting <= 0 and self._flush:
+            # Every model frame has hands: the input frames after the last one
+            # are answered now, with its hands held (no window would do it).
+            self._emit_output()
+            if self.pending == 0:
+                self._flush = False
             return
-        emit = min(self.options.commit, waiting)
-        start = self._m_done - self._m_base
-        known = self._feat[start : start + min(waiting, WINDOW_FRAMES)]
+        if waiting <= 0 or (waiting < commit and not self._flush):
+            return
+        emit = min(commit, waiting)
+        known = self._model.span("feat", tl.done, tl.done + min(waiting, WINDOW_FRAMES))
         body = np.concatenate([known, np.repeat(known[-1:], WINDOW_FRAMES - len(known), axis=0)])
         body = normalize_body(body, self._body_stats).astype(np.float32)
         history = self._history if self._history is not None and len(self._history) == HISTORY_FRAMES else None
@@ -387,14 +359,13 @@ class StreamSession:
             self._in_flight = False
             if self.state is SessionState.CLOSED:
                 return
-            emit = request.emit
+            tl, emit = self.timeline, request.emit
             x = ease_in(hands[:emit], self._history, self.options.blend)
             self._history = x[-HISTORY_FRAMES:] if self._history is None else np.concatenate([self._history, x])[-HISTORY_FRAMES:]
-            start = self._m_done - self._m_base
-            tm = Motion(TEMPLATE, self._tm_rot[start : start + emit], self._tm_pos[start : start + emit], MODEL_FPS)
-            local = apply_hands(tm, x).rotations[:, TEMPLATE.indices(HAND_JOINTS)]
-            self._hands_local = np.concatenate([self._hands_local, local])
-            self._m_done += emit
+            m = self._model
+            tm = Motion(TEMPLATE, m.span("rot", tl.done, tl.done + emit), m.span("pos", tl.done, tl.done + emit), MODEL_FPS)
+            m.append(hands=apply_hands(tm, x).rotations[:, _HAND_IDX])
+            tl.done += emit
             self._emit_output()
             if self._flush and self.pending == 0:
                 self._flush = False  # a flush ends with the stream drained; later frames stream as usual
@@ -402,46 +373,46 @@ class StreamSession:
             self._maybe_submit()
 
     def _emit_output(self) -> None:
-        """Answer every source frame whose bracketing model frames have hands."""
-        done = self._m_done
-        final = self._flush and done >= self._m_made
-        # Source frame i sits at model time u = i*30/fps and needs hands at
-        # floor(u) and floor(u)+1: answerable while u <= done - 1.
-        hi = self.next_frame if final else min(self.next_frame, int(np.floor((done - 1) * self.options.fps / MODEL_FPS + 1e-9)) + 1)
-        frames = np.arange(self._emitted_out, hi)
+        """Answer every input frame whose bracketing model frames have hands."""
+        tl = self.timeline
+        # Final: a flush, and every model frame the input allows has hands (made
+        # alone can lag: frames are converted only when a window is due).
+        hi = tl.answerable(final=self._flush and tl.done >= tl.makeable())
+        frames = np.arange(tl.answered, hi)
         if len(frames) == 0:
             return
-        u = frames * MODEL_FPS / self.options.fps
-        k0 = np.clip(np.floor(u + 1e-9).astype(int), 0, done - 1)
-        k1 = np.minimum(k0 + 1, done - 1)
-        w = np.clip(u - k0, 0.0, 1.0)
-        a, b = k0 - self._m_base, k1 - self._m_base
-        q0, q1 = rot.matrix_to_quat(self._hands_local[a]), rot.matrix_to_quat(self._hands_local[b])
-        hand_R = rot.quat_to_matrix(rot.quat_slerp(q0, q1, np.broadcast_to(w[:, None], q0.shape[:-1])))
-        s = frames - self._src_base
-        src = Motion(self.rig.retargeter.source, self._src_rot[s], self._src_pos[s], self.options.fps)
-        tm = to_template(src, self.rig.retargeter)
-        tm.rotations[:, TEMPLATE.indices(HAND_JOINTS)] = hand_R
+        u = tl.model_time(frames)
+        tm = self._template_at(frames, u)
+        tm.rotations[:, _HAND_IDX], _ = interpolate(u, tl.done, self._model["hands"], first=self._model.base)
+        src = self._input_motion(frames)
         out = to_source(tm, src, self.rig.retargeter, HAND_JOINTS)
         quats = rot.matrix_to_quat(out.rotations[:, self.rig.hand_indices]).astype(np.float32)
-        self._emitted_out = int(hi)
+        tl.answered = int(hi)
         self._stats["frames_out"] = self._stats.get("frames_out", 0) + len(frames)
         self._on_frames(HandFrames(self.id, int(frames[0]), quats))
 
+    def _input_motion(self, frames: np.ndarray) -> Motion:
+        return Motion(self.rig.retargeter.source, self._input.at("rot", frames), self._input.at("pos", frames),
+                      self.options.fps)
+
+    def _template_at(self, frames: np.ndarray, u: np.ndarray) -> Motion:
+        """Template poses of input ``frames`` (at model times ``u``): the rows
+        :meth:`_make_model_frames` made where an input frame is a model frame (all
+        of them at 30 FPS), converted from the input only in between, so the hands
+        sit on the body's own pose at every rate."""
+        k = np.rint(u).astype(int)
+        made = (np.abs(u - k) < 1e-9) & (k < self.timeline.made)
+        R = np.empty((len(frames), len(TEMPLATE), 3, 3))
+        P = np.empty((len(frames), len(TEMPLATE), 3))
+        R[made], P[made] = self._model.at("rot", k[made]), self._model.at("pos", k[made])
+        if not made.all():
+            between = to_template(self._input_motion(frames[~made]), self.rig.retargeter)
+            R[~made], P[~made] = between.rotations, between.positions
+        return Motion(TEMPLATE, R, P, self.options.fps)
+
     def _trim(self) -> None:
-        # Keep one source frame before the next unanswered one (interpolation)
-        # and the model frames still needed for output.
-        keep_src = max(self._emitted_out - 1, self._src_base)
-        cut = keep_src - self._src_base
-        if cut > 256:
-            self._src_rot, self._src_pos = self._src_rot[cut:], self._src_pos[cut:]
-            self._src_base = keep_src
-        need_m = int(np.floor(self._emitted_out * MODEL_FPS / self.options.fps)) - 1
-        cut_m = min(need_m, self._m_done) - self._m_base
-        if cut_m > 256:
-            self._tm_rot, self._tm_pos, self._feat = self._tm_rot[cut_m:], self._tm_pos[cut_m:], self._feat[cut_m:]
-            self._hands_local = self._hands_local[cut_m:]
-            self._m_base += cut_m
+        self._input.drop_before(self.timeline.oldest_input_frame_needed())
+        self._model.drop_before(self.timeline.oldest_model_frame_needed())
 
     @property
     def idle(self) -> bool:

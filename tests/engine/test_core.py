@@ -72,14 +72,20 @@ def test_output_does_not_depend_on_batch_company(engine, clip, clip_text):
     assert np.abs(other_seed - alone).max() > 1e-3
 
 
-def test_other_frame_rates_get_one_output_per_frame(engine, clip, clip_text):
-    s, got = _open(engine, clip_text, commit=15, steps=2, fps=24.0)
-    s.push_channels(clip.motion[:77])
-    engine.run_until_idle()
+@pytest.mark.parametrize("fps,frames,chunk", [(24.0, 77, 77), (24.0, 78, 7), (60.0, 120, 7), (60.0, 121, 1)])
+def test_other_frame_rates_get_one_output_per_frame(engine, clip, clip_text, fps, frames, chunk):
+    # Chunks drained one by one leave no window to answer the input frames after
+    # the last model frame: the flush must answer them itself.
+    s, got = _open(engine, clip_text, commit=15, steps=2, fps=fps)
+    for a in range(0, frames, chunk):
+        s.push_channels(clip.motion[a : min(frames, a + chunk)])
+        engine.run_until_idle()
     s.flush()
     engine.run_until_idle()
-    assert sum(len(f.rotations) for f in got) == 77
-    assert [f.first_frame for f in got] == sorted(f.first_frame for f in got)
+    index = np.concatenate([np.arange(f.first_frame, f.first_frame + len(f.rotations)) for f in got])
+    np.testing.assert_array_equal(index, np.arange(frames))
+    assert s.idle
+    engine.close_session(s.id)
 
 
 def test_quaternion_input_matches_channel_input(engine):
@@ -192,3 +198,15 @@ def test_eta_is_a_session_option(engine, clip, clip_text):
     deterministic, stochastic = hands(eta=0.0), hands(eta=1.0)
     assert np.abs(stochastic - deterministic).max() > 1e-3  # eta reaches the sampler
     np.testing.assert_allclose(hands(eta=1.0), stochastic, atol=1e-5)  # and its noise is the seed's
+
+
+def test_a_flush_answers_frames_only_once_their_window_is_generated(engine, clip, clip_text):
+    # Frames that arrive while a window is in flight are converted only when the
+    # next window is due: the flush must wait for that window, not hold the last hands.
+    s, got = _open(engine, clip_text, commit=15, steps=2)
+    s.push_channels(clip.motion[:15])  # a window is due and submitted
+    s.push_channels(clip.motion[15:30])  # arrives while it is in flight
+    s.flush()
+    engine.run_until_idle()
+    assert [(f.first_frame, len(f.rotations)) for f in got] == [(0, 15), (15, 15)]
+    engine.close_session(s.id)
