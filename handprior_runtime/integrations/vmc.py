@@ -56,6 +56,8 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, help="CPU threads for the local engine")
     p.add_argument("--stats-every", type=float, default=0.0, metavar="SECONDS",
                    help="print the counters and lags this often (default: once, at exit)")
+    p.add_argument("--stats-json", default=None, metavar="FILE",
+                   help="at exit, write the counters and lag percentiles to FILE as JSON")
     p.set_defaults(func=run_vmc)
     return p
 
@@ -113,6 +115,11 @@ def run_vmc(args: argparse.Namespace) -> int:
         bridge.close()
         source.close()
     print(f"handprior vmc: {bridge.stats.line()}", flush=True)
+    if args.stats_json:
+        import json
+        from pathlib import Path
+
+        Path(args.stats_json).write_text(json.dumps(bridge.stats.summary(), indent=1))
     return 0
 
 
