@@ -218,3 +218,29 @@ def text_controllability(prior, loaded_adapter: ad.LoadedAdapter, data_dir: str 
 
 def write_report(result, path: str | Path) -> None:
     Path(path).write_text(json.dumps(result.to_dict(), indent=1) + "\n")
+
+
+def run_controllability(prior_dir: str | Path, adapter_dir: str | Path, data_dir: str | Path, out_dir: str | Path,
+                        num_windows: int = 32, control_scales=(1.0, 2.0), rollout: int = 3, seed: int = 0) -> list:
+    """Load a prior and its adapter, measure controllability at each control guidance
+    scale, and write ``controllability_<kind>_cs<scale>.json`` (+ ``.png`` for attributes)
+    into ``out_dir``; returns the results. What ``handprior eval`` is meant to call."""
+    from handprior_runtime.model.checkpoint import load_checkpoint
+
+    loaded = load_checkpoint(prior_dir)
+    adapter = ad.load_adapter(adapter_dir, loaded.meta["checksum"])
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    results = []
+    for cs in control_scales:
+        stem = out_dir / f"controllability_{adapter.config.kind}_cs{cs:g}"
+        if adapter.config.kind == "attribute":
+            res = attribute_controllability(loaded.model, adapter, data_dir, num_windows=num_windows,
+                                            control_scale=cs, seed=seed, rollout=rollout)
+            plot_attribute_controllability(res, stem.with_suffix(".png"))
+        else:
+            res = text_controllability(loaded.model, adapter, data_dir, num_windows=num_windows,
+                                       control_scale=cs, seed=seed, rollout=rollout)
+        write_report(res, stem.with_suffix(".json"))
+        results.append(res)
+    return results
