@@ -75,7 +75,7 @@ class Figure {
 
 	rebuild() {
 		// Bones can be added (live mode adds the hand joints a rig lacks): redraw them all.
-		if (this.helper) this.group.remove(this.helper, this.points);
+		if (this.helper) scene.remove(this.helper, this.points);
 		this.bones = [];
 		this.root.traverse((o) => { if (o.isBone) this.bones.push(o); });
 		this.hand = this.bones.filter(isHandBone);
@@ -88,7 +88,8 @@ class Figure {
 		geometry.setAttribute('color', new THREE.BufferAttribute(colors, 3));
 		this.points = new THREE.Points(geometry, new THREE.PointsMaterial({ size: 6, sizeAttenuation: false, vertexColors: true }));
 		this.points.frustumCulled = false;
-		this.group.add(this.helper, this.points);
+		// Both draw world positions, so they hang off the scene, not the (moved) group.
+		scene.add(this.helper, this.points);
 	}
 
 	setFrame(frame) {
@@ -107,7 +108,7 @@ class Figure {
 	}
 
 	dispose() {
-		scene.remove(this.group);
+		scene.remove(this.group, this.helper, this.points);
 	}
 }
 
@@ -155,6 +156,23 @@ function show(figures) {
 	setFrame(0);
 }
 
+function placeLabels() {
+	// Each label over its figure's head (the highest joint), wherever the camera is.
+	const spans = $('labels').children;
+	const v = new THREE.Vector3();
+	view.figures.forEach((f, i) => {
+		if (!spans[i]) return;
+		let top = null;
+		for (const b of f.bones) {
+			b.getWorldPosition(v);
+			if (top === null || v.y > top.y) top = v.clone();
+		}
+		top.project(camera);
+		spans[i].style.left = `${((top.x + 1) / 2) * stage.clientWidth}px`;
+		spans[i].style.top = `${Math.max(0, ((1 - top.y) / 2) * stage.clientHeight - 36)}px`;
+	});
+}
+
 function setFrame(frame) {
 	view.frame = Math.min(Math.max(0, frame), Math.max(view.frames - 1, 0));
 	for (const f of view.figures) f.setFrame(view.frame);
@@ -179,6 +197,7 @@ renderer.setAnimationLoop((now) => {
 	if (view.playing && view.frames > 0) setFrame((view.frame + dt * view.fps) % view.frames);
 	if (view.live) setFrame(view.live.sent - 1);
 	controls.update();
+	placeLabels();
 	renderer.render(scene, camera);
 });
 
