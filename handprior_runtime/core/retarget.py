@@ -534,12 +534,13 @@ def measure_hinge(g: np.ndarray, p: np.ndarray, mapping: dict[str, int], hinge: 
     return mean / size
 
 
-def rest_rolls(source: Motion, rig: RigMap, mapping: dict[str, int], world: np.ndarray) -> dict[str, float]:
+def rest_rolls(source: Motion, rig: RigMap, mapping: dict[str, int], world: np.ndarray) -> tuple[dict[str, float], np.ndarray]:
     """Roll (rad) per template joint, about its bone, that the rest pose leaves
     out (module docstring): each limb's from its hinge, applied at the limb's
     top (collar or hip), and each spine joint's from where it faces. What the
     rig map does not state is measured from ``source``'s frames; a roll that
-    is neither stated nor measurable stays the rest pose's."""
+    is neither stated nor measurable stays the rest pose's. Returns the rolls
+    and the alignment (:func:`tpose_alignment`) they give."""
     rolls: dict[str, float] = {}
     align = tpose_alignment(source.skeleton, mapping, world)
     g, p = source.fk() if source.num_frames >= MIN_MEASURE_FRAMES else (None, None)
@@ -554,10 +555,12 @@ def rest_rolls(source: Motion, rig: RigMap, mapping: dict[str, int], world: np.n
             top = next(t for t in _LIMB_TOP[hinge] if t in mapping and (t == upper or _is_below(
                 source.skeleton, mapping[t], mapping[upper])))
             rolls[top] = angle
+    aligned_with = {}  # the rolls `align` was computed with
     for t in SPINE:  # top down: each sees the rolls above it
         if t not in mapping or t == "spine3" and t not in rig.facing and _is_two_vector(source.skeleton, t, mapping):
             continue
-        align = tpose_alignment(source.skeleton, mapping, world, rolls)
+        if aligned_with != rolls:
+            align, aligned_with = tpose_alignment(source.skeleton, mapping, world, rolls), dict(rolls)
         stated = rig.facing.get(t)
         if stated is not None:
             forward = np.asarray(stated)
@@ -570,7 +573,9 @@ def rest_rolls(source: Motion, rig: RigMap, mapping: dict[str, int], world: np.n
         # smaller twist is how the clip stands.
         if angle and (stated is not None or np.isclose(angle, round(angle / (np.pi / 2)) * np.pi / 2)):
             rolls[t] = rolls.get(t, 0.0) + angle
-    return rolls
+    if aligned_with != rolls:
+        align = tpose_alignment(source.skeleton, mapping, world, rolls)
+    return rolls, align
 
 
 def _roll_onto(v: np.ndarray, ref: np.ndarray, axis: np.ndarray) -> float:
@@ -641,13 +646,13 @@ def build_retargeter(source: Motion, rig: RigMap | None = None, up_axis: np.ndar
     up = _up_axis(source, mapping) if up_axis is None else np.asarray(up_axis, dtype=np.float64)
     world = rot.rotation_between(up, np.array([0.0, 1.0, 0.0]))
     has_fingers = all(finger_joint_name(s, f, 1) in mapping for s in ("left", "right") for f in FINGERS)
-    rolls = rest_rolls(source, rig, mapping, world)
+    rolls, align = rest_rolls(source, rig, mapping, world)
     return Retargeter(
         source=source.skeleton,
         rig=rig,
         mapping=mapping,
         world=world,
-        align=tpose_alignment(source.skeleton, mapping, world, rolls),
+        align=align,
         scale=_scale(source.skeleton, mapping),
         has_fingers=has_fingers,
         rolls=rolls,
