@@ -1,17 +1,9 @@
-"""``python -m server serve ...``: the same as ``handprior serve`` (for tests and containers)."""
+"""``python -m handprior_server serve ...``: the same as ``handprior serve`` (for tests and containers)."""
 
-import argparse
 import sys
 
-from .cli import register
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="handprior")
-    register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return int(args.func(args) or 0)
-
+from handprior_runtime.cli import main
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Through handprior's own main(), so errors are the same one line as the command's.
+    sys.exit(main(sys.argv[1:]))

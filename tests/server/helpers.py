@@ -87,20 +87,8 @@ def bvh_header(path: Path) -> str:
 
 
 def serve_command() -> list[str]:
-    """`handprior serve` when the main CLI has it, else the same parser via `python -m server`."""
-    import io
-
-    try:
-        from handprior_runtime.cli import build_parser
-
-        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-            build_parser().parse_args(["serve", "--help"])
-    except SystemExit as exc:  # --help exits 0 when 'serve' exists
-        if exc.code == 0:
-            return [sys.executable, "-m", "handprior_runtime.cli", "serve"]
-    except Exception:
-        pass
-    return [sys.executable, "-m", "server", "serve"]
+    """The real `handprior serve`, in a fresh interpreter of this venv."""
+    return [sys.executable, "-m", "handprior_runtime.cli", "serve"]
 
 
 class LiveServer:
