@@ -117,7 +117,8 @@ def denoiser_rate(engine: Engine, batch: int, seconds: float = 1.0) -> float:
     cfg = engine.loaded.config
     body = np.zeros((batch, cfg.window_frames, cfg.num_body_joints, cfg.body_feat_dim), np.float32)
     hist = np.zeros((batch, cfg.history_frames, 32, 6), np.float32)
-    cond = engine.backend.cat([engine.backend.encode(body, hist, np.ones(batch, bool)), engine.backend.null(batch)])
+    c = engine.backend.encode(body, hist, np.ones(batch, bool))
+    cond = engine.backend.batch([(c, k) for k in range(batch)], nulls=batch)
     x = torch.randn(2 * batch, cfg.window_frames, cfg.hand_dim)
     t = torch.full((2 * batch,), 10, dtype=torch.long)
     for _ in range(3):
