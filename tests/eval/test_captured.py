@@ -1,0 +1,99 @@
+"""`handprior eval --captured`: generated hands against captured ones, on clips
+whose fingers and wrists are known (a real Bandai-Namco body with its captured
+wrists and generated fingers, written onto finger rigs as a studio would)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from handprior_runtime.core import rotations as rot
+from handprior_runtime.core.bvh import format_bvh
+from handprior_runtime.core.retarget import load_motion
+from handprior_runtime.core.skeleton import TEMPLATE, hand_rot_joints
+from handprior_runtime.data.dataset import make_synthetic_dataset
+from handprior_runtime.engine.core import Engine, EngineConfig
+from handprior_runtime.engine.session import SessionOptions
+from handprior_runtime.eval.captured import (
+    captured_markdown,
+    compare_hands,
+    evaluate_captured,
+    find_captured_clips,
+    flexion_agreement,
+    identity_baseline,
+)
+from handprior_runtime.model.checkpoint import load_checkpoint
+
+from ..rigs import RIG_VARIANTS, write_on_variant
+
+
+@pytest.fixture(scope="module")
+def captured_dir(shared_data, tmp_path_factory):
+    """Two 'captured' clips on rigs with fingers (Mixamo names with twist bones
+    at 60 FPS; template names at 30 FPS, its left hand held still as in a
+    grip), and a clip without fingers that must be skipped."""
+    from handprior_runtime.data.synthetic_hands import synthesize_hands
+
+    d = tmp_path_factory.mktemp("captured")
+    motion, _, _ = load_motion(shared_data / "dataset-2" / "data" / "dataset-2_wave-right-hand_normal_001.bvh")
+    motion, _ = synthesize_hands(motion.slice(0, 150), content="wave-right-hand", seed=1)
+    held = motion.slice(0, 150)
+    held.rotations = held.rotations.copy()
+    left = TEMPLATE.indices(hand_rot_joints("left")[1:])
+    held.rotations[:, left] = held.rotations[:1, left]  # the left hand grips: no finger moves
+    (d / "waving.bvh").write_text(format_bvh(write_on_variant(motion, RIG_VARIANTS[4]), precision=8))
+    (d / "gripping.bvh").write_text(format_bvh(write_on_variant(held, RIG_VARIANTS[0]), precision=8))
+    (d / "no_fingers.bvh").write_text(format_bvh(write_on_variant(motion, RIG_VARIANTS[1]), precision=8))
+    return d
+
+
+@pytest.fixture(scope="module")
+def engine(tiny_checkpoint):
+    return Engine(load_checkpoint(tiny_checkpoint), EngineConfig(backend="torch", max_wait_ms=0.0))
+
+
+def test_finds_the_clips_with_fingers_and_says_why_others_are_skipped(captured_dir):
+    clips, skipped = find_captured_clips(captured_dir)
+    assert sorted(c.name for c in clips) == ["gripping", "waving"]
+    assert [(s["file"].endswith("no_fingers.bvh"), "no finger joints" in s["why"]) for s in skipped] == [(True, True)]
+    with pytest.raises(ValueError, match="no clip with captured fingers"):
+        find_captured_clips(captured_dir / "no_fingers.bvh")
+
+
+def test_the_metrics_on_the_capture_itself_and_on_the_rest_pose(captured_dir):
+    clips, _ = find_captured_clips(captured_dir)
+    clip = next(c for c in clips if c.name == "waving")
+    own = compare_hands(clip, clip.motion.rotations)
+    assert own["wrist_err_deg"] == pytest.approx(0.0, abs=1e-4) and own["finger_err_deg"] == pytest.approx(0.0, abs=1e-4)
+    rest = compare_hands(clip, identity_baseline(clip))
+    # The rest pose's error is the capture's own angle from the rest, joint by joint.
+    w, f = clip.hand_index("right")
+    angle = np.degrees(np.linalg.norm(rot.matrix_to_axis_angle(clip.motion.rotations[:, f]), axis=-1))
+    assert rest["right_finger_err_deg"] == pytest.approx(angle.mean(), abs=1e-4)
+    assert rest["wrist_err_deg"] > 5.0  # captured wrists, not straight ones
+    flex = flexion_agreement(clip, clip.motion.rotations)
+    moving = [h for h in flex.values() if h["moving"]]
+    assert moving and all(h["corr"] == pytest.approx(1.0) for h in moving)
+
+
+def test_evaluation_report_per_clip_and_overall(captured_dir, engine, tmp_path):
+    data = make_synthetic_dataset(tmp_path / "data", num_frames=200)
+    out = tmp_path / "eval"
+    doc = evaluate_captured(engine, captured_dir, out, options=SessionOptions(steps=2, commit=45, seed=0),
+                            data_dir=data, log=lambda _: None)
+    assert doc["clips"] == 2 and len(doc["skipped"]) == 1
+    assert doc["seconds"] == pytest.approx(10.0, abs=0.05)  # two clips of 5 s each
+    rows = {r["clip"]: r for r in doc["per_clip"]}
+    for r in rows.values():
+        for method in ("model", "straight wrist / flat fingers", "training data mean pose"):
+            assert np.isfinite([r[method]["wrist_err_deg"], r[method]["finger_err_deg"]]).all()
+        assert (out / "captured" / f"{r['clip']}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert (out / "captured" / f"{r['clip']}.bvh").is_file()
+    grip = rows["gripping"]["flexion"]
+    assert not grip["left"]["moving"] and "corr" not in grip["left"] and grip["right"]["moving"]
+    assert doc["overall"]["held_hands"] >= 1 and doc["overall"]["moving_hands"] >= 1
+    md = (out / "captured.md").read_text()
+    assert "2 clips, 10.0 s" in md and "held (gen std" in md and "![waving](captured/waving.png)" in md
+    assert md == captured_markdown(json.loads((out / "captured.json").read_text()))
