@@ -2,6 +2,9 @@
 
     handprior eval --captured DIR [--model DIR] [--data DIR] [--out DIR]
 
+(the flag is the ``captured`` field of :class:`eval.settings.EvalSettings`;
+:func:`run_captured` is what it runs)
+
 Every BVH clip in DIR whose rig has finger joints (any naming the presets or a
 rig map know, any frame rate, any rest pose) is completed by the model through
 the runtime path a user takes (:func:`engine.complete.complete_bvh_text`, the
@@ -34,7 +37,6 @@ seconds it used) into ``--out``.
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from dataclasses import dataclass
@@ -425,13 +427,6 @@ def captured_markdown(doc: dict) -> str:
 
 
 # --- command line -----------------------------------------------------------------------
-
-
-def register_captured(parser: argparse.ArgumentParser) -> None:
-    """Add ``--captured DIR`` to an ``eval`` parser (see :func:`run_captured`)."""
-    parser.add_argument("--captured", default=None, metavar="DIR",
-                        help="a folder of BVH clips with captured fingers (any rig): compare the model's hands with "
-                             "them (captured.md); --data then only supplies the mean-pose baseline")
 
 
 def run_captured(model_dir: str | Path | None, captured_dir: str | Path, out_dir: str | Path, *,

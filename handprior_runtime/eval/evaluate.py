@@ -197,7 +197,7 @@ def register(subparsers) -> None:
     e = subparsers.add_parser("eval", help="evaluate a prior against baselines on a data directory's test split",
                               description=__doc__.split("\n\n")[0])
     e.add_argument("--model", default=None, help="checkpoint directory (default: the bundled model)")
-    e.add_argument("--data", required=True, help="a directory written by `handprior data build`")
+    e.add_argument("--data", default=None, help="a directory written by `handprior data build` (needed unless --captured)")
     e.add_argument("--out", default="eval", help="output directory (metrics.json, results.md, plots, caches)")
     add_fields(e, EvalSettings)
     e.set_defaults(func=_eval_command)
@@ -210,7 +210,20 @@ def settings_from_args(args) -> EvalSettings:
 
 
 def _eval_command(args) -> int:
-    doc = run_eval(args.model, args.data, args.out, settings_from_args(args))
+    settings = settings_from_args(args)
+    if settings.captured is not None:
+        from handprior_runtime.eval.captured import run_captured
+
+        st = settings.resolved()
+        run_captured(args.model, settings.captured, args.out, data_dir=args.data,
+                     options=replace(st.session_options(), seed=st.seed),
+                     device=st.device, threads=st.threads, plots=st.plots)
+        print((Path(args.out) / "captured.md").read_text())
+        if args.data is None:
+            return 0
+    elif args.data is None:
+        raise ValueError("handprior eval needs --data DIR (a built data directory) or --captured DIR")
+    doc = run_eval(args.model, args.data, args.out, settings)
     print((Path(args.out) / "results.md").read_text())
     if "wild" in doc:
         print((Path(args.out) / "wild.md").read_text())

@@ -71,6 +71,9 @@ class EvalSettings:
     sweep_clips: int | None = _setting(None, "clips of the sweep", full=8, quick=6)
     wild: bool = _setting(False, "also in-the-wild inputs: another rig via BVH, upper body only (wild.md)")
     wild_clips: int | None = _setting(None, "clips of the in-the-wild runs", full=4, quick=2)
+    captured: str | None = _setting(None, "a folder of BVH clips with captured fingers, any rig: compare the "
+                                          "model's hands with them (captured.md, eval/captured.py); --data then "
+                                          "only supplies the mean-pose baseline and may be left out")
     plots: bool = _setting(True, "write the PNG plots")
     seed: int = _setting(0, "the first seed; seed + k is sample k of every body")
 

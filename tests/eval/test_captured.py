@@ -97,3 +97,18 @@ def test_evaluation_report_per_clip_and_overall(captured_dir, engine, tmp_path):
     md = (out / "captured.md").read_text()
     assert "2 clips, 10.0 s" in md and "held (gen std" in md and "![waving](captured/waving.png)" in md
     assert md == captured_markdown(json.loads((out / "captured.json").read_text()))
+
+
+def test_handprior_eval_captured_from_the_command_line(captured_dir, tiny_checkpoint, tmp_path, capsys):
+    from handprior_runtime.cli import main
+
+    out = tmp_path / "cli"
+    assert main(["eval", "--model", str(tiny_checkpoint), "--captured", str(captured_dir), "--out", str(out),
+                 "--steps", "2", "--no-plots"]) == 0
+    assert "# Generated hands against captured ones" in capsys.readouterr().out
+    assert json.loads((out / "captured.json").read_text())["clips"] == 2
+    assert main(["eval", "--model", str(tiny_checkpoint), "--captured", str(tmp_path / "nowhere"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nowhere" in err[0] and "no such folder" in err[0]
+    assert main(["eval", "--model", str(tiny_checkpoint), "--out", str(out)]) == 2
+    assert "--data DIR" in capsys.readouterr().err
