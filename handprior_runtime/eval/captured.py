@@ -17,8 +17,8 @@ channels hold, as ``bvhcheck realfingers`` reads them):
 - **finger error**: the same over the 15 finger joints of each hand;
 - next to three baselines that need no model: the **straight wrist** and
   **flat fingers** (identity local rotations: the rig's rest), and the
-  training data's **mean hand pose** (the mean of its hand state, with the
-  wrist held in the facing frame as the prior predicts it; from ``--data``,
+  training data's **mean hand pose** (each hand joint's mean local rotation
+  over its train split, the wrist's relative to the forearm; from ``--data``,
   else the data directory recorded in the checkpoint, else left out);
 - **flexion correlation** per hand: the correlation over time of the hand's
   total flexion (sum of its finger joints' angles from rest) with the
@@ -169,35 +169,53 @@ def identity_baseline(clip: CapturedClip) -> np.ndarray:
     return R
 
 
-def mean_pose_baseline(clip: CapturedClip, mean_hands: np.ndarray) -> np.ndarray:
-    """The training data's mean hand state (32, 6) on every frame, written onto
-    the clip's rig as the runtime writes generated hands (wrist from the facing
-    frame through the clip's own forearm)."""
-    from handprior_runtime.core.features import hands_to_local
+def mean_pose_baseline(clip: CapturedClip, mean_local: np.ndarray) -> np.ndarray:
+    """The training data's mean hand, (32, 3, 3) template local rotations (the
+    wrist relative to its forearm), on every frame, written onto the clip's rig."""
     from handprior_runtime.core.retarget import to_source, to_template
 
     template = to_template(clip.motion, clip.retargeter)
-    T = clip.motion.num_frames
-    template.rotations[:, TEMPLATE.indices(HAND_JOINTS)] = hands_to_local(np.broadcast_to(mean_hands, (T, *mean_hands.shape)), template)
+    template.rotations[:, TEMPLATE.indices(HAND_JOINTS)] = mean_local
     return to_source(template, clip.motion, clip.retargeter, HAND_JOINTS).rotations
 
 
-def training_mean_hands(data_dir: str | Path) -> np.ndarray:
-    """(32, 6) mean hand state over the train split of a built data directory
-    (each joint's mean rotation, projected back onto a rotation)."""
+def _mean_rotation(R: np.ndarray) -> np.ndarray:
+    """(N, J, 3, 3) -> (J, 3, 3): each joint's mean, projected back onto a rotation."""
+    u, _, vt = np.linalg.svd(R.mean(axis=0))
+    fix = np.ones((len(u), 3))
+    fix[:, 2] = np.sign(np.linalg.det(u @ vt))
+    return (u * fix[:, None, :]) @ vt
+
+
+def training_mean_hands(data_dir: str | Path, max_frames: int = 20000) -> np.ndarray:
+    """(32, 3, 3) mean hand of the train split of a built data directory, as
+    template local rotations: fingers as stored, the wrist relative to its
+    forearm (the stored wrist is global in the facing frame; the forearm's
+    orientation there comes from the stored body rotations). ``max_frames``
+    evenly spaced frames are plenty for a mean."""
+    from handprior_runtime.core.kinematics import forward_kinematics
+    from handprior_runtime.core.skeleton import BODY_JOINTS
+
     d = Path(data_dir)
     hands = np.load(d / "hands.npy", mmap_mode="r")
+    body = np.load(d / "body.npy", mmap_mode="r")
     clips_file = d / "clips.json"
+    rows = np.arange(len(hands))
     if clips_file.is_file():
-        rows = np.concatenate([np.arange(c["start"], c["start"] + c["length"]) for c in json.loads(clips_file.read_text())
-                               if c.get("split") == "train"] or [np.arange(len(hands))])
-    else:
-        rows = np.arange(len(hands))
-    R = rot.r6d_to_matrix(np.asarray(hands[rows], dtype=np.float64)).mean(axis=0)  # (32, 3, 3), not a rotation
-    u, _, vt = np.linalg.svd(R)
-    fix = np.ones((len(R), 3))
-    fix[:, 2] = np.sign(np.linalg.det(u @ vt))
-    return rot.matrix_to_r6d((u * fix[:, None, :]) @ vt).astype(np.float32)
+        train = [np.arange(c["start"], c["start"] + c["length"]) for c in json.loads(clips_file.read_text()) if c.get("split") == "train"]
+        rows = np.concatenate(train) if train else rows
+    rows = rows[:: max(1, len(rows) // max_frames)]
+    R = rot.r6d_to_matrix(np.asarray(hands[rows], dtype=np.float64))  # (N, 32, 3, 3)
+    # Body rotations: pelvis relative to the facing frame, the rest local, so FK
+    # gives globals in the facing frame, the frame the stored wrists are in.
+    parents = [BODY_JOINTS.index(TEMPLATE.names[TEMPLATE.parents[TEMPLATE.index(n)]]) if i else -1
+               for i, n in enumerate(BODY_JOINTS)]
+    local = rot.r6d_to_matrix(np.asarray(body[rows][..., 6:12], dtype=np.float64))
+    g, _ = forward_kinematics(parents, local, np.zeros(local.shape[:-1]))
+    for side in SIDES:
+        w = HAND_JOINTS.index(f"{side}_wrist")
+        R[:, w] = rot.transpose(g[:, BODY_JOINTS.index(f"{side}_elbow")]) @ R[:, w]
+    return _mean_rotation(R)
 
 
 # --- pictures --------------------------------------------------------------------------
