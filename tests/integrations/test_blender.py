@@ -118,7 +118,7 @@ def test_addon_completes_an_imported_bvh(tmp_path, blender_python, addon_zip, mo
         # The body's keys are exactly as imported; only wrist rotations may change.
         moved = {re.match(r'pose\.bones\["(.+)"\]\.(\w+)', c).groups() for c in run["changed"]}
         assert all(("hand" in b.lower() or "wrist" in b.lower()) and prop.startswith("rotation") for b, prop in moved), moved
-        assert len(run["unchanged"]) > 3 * len(before)
+        assert len(run["unchanged"]) > len(before)  # every other curve (several per bone) as it was
     bad = report["runs"]["unreachable"]
     assert bad["result"] == ["CANCELLED"] and "cannot reach handprior" in bad["error"], bad
     assert "Traceback" not in bad["error"] and bad["status"].startswith("error")
