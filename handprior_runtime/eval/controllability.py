@@ -7,8 +7,9 @@
   correlations (over the per-level means and over every sample) and a plot.
 - text: how often the generated motion matches the prompt's hand behaviour,
   measured with the attribute functions (a prompt names a clenched or an open
-  hand: the measured tightness must lie on that side of the median), for the
-  adapter against the prior alone on the same bodies and noise.
+  hand: the measured tightness, calibrated on the test split's own hands, must
+  lie on that side of 0.5), for the adapter against the prior alone on the same
+  bodies and noise.
 
 Sampling is the reference sampler (engine/samplers.py ``sample``) over the
 denoiser of :func:`handprior_runtime.model.adapters.adapted_denoiser`. Each
@@ -35,7 +36,7 @@ from handprior_runtime.model import adapters as ad
 
 DEFAULT_LEVELS = (0.1, 0.3, 0.5, 0.7, 0.9)
 
-# Prompts with the side of the fist-tightness median their hands must be on.
+# Prompts and the side of 0.5 (calibrated fist tightness) their hands must be on.
 TEXT_PROMPTS: dict[str, str] = {
     "clenches both hands into tight fists": "clenched",
     "stands with both hands clenched in fists": "clenched",
