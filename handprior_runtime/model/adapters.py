@@ -364,6 +364,7 @@ def save_adapter(directory: str | Path, adapter: ControlAdapter, prior_sha256: s
     try:
         save_file(tensors, tmp, metadata={"format": FORMAT})
         digest = _sha256(Path(tmp))
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a bundled adapter must be readable by every user
         os.replace(tmp, directory / WEIGHTS_FILE)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -378,6 +379,7 @@ def save_adapter(directory: str | Path, adapter: ControlAdapter, prior_sha256: s
     fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{CONFIG_FILE}.")
     with os.fdopen(fd, "w") as f:
         f.write(json.dumps(doc, indent=1) + "\n")
+    os.chmod(tmp, 0o644)
     os.replace(tmp, directory / CONFIG_FILE)
     return directory
 
