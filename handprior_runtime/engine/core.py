@@ -180,6 +180,7 @@ class BatchEngine:
         self._cv = threading.Condition(threading.RLock())
         self._incoming: list[WindowRequest] = []
         self._requests: dict[int, WindowRequest] = {}
+        self._cancel: set[int] = set()  # windows of closed sessions, dropped at the next tick
         self._next_wid = 0
         self._thread: threading.Thread | None = None
         self._stop = False
@@ -190,7 +191,11 @@ class BatchEngine:
 
     # --- sessions -------------------------------------------------------------------
 
-    def open_session(self, rig: RigSpec, options: SessionOptions, on_frames: Callable[[HandFrames], None]) -> StreamSession:
+    def open_session(self, rig: RigSpec, options: SessionOptions, on_frames: Callable[[HandFrames], None],
+                     group: str | None = None) -> StreamSession:
+        """A new session; ``group`` names who opened it (the server's connection), so
+        the scheduler can share the batch fairly among groups. Thread-safe, and it
+        builds the rig on the calling thread, never the engine's."""
         if self.body_stats is None:
             raise RuntimeError("this engine has no body statistics (no model): it runs windows, not sessions")
         options.validate()
@@ -199,7 +204,7 @@ class BatchEngine:
                 raise SessionError("too_many_sessions", f"the engine already serves {len(self.sessions)} sessions (the limit)")
         built = build_rig(rig)
         s = StreamSession(built, options, self.body_stats, self.submit, on_frames, counters=self._counters,
-                          on_close=self._forget)
+                          on_close=self._forget, group=group)
         with self._cv:
             self.sessions[s.id] = s
         return s
@@ -211,8 +216,14 @@ class BatchEngine:
             s.close()
 
     def _forget(self, session_id: str) -> None:
+        """A closed session leaves at once: its windows, waiting or running, are dropped
+        (the loop applies it before its next schedule), not computed for nobody."""
         with self._cv:
             self.sessions.pop(session_id, None)
+            kept = [r for r in self._incoming if r.session != session_id]
+            self._counters["windows_cancelled"] = self._counters.get("windows_cancelled", 0) + len(self._incoming) - len(kept)
+            self._incoming = kept
+            self._cancel.update(w for w, r in self._requests.items() if r.session == session_id)
 
     def submit(self, req: WindowRequest) -> None:
         """Queue one window; the loop calls ``req.on_done(req, hands)`` when it is denoised."""
@@ -228,13 +239,23 @@ class BatchEngine:
             self._next_wid += 1
             self._requests[wid] = req
             self.runner.add(wid, req)
-            self.scheduler.submit(wid, req.options.steps)
+            self.scheduler.submit(wid, req.options.steps, group=req.group)
         self._incoming.clear()
+
+    def _drop_cancelled(self) -> None:
+        for wid in self._cancel:
+            if self._requests.pop(wid, None) is not None:
+                self._counters["windows_cancelled"] = self._counters.get("windows_cancelled", 0) + 1
+            self.runner.remove(wid)
+        self.scheduler.cancel(self._cancel)
+        self._cancel.clear()
 
     def tick(self) -> bool:
         """One schedule/execute/update round; False if there was nothing to do."""
         with self._cv:
             self._admit()
+            if self._cancel:
+                self._drop_cancelled()
             plan = self.scheduler.schedule()
         if not plan:
             return False
@@ -320,6 +341,8 @@ class BatchEngine:
                 "window_latency_s": self._latencies,
                 "frames_generated": self._counters.get("frames_out", 0),
                 "frames_received": self._counters.get("frames_in", 0),
+                "windows_replaced": self._counters.get("windows_replaced", 0),
+                "windows_cancelled": self._counters.get("windows_cancelled", 0),
             }
             self._batch_sizes, self._latencies = [], []
         return out

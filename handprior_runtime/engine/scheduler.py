@@ -2,12 +2,17 @@
 
 Every tick the scheduler picks which windows take one diffusion step together
 (vLLM v1's ``schedule -> execute -> update`` loop): windows already running
-step first, in the order they started, then waiting windows join in arrival
-order up to ``max_batch``. A fresh batch is held back for at most
-``max_wait_ms`` to let other streams' windows join; windows that are running
-never wait. First-come order means no window is starved: a waiting window is
-admitted as soon as earlier ones finish, and each running one finishes in a
-bounded number of steps.
+step first, in the order they started, then waiting windows join up to
+``max_batch``. A fresh batch is held back for at most ``max_wait_ms`` to let
+other streams' windows join; windows that are running never wait.
+
+Waiting windows join in arrival order while there is room for all of them.
+When there is not, room is shared fairly among *groups* (the server's
+connections): one window of each group in turn, each group's in arrival
+order, so a client that floods windows (or churns through sessions) takes its
+share of the batch and no more. No window is starved: a waiting window is
+admitted as soon as room frees, and each running one finishes in a bounded
+number of steps.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ from __future__ import annotations
 import time
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Hashable, Iterable, NamedTuple
 
 
 @dataclass(frozen=True)
@@ -33,17 +38,42 @@ class Plan:
         return bool(self.step)
 
 
+class _Waiting(NamedTuple):
+    wid: int
+    steps: int
+    arrival: float
+    group: Hashable
+
+
+def fair_pick(waiting: Iterable[_Waiting], room: int) -> list[_Waiting]:
+    """Up to ``room`` of ``waiting`` (in arrival order): one per group in turn,
+    groups taken in the order of their oldest window; returned in arrival order."""
+    queues: dict[Hashable, deque[_Waiting]] = {}
+    for w in waiting:
+        queues.setdefault(w.group, deque()).append(w)
+    picked: list[_Waiting] = []
+    while len(picked) < room and queues:
+        for group in list(queues):
+            if len(picked) == room:
+                break
+            q = queues[group]
+            picked.append(q.popleft())
+            if not q:
+                del queues[group]
+    return sorted(picked, key=lambda w: w.arrival)
+
+
 class Scheduler:
     def __init__(self, config: SchedulerConfig = SchedulerConfig(), clock: Callable[[], float] = time.monotonic) -> None:
         self.config = config
         self._clock = clock
-        self._waiting: deque[tuple[int, int, float]] = deque()  # (window id, steps, arrival)
+        self._waiting: deque[_Waiting] = deque()  # in arrival order
         self._running: OrderedDict[int, int] = OrderedDict()  # window id -> steps left
 
-    def submit(self, window_id: int, steps: int) -> None:
+    def submit(self, window_id: int, steps: int, group: Hashable = None) -> None:
         if steps < 1:
             raise ValueError("a window needs at least one step")
-        self._waiting.append((window_id, steps, self._clock()))
+        self._waiting.append(_Waiting(window_id, steps, self._clock(), group))
 
     @property
     def queue_depth(self) -> int:
@@ -57,23 +87,28 @@ class Scheduler:
         """Seconds until the oldest waiting window must start (None if none)."""
         if self._running or not self._waiting:
             return 0.0 if self._running else None
-        return max(0.0, self._waiting[0][2] + self.config.max_wait_ms / 1000.0 - self._clock())
+        return max(0.0, self._waiting[0].arrival + self.config.max_wait_ms / 1000.0 - self._clock())
 
     def schedule(self) -> Plan:
         plan = Plan()
         plan.step = list(self._running)[: self.config.max_batch]
         room = self.config.max_batch - len(plan.step)
         if room > 0 and self._waiting:
-            oldest = self._waiting[0][2]
+            oldest = self._waiting[0].arrival
             hold = (not self._running and len(self._waiting) < room
                     and self._clock() - oldest < self.config.max_wait_ms / 1000.0)
             if not hold:
-                while self._waiting and room > 0:
-                    wid, steps, _ = self._waiting.popleft()
-                    self._running[wid] = steps
-                    plan.start.append(wid)
-                    plan.step.append(wid)
-                    room -= 1
+                if len(self._waiting) <= room:
+                    admitted = list(self._waiting)
+                    self._waiting.clear()
+                else:
+                    admitted = fair_pick(self._waiting, room)
+                    taken = {w.wid for w in admitted}
+                    self._waiting = deque(w for w in self._waiting if w.wid not in taken)
+                for w in admitted:
+                    self._running[w.wid] = w.steps
+                    plan.start.append(w.wid)
+                    plan.step.append(w.wid)
         return plan
 
     def update(self, plan: Plan) -> list[int]:
@@ -93,6 +128,12 @@ class Scheduler:
                 self._running.move_to_end(wid)
         return done
 
-    def cancel(self, window_id: int) -> None:
-        self._running.pop(window_id, None)
-        self._waiting = deque(w for w in self._waiting if w[0] != window_id)
+    def cancel(self, window_ids: Iterable[int]) -> None:
+        """Forget these windows, waiting or running (their session is gone)."""
+        gone = set(window_ids)
+        if not gone:
+            return
+        for wid in gone:
+            self._running.pop(wid, None)
+        if any(w.wid in gone for w in self._waiting):
+            self._waiting = deque(w for w in self._waiting if w.wid not in gone)

@@ -17,16 +17,23 @@ State machine: OPEN -> (FLUSHING) -> CLOSED; errors name the state expected.
 from __future__ import annotations
 
 import enum
+import re
 import threading
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
 from handprior_runtime.core import rotations as rot
 from handprior_runtime.core.bvh import BvhData, BvhError, BvhJoint, parse_bvh
-from handprior_runtime.core.features import apply_hands, body_features, body_world_positions, normalize_body
+from handprior_runtime.core.features import (
+    apply_hands,
+    body_features,
+    body_world_positions,
+    hand_state,
+    normalize_body,
+)
 from handprior_runtime.core.kinematics import Motion
 from handprior_runtime.core.retarget import (
     PRESETS,
@@ -44,11 +51,19 @@ from handprior_runtime.core.skeleton import HAND_JOINTS, TEMPLATE
 from handprior_runtime.core.constants import BODY_FEAT_DIM, HISTORY_FRAMES, MODEL_FPS, NUM_BODY_JOINTS, WINDOW_FRAMES
 from handprior_runtime.core.interpolation import interpolate
 from handprior_runtime.engine.errors import SessionError
-from handprior_runtime.engine.frames import check_frames, check_order
+from handprior_runtime.engine.frames import FrameBounds, check_frames, check_order, frame_array
 from handprior_runtime.engine.options import SessionOptions
 from handprior_runtime.engine.timeline import FrameRows, Timeline
 
 MAX_JOINTS = 512
+# The HIERARCHY text is capped like the joints form: parsing and preparing a rig
+# costs about 0.1 ms per joint, and a rig is built while its client waits.
+MAX_HIERARCHY_CHARS = 1 << 20
+# A human-sized rig in any plausible unit (0.1 mm .. 10 m per unit is 0.01 .. 1000
+# template cm): far outside, the numbers are not a character's.
+RIG_SCALE_RANGE = (1e-4, 1e6)
+_MOTION_KEYWORD = re.compile(r"\bMOTION\b", re.IGNORECASE)
+_JOINT_KEYWORD = re.compile(r"\b(?:ROOT|JOINT)\b", re.IGNORECASE)
 _HAND_IDX = TEMPLATE.indices(HAND_JOINTS)  # the hand joints' rows in a template pose
 
 _UP_AXES = {"bandai": np.array([0.0, 1.0, 0.0])}  # presets whose zero pose does not stand up
@@ -73,6 +88,9 @@ class HandFrames:
     session_id: str
     first_frame: int  # index of rotations[0] in the stream
     rotations: np.ndarray  # (T, H, 4) float32 wxyz local quaternions of the session's hand joints
+    # (first frame, count) of frames whose hands were held from the last good ones because
+    # the model's output was not finite (see StreamSession.window_done); usually empty.
+    held: list[tuple[int, int]] = field(default_factory=list)
 
 
 @dataclass
@@ -124,6 +142,10 @@ def build_rig(spec: RigSpec) -> Rig:
         empty = BvhData([BvhJoint(j.name, j.parent, j.offset, j.channels, j.end_site) for j in data.joints],
                         data.frame_time, np.zeros((0, data.motion.shape[1])))
         ext, rt = add_template_hands(empty, rt)
+        lo, hi = RIG_SCALE_RANGE
+        if not lo <= rt.scale <= hi:
+            raise RetargetError(f"the rig's limbs are {1 / rt.scale:.3g} template cm long per unit of its own: "
+                                "no unit makes that a human-sized character")
     except (BvhError, RetargetError, ValueError, KeyError) as exc:
         raise SessionError("bad_rig", str(exc)) from None
     hand_indices = sorted(rt.mapping[j] for j in HAND_JOINTS if j in rt.mapping)
@@ -133,7 +155,16 @@ def build_rig(spec: RigSpec) -> Rig:
 def _rig_hierarchy(spec: RigSpec) -> BvhData:
     if spec.hierarchy is not None:
         text = spec.hierarchy
-        if "MOTION" not in text.upper():
+        motion = _MOTION_KEYWORD.search(text)
+        head = text if motion is None else text[: motion.start()]
+        # Counted before parsing, so an oversized rig is refused at once.
+        if len(head) > MAX_HIERARCHY_CHARS:
+            raise RetargetError(f"the rig's HIERARCHY text has {len(head)} characters; at most "
+                                f"{MAX_HIERARCHY_CHARS} are supported")
+        joints = len(_JOINT_KEYWORD.findall(head))
+        if joints > MAX_JOINTS:
+            raise RetargetError(f"the rig has {joints} joints; at most {MAX_JOINTS} are supported")
+        if motion is None:
             text = text.rstrip() + "\nMOTION\nFrames: 0\nFrame Time: 0.0333333\n"
         return parse_bvh(text, "rig hierarchy")
     if not spec.joints:
@@ -185,6 +216,8 @@ class WindowRequest:
     emit: int  # frames of the window to keep
     index: int  # the session's window counter (seeds the noise)
     on_done: Callable[["WindowRequest", np.ndarray], None]  # called with the (L, 32, 6) hand state
+    session: str = ""  # the session's id: its windows leave the engine when it closes
+    group: str | None = None  # who asked (a connection): the scheduler shares the batch fairly among groups
 
 
 class StreamSession:
@@ -193,7 +226,8 @@ class StreamSession:
 
     def __init__(self, rig: Rig, options: SessionOptions, body_stats: dict, submit: Callable[[WindowRequest], None],
                  on_frames: Callable[[HandFrames], None], counters: dict | None = None,
-                 session_id: str | None = None, on_close: Callable[[str], None] | None = None) -> None:
+                 session_id: str | None = None, on_close: Callable[[str], None] | None = None,
+                 group: str | None = None) -> None:
         options.validate()
         self._body_stats = body_stats
         self.id = session_id or uuid.uuid4().hex[:12]
@@ -203,6 +237,8 @@ class StreamSession:
         self._submit = submit
         self._on_frames = on_frames
         self._on_close = on_close
+        self.group = group
+        self.frame_bounds = FrameBounds.for_rig(self.channel_layout, rig.retargeter.scale)
         self._lock = threading.RLock()
         self.state = SessionState.OPEN
         self.timeline = Timeline(options.fps)
@@ -218,6 +254,8 @@ class StreamSession:
         self._in_flight = False
         self._windows = 0
         self._flush = False
+        self._held: list[tuple[int, int]] = []  # input frames held since the last answer (HandFrames.held)
+        self._last_quats: np.ndarray | None = None  # (H, 4) the last hands answered
 
     # --- properties the server reads ---------------------------------------
 
@@ -249,10 +287,11 @@ class StreamSession:
     # --- input ---------------------------------------------------------------
 
     def push_quaternions(self, root_translation, rotations, first_frame: int | None = None) -> None:
-        rotations = np.asarray(rotations, dtype=np.float64)
-        root_translation = np.asarray(root_translation, dtype=np.float64)
+        rotations = frame_array(rotations, "rotations")
+        root_translation = frame_array(root_translation, "root")
         J = len(self.rig.source.joints)
-        check_frames("quaternions", (root_translation, rotations), J, self.num_channels, first_index=self.next_frame)
+        check_frames("quaternions", (root_translation, rotations), J, self.num_channels, first_index=self.next_frame,
+                     bounds=self.frame_bounds)
         R = rot.quat_to_matrix(rotations)
         pos = np.broadcast_to(self.rig.source.offsets, (rotations.shape[0], J, 3)).copy()
         for r in np.flatnonzero(self.rig.source.parents < 0):
@@ -260,8 +299,9 @@ class StreamSession:
         self._accept(R, pos, first_frame)
 
     def push_channels(self, values, first_frame: int | None = None) -> None:
-        values = np.asarray(values, dtype=np.float64)
-        check_frames("channels", (values,), len(self.rig.source.joints), self.num_channels, first_index=self.next_frame)
+        values = frame_array(values, "channels")
+        check_frames("channels", (values,), len(self.rig.source.joints), self.num_channels, first_index=self.next_frame,
+                     bounds=self.frame_bounds)
         src = self.rig.source
         m = bvh_to_motion(BvhData(src.joints, src.frame_time, values))
         self._accept(m.rotations, m.positions, first_frame)
@@ -349,7 +389,8 @@ class StreamSession:
         body = normalize_body(body, self._body_stats).astype(np.float32)
         history = self._history if self._history is not None and len(self._history) == HISTORY_FRAMES else None
         self._in_flight = True
-        req = WindowRequest(self.options, body, history, emit, self._windows, self.window_done)
+        req = WindowRequest(self.options, body, history, emit, self._windows, self.window_done, session=self.id,
+                            group=self.group)
         self._windows += 1
         self._submit(req)
 
@@ -360,10 +401,19 @@ class StreamSession:
             if self.state is SessionState.CLOSED:
                 return
             tl, emit = self.timeline, request.emit
-            x = ease_in(hands[:emit], self._history, self.options.blend)
-            self._history = x[-HISTORY_FRAMES:] if self._history is None else np.concatenate([self._history, x])[-HISTORY_FRAMES:]
             m = self._model
             tm = Motion(TEMPLATE, m.span("rot", tl.done, tl.done + emit), m.span("pos", tl.done, tl.done + emit), MODEL_FPS)
+            x = ease_in(hands[:emit], self._history, self.options.blend)
+            if np.isfinite(x).all():
+                self._history = x[-HISTORY_FRAMES:] if self._history is None else np.concatenate([self._history, x])[-HISTORY_FRAMES:]
+            else:
+                # A non-finite window must not reach the client, nor the history (every later
+                # window would inherit it): its frames hold the last good hands, and the next
+                # window starts cold, so the session recovers on its next good frames.
+                x = self._held_hands(tm, emit)
+                self._history = None
+                self._hold_frames(tl.done, tl.done + emit)
+                self._stats["windows_replaced"] = self._stats.get("windows_replaced", 0) + 1
             m.append(hands=apply_hands(tm, x).rotations[:, _HAND_IDX])
             tl.done += emit
             self._emit_output()
@@ -371,6 +421,35 @@ class StreamSession:
                 self._flush = False  # a flush ends with the stream drained; later frames stream as usual
             self._trim()
             self._maybe_submit()
+
+    def _held_hands(self, tm: Motion, emit: int) -> np.ndarray:
+        """(emit, 32, 6) stand-in hands: the last emitted hand state held, or before
+        any, the body's own (the template's rest fingers on the rig's wrists)."""
+        if self._history is not None:
+            return np.repeat(self._history[-1:], emit, axis=0)
+        return hand_state(tm)
+
+    def _hold_frames(self, model_start: int, model_stop: int) -> None:
+        """Note the input frames answered from model frames [start, stop) as held."""
+        tl = self.timeline
+        first, stop = (int(np.ceil(tl.input_time(k) - 1e-9)) for k in (model_start, model_stop))
+        if stop > first:
+            self._held.append((first, stop - first))
+
+    def _finite_answers(self, frames: np.ndarray, quats: np.ndarray) -> np.ndarray:
+        """``quats`` with any non-finite frame replaced by the last answered hands
+        (identity rotations before any), noted as held: nothing non-finite leaves."""
+        bad = ~np.isfinite(quats).all(axis=(1, 2))
+        if bad.any():
+            last = self._last_quats
+            if last is None:
+                last = np.zeros(quats.shape[1:], np.float32)
+                last[:, 0] = 1.0
+            quats[bad] = last
+            for t in np.flatnonzero(bad):
+                self._held.append((int(frames[t]), 1))
+        self._last_quats = quats[-1].copy()
+        return quats
 
     def _emit_output(self) -> None:
         """Answer every input frame whose bracketing model frames have hands."""
@@ -386,10 +465,11 @@ class StreamSession:
         tm.rotations[:, _HAND_IDX], _ = interpolate(u, tl.done, self._model["hands"], first=self._model.base)
         src = self._input_motion(frames)
         out = to_source(tm, src, self.rig.retargeter, HAND_JOINTS)
-        quats = rot.matrix_to_quat(out.rotations[:, self.rig.hand_indices]).astype(np.float32)
+        quats = self._finite_answers(frames, rot.matrix_to_quat(out.rotations[:, self.rig.hand_indices]).astype(np.float32))
         tl.answered = int(hi)
         self._stats["frames_out"] = self._stats.get("frames_out", 0) + len(frames)
-        self._on_frames(HandFrames(self.id, int(frames[0]), quats))
+        held, self._held = self._held, []
+        self._on_frames(HandFrames(self.id, int(frames[0]), quats, held))
 
     def _input_motion(self, frames: np.ndarray) -> Motion:
         return Motion(self.rig.retargeter.source, self._input.at("rot", frames), self._input.at("pos", frames),

@@ -65,3 +65,40 @@ def test_running_windows_rotate_fairly_when_more_than_max_batch():
         seen.update(p.step)
         s.update(p)
     assert 10 in seen
+
+
+def test_when_room_is_short_each_group_gets_its_turn():
+    """A group that floods the queue takes its share of the batch, not all of it."""
+    clock = Clock()
+    s = Scheduler(SchedulerConfig(max_batch=4, max_wait_ms=0.0), clock)
+    for w in range(10):  # the churner's windows arrived first
+        s.submit(w, steps=3, group="churner")
+    s.submit(100, steps=3, group="canary")
+    s.submit(101, steps=3, group="other")
+    p = s.schedule()
+    assert {100, 101} <= set(p.start) and len(p.start) == 4
+    assert [w for w in p.start if w < 100] == [0, 1]  # the churner's oldest, in order
+
+
+def test_one_group_alone_keeps_arrival_order():
+    clock = Clock()
+    s = Scheduler(SchedulerConfig(max_batch=2, max_wait_ms=0.0), clock)
+    for w in range(5):
+        s.submit(w, steps=1, group="a")
+    order = []
+    while s.queue_depth or s.running:
+        order += s.update(s.schedule())
+    assert order == [0, 1, 2, 3, 4]
+
+
+def test_cancelled_windows_leave_waiting_and_running_at_once():
+    clock = Clock()
+    s = Scheduler(SchedulerConfig(max_batch=2, max_wait_ms=0.0), clock)
+    for w in range(4):
+        s.submit(w, steps=5, group=w % 2)
+    s.update(s.schedule())
+    assert s.running == 2 and s.queue_depth == 2
+    s.cancel([0, 2, 99])  # one running, one waiting, one unknown
+    assert s.running == 1 and s.queue_depth == 1
+    p = s.schedule()
+    assert 0 not in p.step and 2 not in p.step and set(p.step) == {1, 3}
