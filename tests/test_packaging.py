@@ -22,6 +22,7 @@ REPO = Path(__file__).resolve().parents[1]
 PACKAGE_ROOTS = {"handprior_runtime": "handprior_runtime", "server": "handprior_server",
                  "clients/python/handprior_client": "handprior_client"}
 MODEL_FILES = ("checksum", "config.json", "model.safetensors")
+ADAPTER_FILES = tuple(f"{kind}/{f}" for kind in ("attribute", "text") for f in ("adapter.json", "adapter.safetensors"))
 
 
 def _tracked_files() -> list[str]:
@@ -81,4 +82,6 @@ def test_the_bundled_model_its_licence_and_the_command_ship(wheel):
     for f in MODEL_FILES:
         assert f"handprior_runtime/assets/default_model/{f}" in files, f
     assert "handprior_runtime/assets/MODEL_LICENSE.md" in files
+    for f in ADAPTER_FILES:
+        assert f"handprior_runtime/assets/default_adapters/{f}" in files, f
     assert "handprior = handprior_runtime.cli:main" in entry_points

@@ -13,6 +13,14 @@ guidance branch. ``denoise`` takes and returns float32 CPU tensors.
 ``TorchBackend`` runs the PyTorch module (CPU threads set, CUDA and half
 precision when present); ``OnnxBackend`` runs the two exported graphs
 (condition encoder, denoise step) in ONNX Runtime.
+
+Control adapters (engine/control_batch.py) add two calls, where a backend runs them::
+
+    bound = backend.controls(rows)                         # per-row control states + vectors, per batch
+    x0    = backend.denoise(x_t, t, cond, controls=bound)  # the adapters' residuals added
+
+``supports_controls`` says whether it does: the exported ONNX graphs hold the
+prior alone, so controls need the torch backend.
 """
 
 from __future__ import annotations
@@ -26,7 +34,7 @@ from typing import Any, Protocol, Sequence
 import numpy as np
 import torch
 
-from handprior_runtime.model.network import Condition, ConditionEncoder, DenoiseStep, HandPrior
+from handprior_runtime.model.network import CONDITION_BATCH_AXIS, Condition, ConditionEncoder, DenoiseStep, HandPrior
 
 Rows = Sequence[tuple[Any, int]]  # (a condition from encode, one of its rows), in batch order
 
@@ -41,8 +49,14 @@ class Backend(Protocol):
     def batch(self, rows: Rows, nulls: int) -> Any:
         """The given rows, in order, then ``nulls`` rows of the null condition."""
 
-    def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Any) -> torch.Tensor:
-        """x_t (N, L, 192) float32, t (N,) model steps, cond of N rows -> x0_hat (N, L, 192) float32 on the CPU."""
+    def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Any, controls: Any = None) -> torch.Tensor:
+        """x_t (N, L, 192) float32, t (N,) model steps, cond of N rows -> x0_hat (N, L, 192) float32 on the CPU.
+        ``controls``: what :meth:`controls` returned for these N rows (backends with adapters only)."""
+
+    # Optional (backends that run control adapters; see the module docstring):
+    # supports_controls: bool
+    # def control_dims(self) -> dict[str, int]: adapter kind -> control vector length
+    # def controls(self, rows: ControlRows) -> Any: bound per-row controls for denoise
 
 
 def runs(rows: Rows) -> list[tuple[Any, list[int]]]:
@@ -76,6 +90,7 @@ def set_cpu_threads(threads: int | None = None) -> int:
 
 class TorchBackend:
     name = "torch"
+    supports_controls = True
 
     def __init__(self, model: HandPrior, device: torch.device, half: bool = False) -> None:
         self.device = device
@@ -85,6 +100,31 @@ class TorchBackend:
         if self.dtype != torch.float32:
             self.model = self.model.to(self.dtype)
         self._null: Condition | None = None
+        self.adapters: dict = {}  # adapter kind -> ControlAdapter on this device (attach_adapters)
+
+    def attach_adapters(self, adapters: dict) -> None:
+        """kind -> :class:`~handprior_runtime.model.adapters.ControlAdapter`, moved to this device and dtype."""
+        self.adapters = {k: a.to(self.device, self.dtype).eval() for k, a in adapters.items()}
+
+    def control_dims(self) -> dict[str, int]:
+        return {k: a.config.control_dim for k, a in self.adapters.items()}
+
+    @torch.inference_mode()
+    def controls(self, rows: dict):
+        """Per kind (states (N,), vectors (N, D)) -> one hook over every adapter that has rows
+        (an adapter's OFF rows keep the prior's tokens bit for bit)."""
+        from handprior_runtime.model.adapters import ControlBatch
+
+        hooks = [self.adapters[k].bind(ControlBatch(torch.from_numpy(v).to(self.device, self.dtype),
+                                                    torch.from_numpy(s).to(self.device)))
+                 for k, (s, v) in rows.items()]
+
+        def hook(layer: int, h: torch.Tensor) -> torch.Tensor:
+            for one in hooks:
+                h = one(layer, h)
+            return h
+
+        return hook
 
     @torch.inference_mode()
     def encode(self, body: np.ndarray, history: np.ndarray, has_history: np.ndarray) -> Condition:
@@ -106,16 +146,16 @@ class TorchBackend:
         return Condition.cat(parts + [self._null_rows(nulls)])
 
     @torch.inference_mode()
-    def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition) -> torch.Tensor:
-        return self.model.denoise(x_t.to(self.device, self.dtype), t.to(self.device), cond).float().cpu()
+    def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition, controls=None) -> torch.Tensor:
+        return self.model.denoise(x_t.to(self.device, self.dtype), t.to(self.device), cond,
+                                  adapter=controls).float().cpu()
 
 
 # --- ONNX -------------------------------------------------------------------------------
 
 ENCODER_INPUTS = ("body", "history", "cond_mask", "history_mask")
-COND_OUTPUTS = ("hand_cond", "history_tokens", "cross_k", "cross_v", "gate_root")
-# Batch axis of each condition tensor (the per-layer ones stack layers first).
-COND_BATCH_AXIS = {"hand_cond": 0, "history_tokens": 0, "cross_k": 1, "cross_v": 1, "gate_root": 1}
+COND_OUTPUTS = Condition._fields
+COND_BATCH_AXIS = CONDITION_BATCH_AXIS
 
 
 def export_onnx(model: HandPrior, out_dir: str | Path, opset: int = 18) -> tuple[Path, Path]:
@@ -167,6 +207,7 @@ class OnnxBackend:
 
     name = "onnx"
     device = torch.device("cpu")
+    supports_controls = False  # the exported graphs are the prior alone
 
     def __init__(self, model: HandPrior, export_dir: str | Path, threads: int | None = None) -> None:
         import onnxruntime as ort
@@ -205,6 +246,16 @@ class OnnxBackend:
         parts.append(self._null_rows(nulls))
         return {k: np.concatenate([p[k] for p in parts], axis=COND_BATCH_AXIS[k]) for k in COND_OUTPUTS}
 
-    def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: dict) -> torch.Tensor:
+    def control_dims(self) -> dict[str, int]:
+        return {}
+
+    def controls(self, rows: dict):
+        from handprior_runtime.engine.controls import control_unavailable
+
+        raise control_unavailable("controls need the torch backend; the ONNX graphs hold the prior alone")
+
+    def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: dict, controls=None) -> torch.Tensor:
+        if controls is not None:
+            self.controls({})
         feeds = {"x_t": x_t.detach().cpu().numpy().astype(np.float32), "t": t.cpu().numpy().astype(np.int64), **cond}
         return torch.from_numpy(self.denoiser.run(None, feeds)[0])

@@ -57,8 +57,9 @@ def write_hands(clip: BvhData, ext: BvhData, hand_indices: list[int], quats: np.
 
 
 def complete_bvh_text(engine, text: str, rig: str | None, options: SessionOptions, progress: bool | None = None,
-                      path: str = "<upload>", joint_map: dict | None = None) -> str:
-    """``rig``: a preset name or 'auto'; ``joint_map``: a template -> rig joint map instead."""
+                      path: str = "<upload>", joint_map: dict | None = None, controls=None) -> str:
+    """``rig``: a preset name or 'auto'; ``joint_map``: a template -> rig joint map instead;
+    ``controls``: the clip's controls (engine/controls.py ControlRequest), None for none."""
     clip = parse_bvh(text, path)
     if clip.num_frames == 0:
         raise ValueError(f"{path}: the clip has no frames")
@@ -71,7 +72,7 @@ def complete_bvh_text(engine, text: str, rig: str | None, options: SessionOption
         bar.update(len(f.rotations))
 
     spec = RigSpec(joint_map=joint_map, hierarchy=text) if joint_map is not None else RigSpec(preset=rig or "auto", hierarchy=text)
-    session = engine.open_session(spec, options, on_frames)
+    session = engine.open_session(spec, options, on_frames, controls=controls)
     try:
         session.push_channels(clip.motion)
         session.flush()
@@ -92,9 +93,10 @@ def complete_bvh_text(engine, text: str, rig: str | None, options: SessionOption
 
 
 def complete_file(engine, src: str | Path, dst: str | Path, rig: str | None, options: SessionOptions,
-                  progress: bool = True, rig_map: str | Path | None = None) -> int:
+                  progress: bool = True, rig_map: str | Path | None = None, controls=None) -> int:
     text = Path(src).read_text(encoding="utf-8-sig", errors="strict")
     joint_map = read_rig_map(rig_map) if rig_map else None
-    result = complete_bvh_text(engine, text, rig, options, progress=progress, path=str(src), joint_map=joint_map)
+    result = complete_bvh_text(engine, text, rig, options, progress=progress, path=str(src), joint_map=joint_map,
+                               controls=controls)
     Path(dst).write_text(result)
     return parse_bvh(result).num_frames

@@ -23,7 +23,9 @@ import numpy as np
 import torch
 
 from handprior_runtime.core.constants import HAND_DIM, HAND_STATE_JOINTS, HISTORY_FRAMES, ROT6D, WINDOW_FRAMES
-from handprior_runtime.engine import samplers
+from handprior_runtime.engine import control_batch, samplers
+from handprior_runtime.engine.control_adapters import EngineControls, load_controls
+from handprior_runtime.engine.controls import ControlRequest, ControlsAck, SessionControls
 from handprior_runtime.engine.backends import Backend, OnnxBackend, TorchBackend, pick_device, set_cpu_threads
 from handprior_runtime.engine.options import SessionOptions
 from handprior_runtime.engine.scheduler import Plan, Scheduler, SchedulerConfig
@@ -50,6 +52,9 @@ class EngineConfig:
     half: bool = False  # float16 on CUDA
     onnx_dir: str | None = None  # where ONNX graphs are cached (default: a temp dir per model hash)
     max_sessions: int = 256
+    # Control adapter directories (engine/control_adapters.py): None, the bundled
+    # defaults where they fit the prior; (): none.
+    adapters: tuple[str, ...] | None = None
 
 
 @dataclass
@@ -87,6 +92,7 @@ class Runner:
         self.windows: dict[int, _Window] = {}
         self._batch_key: tuple[int, ...] = ()
         self._batch_cond = None
+        self._batch_controls: control_batch.ControlledBatch | None = None  # None: no window is controlled
 
     def add(self, wid: int, request: WindowRequest) -> None:
         o = request.options
@@ -110,14 +116,21 @@ class Runner:
         if plan.start:
             self._encode(plan.start)
         key = tuple(plan.step)
-        if key != self._batch_key:  # the batch changed: gather its condition rows once
-            self._batch_cond = self.backend.batch([self.windows[w].cond for w in plan.step], nulls=len(plan.step))
-            self._batch_key = key
         ws = [self.windows[w] for w in plan.step]
+        if key != self._batch_key:  # the batch changed: gather its condition (and control) rows once
+            ctl = control_batch.plan(self.backend, [w.request.controls for w in ws], [w.opts.guidance for w in ws])
+            body_rows = [] if ctl is None else [ws[k].cond for k in ctl.body_rows]
+            self._batch_cond = self.backend.batch([w.cond for w in ws] + body_rows, nulls=len(plan.step))
+            self._batch_controls = ctl
+            self._batch_key = key
         x = torch.cat([w.x for w in ws])
         t = torch.stack([w.schedule.timesteps[w.index] for w in ws])
-        both = self.backend.denoise(torch.cat([x, x]), torch.cat([t, t]), self._batch_cond)
-        x0 = samplers.combine_guidance(both, torch.tensor([w.opts.guidance for w in ws]))
+        guidance = torch.tensor([w.opts.guidance for w in ws])
+        if self._batch_controls is None:
+            both = self.backend.denoise(torch.cat([x, x]), torch.cat([t, t]), self._batch_cond)
+            x0 = samplers.combine_guidance(both, guidance)
+        else:
+            x0 = self._batch_controls.denoise(self.backend, x, t, self._batch_cond, guidance)
         finished: dict[int, np.ndarray] = {}
         # One vectorised sampler update per group of windows sharing a sampler;
         # noise still comes from each window's own generator.
@@ -176,6 +189,7 @@ class BatchEngine:
         self.runner = Runner(backend)
         self.body_stats = body_stats
         self.model_info = dict(model_info or {}, backend=backend.name, device=str(backend.device))
+        self.set_adapters(EngineControls())
         self.sessions: dict[str, StreamSession] = {}
         self._cv = threading.Condition(threading.RLock())
         self._incoming: list[WindowRequest] = []
@@ -191,20 +205,43 @@ class BatchEngine:
 
     # --- sessions -------------------------------------------------------------------
 
+    def set_adapters(self, controls: EngineControls) -> None:
+        """Serve these control adapters (the backend runs them where it can)."""
+        self.controls = controls
+        if getattr(self.backend, "supports_controls", False):
+            self.backend.attach_adapters({k: la.adapter for k, la in controls.adapters.items()})
+        self.model_info["controls"] = controls.describe()
+
+    def resolve_controls(self, controls: ControlRequest | SessionControls | None) -> SessionControls | None:
+        """A request's vectors (``bad_control`` / ``control_unavailable`` otherwise); a text
+        prompt's first use loads the text encoder: call it off latency-critical threads."""
+        return controls if isinstance(controls, SessionControls) else self.controls.resolve(controls)
+
+    def set_controls(self, session_id: str, controls: ControlRequest | SessionControls | None) -> ControlsAck:
+        """New controls for a session from its next window on (None or an empty request: none)."""
+        with self._cv:
+            s = self.sessions.get(session_id)
+        if s is None:
+            raise SessionError("closed", f"no open session {session_id!r}")
+        return s.set_controls(self.resolve_controls(controls))
+
     def open_session(self, rig: RigSpec, options: SessionOptions, on_frames: Callable[[HandFrames], None],
-                     group: str | None = None) -> StreamSession:
+                     group: str | None = None,
+                     controls: ControlRequest | SessionControls | None = None) -> StreamSession:
         """A new session; ``group`` names who opened it (the server's connection), so
         the scheduler can share the batch fairly among groups. Thread-safe, and it
-        builds the rig on the calling thread, never the engine's."""
+        builds the rig on the calling thread, never the engine's. ``controls``: its
+        controls from window 0 (refused like :meth:`set_controls`, before anything opens)."""
         if self.body_stats is None:
             raise RuntimeError("this engine has no body statistics (no model): it runs windows, not sessions")
         options.validate()
+        resolved = self.resolve_controls(controls)
         with self._cv:
             if len(self.sessions) >= self.config.max_sessions:
                 raise SessionError("too_many_sessions", f"the engine already serves {len(self.sessions)} sessions (the limit)")
         built = build_rig(rig)
         s = StreamSession(built, options, self.body_stats, self.submit, on_frames, counters=self._counters,
-                          on_close=self._forget, group=group)
+                          on_close=self._forget, group=group, controls=resolved)
         with self._cv:
             self.sessions[s.id] = s
         return s
@@ -350,12 +387,14 @@ class BatchEngine:
     # --- whole clips ------------------------------------------------------------------
 
     def complete_clip(self, bvh_text: str, rig: str | None, options: SessionOptions, progress=None,
-                      path: str = "<upload>", joint_map: dict | None = None) -> str:
+                      path: str = "<upload>", joint_map: dict | None = None,
+                      controls: ControlRequest | SessionControls | None = None) -> str:
         """Complete the hands of a whole BVH clip; returns the BVH text of the
         clip's own skeleton with hand joints added or replaced."""
         from handprior_runtime.engine.complete import complete_bvh_text
 
-        return complete_bvh_text(self, bvh_text, rig, options, progress=progress, path=path, joint_map=joint_map)
+        return complete_bvh_text(self, bvh_text, rig, options, progress=progress, path=path, joint_map=joint_map,
+                                 controls=controls)
 
 
 class Engine(BatchEngine):
@@ -373,6 +412,8 @@ class Engine(BatchEngine):
             "checksum": loaded.meta.get("checksum"),
         }
         super().__init__(make_backend(loaded, config, name), config, body_stats, info)
+        self.set_adapters(load_controls(loaded.meta["checksum"], config.adapters,
+                                        getattr(self.backend, "supports_controls", False), self.backend.name))
 
 
 def load_engine(model_dir: str | Path | None = None, config: EngineConfig = EngineConfig()) -> Engine:

@@ -50,6 +50,7 @@ from handprior_runtime.core.skeleton import HAND_JOINTS, TEMPLATE
 
 from handprior_runtime.core.constants import BODY_FEAT_DIM, HISTORY_FRAMES, MODEL_FPS, NUM_BODY_JOINTS, WINDOW_FRAMES
 from handprior_runtime.core.interpolation import interpolate
+from handprior_runtime.engine.controls import ControlsAck, SessionControls
 from handprior_runtime.engine.errors import SessionError
 from handprior_runtime.engine.frames import FrameBounds, check_frames, check_order, frame_array
 from handprior_runtime.engine.options import SessionOptions
@@ -218,6 +219,7 @@ class WindowRequest:
     on_done: Callable[["WindowRequest", np.ndarray], None]  # called with the (L, 32, 6) hand state
     session: str = ""  # the session's id: its windows leave the engine when it closes
     group: str | None = None  # who asked (a connection): the scheduler shares the batch fairly among groups
+    controls: SessionControls | None = None  # the session's controls when it was submitted (None: the prior alone)
 
 
 class StreamSession:
@@ -227,7 +229,7 @@ class StreamSession:
     def __init__(self, rig: Rig, options: SessionOptions, body_stats: dict, submit: Callable[[WindowRequest], None],
                  on_frames: Callable[[HandFrames], None], counters: dict | None = None,
                  session_id: str | None = None, on_close: Callable[[str], None] | None = None,
-                 group: str | None = None) -> None:
+                 group: str | None = None, controls: SessionControls | None = None) -> None:
         options.validate()
         self._body_stats = body_stats
         self.id = session_id or uuid.uuid4().hex[:12]
@@ -256,6 +258,8 @@ class StreamSession:
         self._flush = False
         self._held: list[tuple[int, int]] = []  # input frames held since the last answer (HandFrames.held)
         self._last_quats: np.ndarray | None = None  # (H, 4) the last hands answered
+        self.controls = controls  # what the next window is submitted with (engine/controls.py)
+        self._next_start = 0  # first model frame of the next window (where new controls apply)
 
     # --- properties the server reads ---------------------------------------
 
@@ -339,6 +343,16 @@ class StreamSession:
             self._flush = True
             self._maybe_submit()
 
+    def set_controls(self, controls: SessionControls | None) -> ControlsAck:
+        """New controls (resolved by the engine; None: none) for the next window and every
+        later one; a window in flight keeps its own."""
+        with self._lock:
+            if self.state is SessionState.CLOSED:
+                raise SessionError("closed", f"session {self.id} is closed")
+            self.controls = controls
+            first = int(np.ceil(self.timeline.input_time(self._next_start) - 1e-9))
+            return ControlsAck(self._windows, first, controls)
+
     def close(self) -> None:
         """Drop whatever is pending and leave the engine (closing twice is harmless)."""
         with self._lock:
@@ -390,8 +404,9 @@ class StreamSession:
         history = self._history if self._history is not None and len(self._history) == HISTORY_FRAMES else None
         self._in_flight = True
         req = WindowRequest(self.options, body, history, emit, self._windows, self.window_done, session=self.id,
-                            group=self.group)
+                            group=self.group, controls=self.controls)
         self._windows += 1
+        self._next_start = tl.done + emit
         self._submit(req)
 
     def window_done(self, request: WindowRequest, hands: np.ndarray) -> None:
