@@ -54,6 +54,9 @@ from handprior_runtime.core.constants import BODY_FEAT_DIM, DIFFUSION_STEPS, HAN
 NUM_CHAIN_LEVELS = len(sk.CHAIN_LEVELS)  # 5: root, spine, shoulder, arm, forearm
 
 
+BODY_ROTATIONS = ("local", "global")
+WRIST_FRAMES = ("facing", "forearm")
+
 # --------------------------------------------------------------------------- config
 
 
@@ -83,6 +86,18 @@ class PriorConfig:
     p_drop_history: float = 0.1
     p_truncate_future: float = 0.3
     diffusion_steps: int = DIFFUSION_STEPS
+    # Representation of the wrist and of the body rotations inside the network
+    # (issue 13, chosen by measurement: see README "Wrist representation").
+    # body_rotations: "local" feeds the body features' local rotations as they
+    # are; "global" composes them down the chain first, so each body token sees
+    # its joint's orientation in the facing frame (the forearm's among them).
+    # wrist_frame: "facing" predicts the wrist as a global orientation in the
+    # facing frame (paper 3.1); "forearm" maps x_t, the history and x0_hat so the
+    # network sees and predicts each wrist relative to its forearm. The map is a
+    # rotation of each 6D column, so Gaussian noise stays Gaussian and the
+    # diffusion, the losses and everything outside the network are unchanged.
+    body_rotations: str = "local"
+    wrist_frame: str = "facing"
 
     def __post_init__(self) -> None:
         if self.latent_dim % self.num_heads:
@@ -95,6 +110,10 @@ class PriorConfig:
             raise ValueError(f"the template skeleton has {sk.NUM_BODY_JOINTS} body joints")
         if self.num_layers < 1 or self.history_frames < 1 or self.window_frames < 1:
             raise ValueError("num_layers, history_frames and window_frames must be >= 1")
+        if self.body_rotations not in BODY_ROTATIONS:
+            raise ValueError(f"body_rotations must be one of {BODY_ROTATIONS}, got {self.body_rotations!r}")
+        if self.wrist_frame not in WRIST_FRAMES:
+            raise ValueError(f"wrist_frame must be one of {WRIST_FRAMES}, got {self.wrist_frame!r}")
         for name in ("p_uncond", "p_drop_history", "p_truncate_future", "dropout"):
             v = getattr(self, name)
             if not 0.0 <= v < 1.0:
@@ -221,6 +240,9 @@ class Condition(NamedTuple):
     cross_v:        (N, B, H, G, M, dh) per-layer values
     gate_root:      (N, B, L, gate_hidden) per-layer root-token half of the KCCA
                     gate's first layer (bias included); (N, B, L, 0) without KCCA
+    wrist_basis:    (B, L, 2, 3, 3) the frame each wrist is predicted in, per window
+                    frame: its forearm's orientation in the facing frame
+                    (``wrist_frame="forearm"``) or the identity (``"facing"``)
 
     N layers, H heads, dh head dim; G = 5 chain levels with M = L tokens each
     (KCCA), or G = 1 group of M = 6L body tokens (plain cross-attention).
@@ -231,6 +253,7 @@ class Condition(NamedTuple):
     cross_k: torch.Tensor
     cross_v: torch.Tensor
     gate_root: torch.Tensor
+    wrist_basis: torch.Tensor
 
     @property
     def batch_size(self) -> int:
@@ -239,28 +262,57 @@ class Condition(NamedTuple):
     @staticmethod
     def cat(conds: "list[Condition]") -> "Condition":
         """Concatenate along the batch (e.g. [conditional, unconditional] for CFG)."""
-        return Condition(
-            torch.cat([c.hand_cond for c in conds], 0),
-            torch.cat([c.history_tokens for c in conds], 0),
-            torch.cat([c.cross_k for c in conds], 1),
-            torch.cat([c.cross_v for c in conds], 1),
-            torch.cat([c.gate_root for c in conds], 1),
-        )
+        return Condition(*(torch.cat([c[i] for c in conds], CONDITION_BATCH_AXIS[name])
+                           for i, name in enumerate(Condition._fields)))
 
     def index_select(self, index: torch.Tensor) -> "Condition":
         """Rows ``index`` (1-D long) of the batch."""
-        return Condition(
-            self.hand_cond.index_select(0, index),
-            self.history_tokens.index_select(0, index),
-            self.cross_k.index_select(1, index),
-            self.cross_v.index_select(1, index),
-            self.gate_root.index_select(1, index),
-        )
+        return Condition(*(v.index_select(CONDITION_BATCH_AXIS[name], index) for name, v in zip(Condition._fields, self)))
 
     def repeat(self, n: int) -> "Condition":
         """Each stream ``n`` times in a row (batch b -> rows b*n .. b*n+n-1)."""
         idx = torch.arange(self.batch_size, device=self.hand_cond.device).repeat_interleave(n)
         return self.index_select(idx)
+
+
+# Batch axis of each condition tensor (the per-layer ones stack layers first).
+CONDITION_BATCH_AXIS = {"hand_cond": 0, "history_tokens": 0, "cross_k": 1, "cross_v": 1, "gate_root": 1, "wrist_basis": 0}
+
+
+# --------------------------------------------------------------------------- wrist frame
+
+_BODY_PARENTS = tuple(sk.TEMPLATE.parents[: sk.NUM_BODY_JOINTS])
+_FOREARMS = (sk.BODY_JOINTS.index("left_elbow"), sk.BODY_JOINTS.index("right_elbow"))
+_HAND_WRISTS = (sk.HAND_JOINTS.index("left_wrist"), sk.HAND_JOINTS.index("right_wrist"))
+
+
+def body_rotation_matrices(body: torch.Tensor) -> torch.Tensor:
+    """(..., 22, 12) body features -> (..., 22, 3, 3) their rotations. The 6D
+    channels hold two exact columns of a rotation (they are never normalised), so
+    the third is their cross product."""
+    c1, c2 = body[..., 6:9], body[..., 9:12]
+    return torch.stack([c1, c2, torch.linalg.cross(c1, c2)], dim=-1)
+
+
+def compose_chain(local: torch.Tensor) -> torch.Tensor:
+    """(..., 22, 3, 3) body rotations (the pelvis relative to the heading, the rest
+    to their parents) -> orientations in the facing frame."""
+    out = [local[..., 0, :, :]]
+    for j in range(1, local.shape[-3]):
+        out.append(out[_BODY_PARENTS[j]] @ local[..., j, :, :])
+    return torch.stack(out, dim=-3)
+
+
+def rotate_wrists(hands: torch.Tensor, basis: torch.Tensor, inverse: bool = False) -> torch.Tensor:
+    """(B, T, 192) hand states with each wrist's two 6D columns rotated by ``basis``
+    (B, T, 2, 3, 3): facing -> wrist frame with ``inverse`` (R^T c), back without (R c)."""
+    B, T = hands.shape[:2]
+    x = hands.reshape(B, T, -1, 2, 3)  # (B, T, 32 joints, 2 columns, 3)
+    R = basis.transpose(-1, -2) if inverse else basis
+    left, right = (torch.einsum("btij,btcj->btci", R[:, :, s], x[:, :, w]) for s, w in enumerate(_HAND_WRISTS))
+    w0, w1 = _HAND_WRISTS
+    parts = [x[:, :, :w0], left[:, :, None], x[:, :, w0 + 1 : w1], right[:, :, None], x[:, :, w1 + 1 :]]
+    return torch.cat(parts, dim=2).reshape(hands.shape)
 
 
 # --------------------------------------------------------------------------- blocks
@@ -465,6 +517,20 @@ class HandPrior(nn.Module):
         keep = torch.ones(B, dtype=torch.bool, device=dev) if keep is None else keep.to(dev, torch.bool)
         keep_history = keep if keep_history is None else (keep_history.to(dev, torch.bool) & keep)
 
+        if cfg.body_rotations == "global" or cfg.wrist_frame == "forearm":
+            orient = compose_chain(body_rotation_matrices(body))  # (B, L, 22, 3, 3)
+        eye = torch.eye(3, dtype=body.dtype, device=dev).expand(B, self.L, 2, 3, 3)
+        if cfg.wrist_frame == "forearm":
+            # A null (CFG) row knows no forearm: it predicts in the facing frame.
+            wrist_basis = torch.where(keep[:, None, None, None, None], orient[:, :, list(_FOREARMS)], eye)
+            # The history frames' own forearms are not part of the condition; the
+            # window's first frame stands in for them (exact at the seam).
+            history = rotate_wrists(history, wrist_basis[:, :1].expand(-1, history.shape[1], -1, -1, -1), inverse=True)
+        else:
+            wrist_basis = eye
+        if cfg.body_rotations == "global":
+            body = torch.cat([body[..., :6], orient[..., :2].transpose(-1, -2).flatten(-2)], dim=-1)
+
         pe_hist, pe_win = self.pos_emb[: self.P], self.pos_emb[self.P :]
         full = self.body_full(body.index_select(2, self.body_index).flatten(2))  # (B, L, d)
         chains = torch.stack(
@@ -484,7 +550,7 @@ class HandPrior(nn.Module):
         else:
             memory = torch.cat([self.cond_norm(hand_cond)[:, None], chains], 1).flatten(1, 2)  # (B, 6L, d)
         ks, vs, gs = zip(*(blk.cross.project_memory(memory) for blk in self.blocks))
-        return Condition(hand_cond, history_tokens, torch.stack(ks), torch.stack(vs), torch.stack(gs))
+        return Condition(hand_cond, history_tokens, torch.stack(ks), torch.stack(vs), torch.stack(gs), wrist_basis)
 
     def null_condition(self, batch: int, device=None) -> Condition:
         """The unconditional (CFG null) condition for ``batch`` streams."""
@@ -516,6 +582,9 @@ class HandPrior(nn.Module):
         temb = F.silu(self.t_mlp(temb))
         mod = self.modulation(temb).view(B, cfg.num_layers * Block.NUM_MOD + 2, cfg.latent_dim)
 
+        forearm = cfg.wrist_frame == "forearm"
+        if forearm:
+            x_t = rotate_wrists(x_t, cond.wrist_basis, inverse=True)
         h = torch.cat([cond.history_tokens, self.in_proj(x_t) + cond.hand_cond], dim=1)  # (B, P+L, d)
         gates = []
         n = len(self.blocks)
@@ -527,6 +596,8 @@ class HandPrior(nn.Module):
             gates.append(alpha)
         h = _modulate(self.final_norm(h), mod[:, -2], mod[:, -1])
         x0 = self.out_proj(h)
+        if forearm:
+            x0 = rotate_wrists(x0, cond.wrist_basis)
         return (x0, gates) if return_gates else x0
 
     def forward(
@@ -557,7 +628,7 @@ class ConditionEncoder(nn.Module):
         history_mask: torch.Tensor,  # (B,) bool
     ):
         # -> hand_cond (B, L, d), history_tokens (B, P, d), cross_k / cross_v
-        #    (N, B, H, G, M, dh), gate_root (N, B, L, gh)
+        #    (N, B, H, G, M, dh), gate_root (N, B, L, gh), wrist_basis (B, L, 2, 3, 3)
         return tuple(self.prior.encode_condition(body, history, cond_mask, history_mask))
 
 
@@ -578,8 +649,9 @@ class DenoiseStep(nn.Module):
         cross_k: torch.Tensor,  # (N, B, H, G, M, dh)
         cross_v: torch.Tensor,  # (N, B, H, G, M, dh)
         gate_root: torch.Tensor,  # (N, B, L, gh)  ((N, B, L, 0) without KCCA)
+        wrist_basis: torch.Tensor,  # (B, L, 2, 3, 3)
     ) -> torch.Tensor:  # (B, L, 192) x0_hat
-        return self.prior.denoise(x_t, t, Condition(hand_cond, history_tokens, cross_k, cross_v, gate_root))
+        return self.prior.denoise(x_t, t, Condition(hand_cond, history_tokens, cross_k, cross_v, gate_root, wrist_basis))
 
 
 # --------------------------------------------------------------------------- cost

@@ -180,7 +180,7 @@ def test_split_equals_forward_and_export_modules():
             cond = m.encode_condition(body, hist, mask, hmask)
             assert torch.equal(m.denoise(x_t, t, cond), ref)
             parts = ConditionEncoder(m)(body, hist, mask, hmask)
-            assert isinstance(parts, tuple) and len(parts) == 5
+            assert isinstance(parts, tuple) and len(parts) == len(Condition._fields)
             assert torch.equal(DenoiseStep(m)(x_t, t, *parts), ref)
 
 

@@ -1,0 +1,84 @@
+"""The wrist and body-rotation representations inside the network (PriorConfig
+``wrist_frame`` / ``body_rotations``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from handprior_runtime.core import rotations as rot
+from handprior_runtime.core.features import body_features, facing_rotation, hand_state
+from handprior_runtime.core.skeleton import BODY_JOINTS, HAND_JOINTS, TEMPLATE
+from handprior_runtime.engine.backends import OnnxBackend, TorchBackend
+from handprior_runtime.model.network import (
+    CONFIGS,
+    HandPrior,
+    body_rotation_matrices,
+    compose_chain,
+    rotate_wrists,
+)
+
+from ..rigs import smooth_template_motion
+
+FOREARM = CONFIGS["tiny"].replace(wrist_frame="forearm", body_rotations="global")
+ELBOWS = [BODY_JOINTS.index("left_elbow"), BODY_JOINTS.index("right_elbow")]
+
+
+def _motion_features(T=45, seed=3):
+    m = smooth_template_motion(T, seed=seed)
+    body = torch.from_numpy(body_features(m)).double()
+    hands = torch.from_numpy(hand_state(m)).double().reshape(1, T, -1)
+    return m, body[None], hands
+
+
+def test_chain_composition_gives_the_orientations_in_the_facing_frame():
+    m, body, _ = _motion_features()
+    g_rot, _ = m.fk()
+    face_t = rot.transpose(facing_rotation(g_rot[:, 0]))
+    expected = face_t[:, None] @ g_rot[:, TEMPLATE.indices(BODY_JOINTS)]
+    got = compose_chain(body_rotation_matrices(body))[0].numpy()
+    # The wrists' own body features hold the identity (they are the target), so
+    # their "orientation" is the forearm's; every other joint is exact.
+    keep = [j for j, n in enumerate(BODY_JOINTS) if not n.endswith("wrist")]
+    np.testing.assert_allclose(got[:, keep], expected[:, keep], atol=1e-5)  # features are float32
+
+
+def test_forearm_frame_is_the_template_wrist_rotation_and_round_trips():
+    m, body, hands = _motion_features()
+    basis = compose_chain(body_rotation_matrices(body))[:, :, ELBOWS]
+    local = rotate_wrists(hands, basis, inverse=True).reshape(1, 45, 32, 6)
+    for side, name in enumerate(("left_wrist", "right_wrist")):
+        want = m.rotations[:, TEMPLATE.index(name)]
+        got = rot.r6d_to_matrix(local[0, :, HAND_JOINTS.index(name)]).numpy()
+        np.testing.assert_allclose(got, want, atol=1e-5)
+    np.testing.assert_allclose(rotate_wrists(local.reshape(1, 45, -1), basis).numpy(), hands.numpy(), atol=1e-6)
+    # Fingers are never touched.
+    fingers = [i for i, n in enumerate(HAND_JOINTS) if not n.endswith("wrist")]
+    np.testing.assert_array_equal(local[0, :, fingers].numpy(), hands.reshape(1, 45, 32, 6)[0, :, fingers].numpy())
+
+
+def test_a_null_row_predicts_in_the_facing_frame():
+    torch.manual_seed(0)
+    model = HandPrior(FOREARM).eval()
+    _, body, hands = _motion_features()
+    body = body.float().expand(2, -1, -1, -1)
+    cond = model.encode_condition(body, hands[:, :10].float().expand(2, -1, -1), keep=torch.tensor([True, False]))
+    eye = torch.eye(3).expand(45, 2, 3, 3)
+    assert not torch.allclose(cond.wrist_basis[0], eye, atol=1e-3)
+    torch.testing.assert_close(cond.wrist_basis[1], eye)
+    assert torch.allclose(model.null_condition(1).wrist_basis, torch.eye(3).expand(1, 45, 2, 3, 3))
+
+
+def test_onnx_runs_the_forearm_frame_as_torch_does(tmp_path):
+    torch.manual_seed(1)
+    model = HandPrior(FOREARM).eval()
+    _, body, hands = _motion_features()
+    body = body.float().numpy().repeat(2, axis=0)
+    hist = hands[:, :10].float().numpy().reshape(1, 10, 32, 6).repeat(2, axis=0)
+    has = np.array([True, False])
+    tb, ob = TorchBackend(model, torch.device("cpu")), OnnxBackend(model, tmp_path / "onnx")
+    tc = tb.batch([(tb.encode(body, hist, has), k) for k in (0, 1)], nulls=2)
+    oc = ob.batch([(ob.encode(body, hist, has), k) for k in (0, 1)], nulls=2)
+    x = torch.randn(4, 45, 192)
+    t = torch.tensor([40, 3, 40, 3])
+    np.testing.assert_allclose(ob.denoise(x, t, oc).numpy(), tb.denoise(x, t, tc).numpy(), atol=1e-4)
