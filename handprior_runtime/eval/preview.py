@@ -102,6 +102,6 @@ def preview_clip(path: str | Path, out: str | Path, rig: str | None = None, seed
 
         content, style = clip_labels(Path(path))
         motion, _ = synthesize_hands(motion, content=content, style=style, seed=seed)
-        label = "synthetic hands"
+        label = "captured wrists, synthetic fingers"
     assert motion.skeleton.names == TEMPLATE.names
     return draw_motions([(label, motion)], out, num_frames=num_frames, title=f"{Path(path).name} ({label})")
