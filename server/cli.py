@@ -53,19 +53,26 @@ def run_serve(args: argparse.Namespace) -> int:
 
 
 def serve(settings) -> None:
-    """Load the model, bind the port, then run ``create_app(settings)`` under
+    """Bind the port, load the model, then run ``create_app(settings)`` under
     uvicorn until SIGINT/SIGTERM."""
     import uvicorn
 
     from .app import build_engine, create_app
+    from .transport import AbortableWebSocketProtocol, http_protocol
 
-    engine = build_engine(settings)  # a missing or broken model: CheckpointError, before anything listens
+    # Bound first (not yet listening): a bad host or a port in use fails at once, not after the model loads.
     sock = _listen(settings.host, settings.port)
+    try:
+        engine = build_engine(settings)  # a missing or broken model: CheckpointError, before anything listens
+    except BaseException:
+        sock.close()
+        raise
     logging.basicConfig(level=settings.log_level.upper() if settings.log_level != "trace" else "DEBUG",
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     app = create_app(settings, engine_factory=lambda _settings: engine)
     config = uvicorn.Config(
         app, host=settings.host, port=settings.port, log_level=settings.log_level, lifespan="on",
+        http=http_protocol(settings.header_timeout_s), ws=AbortableWebSocketProtocol,
         # Frames between max_message_bytes and ws_max_size get a typed 'message_too_large' error;
         # only far larger ones make the websocket library drop the connection (close code 1009).
         ws_max_size=max(4 * settings.max_message_bytes, 1 << 20),

@@ -11,7 +11,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, ProcessCollector, generate_latest
 from prometheus_client import CONTENT_TYPE_LATEST
 
 __all__ = ["Metrics", "CONTENT_TYPE_LATEST"]
@@ -45,7 +45,15 @@ class Metrics:
         self.errors = Counter("handprior_errors", "Error replies and responses, by kind", ["kind"], registry=r)
         self.completions = Counter("handprior_completions", "POST /v1/complete requests, by outcome", ["outcome"],
                                    registry=r)
+        self.connections_dropped = Counter("handprior_connections_dropped",
+                                           "Websocket connections the server dropped, by reason", ["reason"], registry=r)
+        self.windows_replaced = Counter("handprior_windows_replaced",
+                                        "Windows whose output was not finite, replaced by held hands", registry=r)
+        self.windows_cancelled = Counter("handprior_windows_cancelled",
+                                         "Windows dropped unfinished because their session closed", registry=r)
+        ProcessCollector(registry=r)  # process_resident_memory_bytes, CPU seconds, open files
         self._counted = 0  # engine frames already added to frames_generated
+        self._totals: dict[str, int] = {}  # engine totals already added to their counters
         self._fps_frames, self._fps_time = 0, time.monotonic()
 
     def error(self, kind: str) -> None:
@@ -66,6 +74,11 @@ class Metrics:
         if total > self._counted:
             self.frames_generated.inc(total - self._counted)
             self._counted = total
+        for key, counter in (("windows_replaced", self.windows_replaced), ("windows_cancelled", self.windows_cancelled)):
+            value = int(stats.get(key, 0))
+            if value > self._totals.get(key, 0):
+                counter.inc(value - self._totals.get(key, 0))
+                self._totals[key] = value
         now = time.monotonic()
         dt = now - self._fps_time
         if dt >= 0.5:

@@ -18,7 +18,7 @@ from typing import Annotated, Any, Literal, Union
 
 import msgpack
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, Strict, TypeAdapter, ValidationError, create_model
+from pydantic import BaseModel, ConfigDict, Field, Strict, StrictFloat, TypeAdapter, ValidationError, create_model
 
 from handprior_runtime.engine import options as O
 
@@ -38,6 +38,7 @@ ERROR_CODES: dict[str, str] = {
     "bad_frame": "a frames message is malformed (ragged arrays, wrong shapes, missing arrays)",
     "wrong_joint_count": "a frame lists a different number of joints or channels than the rig has",
     "non_finite": "a frame holds NaN or infinity",
+    "non_finite_output": "the model's hands for some frames were not finite; they were held from the last good ones",
     "out_of_order": "first_frame is not the index the session expects next",
     "backpressure": "the session has too many frames in flight; the frames were refused",
     "closed": "the session is closed",
@@ -47,6 +48,9 @@ ERROR_CODES: dict[str, str] = {
 }
 
 CLOSE_REASONS = ("client", "idle_timeout", "server_shutdown", "error")
+
+# Websocket close codes the server sends (docs/protocol.md, 1. Connection).
+CLOSE_NORMAL, CLOSE_GOING_AWAY, CLOSE_SLOW_READER, CLOSE_TRY_LATER = 1000, 1001, 1008, 1013
 
 
 class ProtocolError(ValueError):
@@ -62,6 +66,9 @@ class ProtocolError(ValueError):
 SessionId = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:\-]+$")]
 Bin = Annotated[bytes, Strict()]  # msgpack bin only; a JSON string is not accepted
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+# Frame values: numbers only. A lax float would read true as 1.0, and the frame check
+# could no longer refuse it.
+Num = StrictFloat
 
 
 class _Msg(BaseModel):
@@ -125,10 +132,10 @@ class FramesMsg(_Msg):
     type: Literal["frames"]
     session: SessionId | None = None
     first_frame: int | None = Field(None, ge=0, description="index of the first frame; checked when given")
-    root: list[list[float]] | Bin | None = Field(None, description="(T, 3) root translation")
-    rotations: list[list[list[float]]] | Bin | None = Field(
+    root: list[list[Num]] | Bin | None = Field(None, description="(T, 3) root translation")
+    rotations: list[list[list[Num]]] | Bin | None = Field(
         None, description="(T, J, 4) local quaternions w, x, y, z in the order of 'joints'")
-    channels: list[list[float]] | Bin | None = Field(
+    channels: list[list[Num]] | Bin | None = Field(
         None, description="(T, C) the rig's BVH channel values in the order of 'channels'")
 
 

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import re
 import threading
 import time
+from dataclasses import replace
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -13,8 +15,9 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
-from handprior_runtime.core.bvh import BvhError, parse_bvh
+from handprior_runtime.core.bvh import BvhError, format_bvh, parse_bvh
 from handprior_runtime.core.retarget import RetargetError
+from handprior_runtime.engine.complete import write_hands
 from handprior_runtime.engine.options import BATCH_COMMIT, DEFAULTS, SessionOptions
 from handprior_runtime.engine.session import RigSpec, SessionError
 
@@ -55,10 +58,10 @@ class CompleteJsonRequest(create_model("_ClipRate", __base__=_Forbid, **P.option
     """A clip as arrays: the rig, then per frame root translation + quaternions, or BVH channel values."""
 
     rig: P.RigIn
-    root: list[list[float]] | None = Field(None, description="(T, 3) root translation")
-    rotations: list[list[list[float]]] | None = Field(
+    root: list[list[P.Num]] | None = Field(None, description="(T, 3) root translation")
+    rotations: list[list[list[P.Num]]] | None = Field(
         None, description="(T, J, 4) local quaternions w, x, y, z of the rig's joints, in hierarchy order")
-    channels: list[list[float]] | None = Field(None, description="(T, C) the rig's BVH channel values")
+    channels: list[list[P.Num]] | None = Field(None, description="(T, C) the rig's BVH channel values")
     options: CompleteOptions = Field(default_factory=CompleteOptions)
 
 
@@ -160,14 +163,19 @@ _COMPLETE_BODY = {
         "joints' local quaternions back as JSON (CompleteJsonResponse); options then come from its "
         "`options` field and the query string is ignored.\n\n"
         "Limits: the body may hold at most `max_request_bytes` (413 `request_too_large`) and the clip at most "
-        "`max_clip_frames` frames (413 `clip_too_long`). Unreadable BVH, an unknown rig or bad options: 422."
+        "`max_clip_frames` frames (413 `clip_too_long`), and must arrive within `body_timeout_s` (408). At most "
+        "`max_concurrent_completions` run at once and `max_queued_completions` more wait; beyond, 503 `busy` with "
+        "`Retry-After`. A completion whose client disconnects is cancelled. Unreadable BVH, an unknown rig, bad "
+        "options or frame values out of range: 422."
     ),
     response_class=PlainTextResponse,
     responses={
         200: {"content": {"text/plain": {"schema": {"type": "string"}},
                           "application/json": {"schema": {"$ref": "#/components/schemas/CompleteJsonResponse"}}},
               "description": "the completed clip: BVH text, or JSON for a JSON request"},
-        401: _ERR, 413: _ERR, 415: _ERR, 422: _ERR, 503: _ERR,
+        401: _ERR, 408: _ERR, 413: _ERR, 415: _ERR, 422: _ERR,
+        503: {"model": ErrorResponse, "description": "not ready, or busy: too many completions running and waiting "
+                                                     "(a Retry-After header says when to retry)"},
     },
     openapi_extra={"requestBody": _COMPLETE_BODY},
 )
@@ -185,19 +193,38 @@ async def complete(
         return error_response(415, "unsupported_media_type",
                               f"Content-Type {ctype!r} is not accepted: send BVH as text/plain or a "
                               "CompleteJsonRequest as application/json")
-    body = await _read_limited(request, settings.max_request_bytes)
+    lane: CompletionLane = request.app.state.completions
+    if not lane.enter():  # refused before its body is read: waiting bodies stay bounded
+        m.completions.labels(outcome="busy").inc()
+        m.error("busy")
+        return error_response(503, "busy", f"{settings.max_concurrent_completions} completions are running and "
+                                           f"{settings.max_queued_completions} waiting (the limits); retry later",
+                              headers={"Retry-After": str(RETRY_AFTER_S)})
+    try:
+        return await _complete(request, engine, settings, m, query, is_json, lane)
+    finally:
+        lane.leave()
+
+
+async def _complete(request: Request, engine, settings, m, query, is_json: bool, lane: "CompletionLane") -> Response:
+    try:
+        body = await asyncio.wait_for(_read_limited(request, settings.max_request_bytes), settings.body_timeout_s)
+    except asyncio.TimeoutError:
+        m.error("request_timeout")
+        return error_response(408, "request_timeout", f"the request body did not arrive within "
+                                                      f"body_timeout_s={settings.body_timeout_s:g} s")
     if body is None:
         m.error("request_too_large")
         return error_response(413, "request_too_large",
                               f"the request body exceeds max_request_bytes={settings.max_request_bytes}")
-    sem: asyncio.Semaphore = request.app.state.completions
     if is_json:
-        return await _complete_json(body, engine, settings, m, sem)
+        return await _complete_json(request, body, engine, settings, m, lane)
     try:
         text = body.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         m.error("bad_bvh")
         return error_response(422, "bad_bvh", f"the body is not UTF-8 text: {exc.reason} at byte {exc.start}")
+    del body
     frames = _FRAMES_RE.search(text)
     if frames is not None and int(frames.group(1)) > settings.max_clip_frames:
         m.error("clip_too_long")
@@ -206,8 +233,10 @@ async def complete(
     options = clip_options(query)
     try:
         options.validate(max_steps=settings.max_steps)
-        async with sem:
-            out = await asyncio.to_thread(_complete_text, engine, text, query.rig, options, settings.max_clip_frames)
+        out = await lane.run(request, lambda cancel: _complete_text(engine, text, query.rig, options,
+                                                                    settings.max_clip_frames, cancel))
+    except _ClientGone:
+        return _gone(m)
     except SessionError as exc:
         m.completions.labels(outcome="rejected").inc()
         m.error(exc.code)
@@ -224,15 +253,86 @@ async def complete(
     return PlainTextResponse(out, media_type="text/plain")
 
 
+RETRY_AFTER_S = 2
+
+
 class _TooLong(ValueError):
     pass
 
 
-def _complete_text(engine, text: str, rig: str, options: SessionOptions, max_frames: int) -> str:
+class _ClientGone(Exception):
+    """The client disconnected: its completion was cancelled."""
+
+
+class CompletionLane:
+    """REST completions: ``running`` at once and at most ``waiting`` more holding
+    their bodies in memory for a turn (beyond, :meth:`enter` refuses). A
+    completion whose client disconnects is cancelled, waiting or running: its
+    session leaves the engine at once."""
+
+    POLL_S = 0.2  # how often a running completion looks for its client
+
+    def __init__(self, running: int, waiting: int) -> None:
+        self.turns = asyncio.Semaphore(running)
+        self.limit = running + waiting
+        self.inside = 0
+
+    def enter(self) -> bool:
+        if self.inside >= self.limit:
+            return False
+        self.inside += 1
+        return True
+
+    def leave(self) -> None:
+        self.inside -= 1
+
+    async def run(self, request: Request, work):
+        """``work(cancel)`` on a thread once a turn is free; raises _ClientGone (after
+        setting ``cancel`` and letting the work stop) if the client disconnects."""
+        cancel = threading.Event()
+        started = False
+
+        async def turn():
+            nonlocal started
+            async with self.turns:
+                started = True
+                return await asyncio.to_thread(work, cancel)
+
+        task = asyncio.ensure_future(turn())
+        try:
+            while True:
+                done, _ = await asyncio.wait({task}, timeout=self.POLL_S)
+                if done:
+                    return task.result()
+                if await request.is_disconnected():
+                    raise _ClientGone()
+        except BaseException:
+            cancel.set()
+            if not started:
+                task.cancel()  # still waiting for a turn: nothing runs yet
+            with contextlib.suppress(BaseException):
+                await task  # a running one stops within one poll of its session
+            raise
+
+
+def _gone(m) -> Response:
+    m.completions.labels(outcome="cancelled").inc()
+    return error_response(499, "client_closed_request", "the client disconnected; the completion was cancelled")
+
+
+def _complete_text(engine, text: str, rig: str, options: SessionOptions, max_frames: int,
+                   cancel: threading.Event) -> str:
+    """The completed BVH of a clip, as `handprior complete` writes it (the clip streams
+    through one session; see engine.complete), stopping early once ``cancel`` is set."""
     clip = parse_bvh(text, "<upload>")  # cheap next to inference; rejects bad input before a session opens
     if clip.num_frames > max_frames:
         raise _TooLong(f"the clip has {clip.num_frames} frames; at most {max_frames} are accepted")
-    return engine.complete_clip(text, rig, options)
+    if clip.num_frames == 0:
+        raise ValueError("<upload>: the clip has no frames")
+    options = replace(options, fps=clip.fps, max_pending=max(options.max_pending, clip.num_frames))
+    session, quats = _stream_clip(engine, RigSpec(preset=rig, hierarchy=text), options, "channels",
+                                  (clip.motion,), cancel)
+    return format_bvh(write_hands(clip, session.rig.data, session.rig.hand_indices, quats))
 
 
 async def _read_limited(request: Request, limit: int) -> bytes | None:
@@ -248,13 +348,14 @@ async def _read_limited(request: Request, limit: int) -> bytes | None:
     return b"".join(chunks)
 
 
-async def _complete_json(body: bytes, engine, settings, m, sem: asyncio.Semaphore) -> Response:
+async def _complete_json(request: Request, body: bytes, engine, settings, m, lane: CompletionLane) -> Response:
     try:
         req = CompleteJsonRequest.model_validate_json(body)
     except ValidationError as exc:
         m.error("invalid_request")
         return JSONResponse({"error": "invalid_request", "message": P.describe_validation(exc),
                              "detail": _jsonable_errors(exc)}, status_code=422)
+    del body
     T = len(req.channels) if req.channels is not None else len(req.root or [])
     if T > settings.max_clip_frames:
         m.error("clip_too_long")
@@ -268,8 +369,11 @@ async def _complete_json(body: bytes, engine, settings, m, sem: asyncio.Semaphor
         options.validate(max_steps=settings.max_steps)
         spec = RigSpec(preset=req.rig.preset, joint_map=req.rig.joint_map, hierarchy=req.rig.hierarchy,
                        joints=None if req.rig.joints is None else [j.model_dump() for j in req.rig.joints])
-        async with sem:
-            hand_joints, quats = await asyncio.to_thread(_complete_arrays, engine, spec, options, form, arrays)
+        del req
+        hand_joints, quats = await lane.run(request, lambda cancel: _complete_arrays(engine, spec, options, form,
+                                                                                     arrays, cancel))
+    except _ClientGone:
+        return _gone(m)
     except P.ProtocolError as exc:
         m.error(exc.code)
         return error_response(422, exc.code, exc.message)
@@ -288,14 +392,30 @@ def _jsonable_errors(exc: ValidationError) -> list[dict]:
     return out
 
 
-def _complete_arrays(engine, spec: RigSpec, options: SessionOptions, form: str, arrays) -> tuple[list, np.ndarray]:
-    chunks: list = []
+def _complete_arrays(engine, spec: RigSpec, options: SessionOptions, form: str, arrays,
+                     cancel: threading.Event) -> tuple[list, np.ndarray]:
+    session, quats = _stream_clip(engine, spec, options, form, arrays, cancel)
+    body = set(session.joint_names)
+    hand_joints = [dict(h, added=h["name"] not in body) for h in session.hand_joints]
+    return hand_joints, quats.astype(np.float64)
+
+
+def _stream_clip(engine, spec: RigSpec, options: SessionOptions, form: str, arrays,
+                 cancel: threading.Event) -> tuple[Any, np.ndarray]:
+    """Push a whole clip through one session and wait for every hand frame; the
+    session closes (leaving the engine's batch) when done, failed or cancelled."""
+    if cancel.is_set():
+        raise _ClientGone()
+    chunks: list[np.ndarray] = []
     done = threading.Event()
     total = int(arrays[0].shape[0])
+    got = 0
 
     def on_frames(f) -> None:
+        nonlocal got
         chunks.append(f.rotations)
-        if sum(len(c) for c in chunks) >= total:
+        got += len(f.rotations)
+        if got >= total:
             done.set()
 
     session = engine.open_session(spec, options, on_frames)
@@ -307,12 +427,15 @@ def _complete_arrays(engine, spec: RigSpec, options: SessionOptions, form: str, 
         session.flush()
         deadline = time.monotonic() + max(60.0, total * 0.5)
         while not done.wait(0.05):
+            if cancel.is_set():
+                raise _ClientGone()
             if getattr(engine, "error", None) is not None or not engine.running:
                 raise SessionError("closed", "the engine stopped while completing the clip")
             if time.monotonic() > deadline:
                 raise SessionError("closed", "the completion timed out")
     finally:
         engine.close_session(session.id)
-    body = set(session.joint_names)
-    hand_joints = [dict(h, added=h["name"] not in body) for h in session.hand_joints]
-    return hand_joints, np.concatenate(chunks).astype(np.float64)
+    quats = np.concatenate(chunks)
+    if not np.isfinite(quats).all():  # the session holds non-finite windows; never answer one anyway
+        raise RuntimeError("non-finite hands reached the REST endpoint")
+    return session, quats

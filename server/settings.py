@@ -56,17 +56,35 @@ class Settings(BaseSettings):
     max_pending_frames: int = Field(900, ge=1, description="frames accepted but not yet sent back, per session")
     idle_timeout_s: float = Field(60.0, gt=0, description="a session without messages for this long is closed")
     shutdown_timeout_s: float = Field(10.0, ge=0, description="how long shutdown waits to flush sessions")
+    max_outgoing_bytes: int = Field(
+        16 << 20, ge=1 << 16, description="replies (hands, pongs, errors, ...) queued for one connection and not yet "
+                                          "written; a client that lets more pile up is disconnected (code 1008)")
+
+    # --- HTTP ---------------------------------------------------------------------------
+    header_timeout_s: float = Field(10.0, gt=0, description="a connection must send a request's headers within "
+                                                            "this long (slow-loris guard)")
+    body_timeout_s: float = Field(60.0, gt=0, description="a POST body must arrive within this long (408 beyond)")
 
     # --- REST limits --------------------------------------------------------------------
     max_request_bytes: int = Field(32 << 20, ge=1024, description="largest POST /v1/complete body")
     max_clip_frames: int = Field(36000, ge=1, description="longest clip POST /v1/complete takes")
     max_concurrent_completions: int = Field(2, ge=1, description="REST completions run at once (others wait)")
+    max_queued_completions: int = Field(4, ge=0, description="REST completions waiting for their turn; more are "
+                                                             "answered 503 with Retry-After")
 
     # --- bounds of session options (engine.options holds their defaults) ---------------
     max_steps: int = Field(DIFFUSION_STEPS, ge=1, le=DIFFUSION_STEPS,
                            description="largest 'steps' a client may ask for (at most the trained schedule's)")
 
     log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = "info"
+
+    @field_validator("host")
+    @classmethod
+    def _host_is_one_name(cls, v: str) -> str:
+        # '127.0.0.1 ' would pass the loopback check and fail only when binding.
+        if not v or v != v.strip() or any(c.isspace() for c in v):
+            raise ValueError(f"the host must be an address or a name without spaces, got {v!r}")
+        return v
 
     @field_validator("api_key", mode="before")
     @classmethod

@@ -13,6 +13,10 @@ Per connection there are three tasks on the event loop:
   session's replies and hand frames can never overtake each other;
 * the reaper closes sessions idle for longer than ``idle_timeout_s``.
 
+Opening a session (parsing the rig, preparing the retargeter) runs on a pool of
+its own, so a large rig delays only its own client, never another session's
+frames; messages over 64 KiB are decoded and validated off the event loop.
+
 The engine calls ``on_frames`` from its own thread; the callback only hops onto
 the loop (``call_soon_threadsafe``), where the frames are checked for order and
 queued for sending.
@@ -21,6 +25,14 @@ Backpressure counts frames *in flight*: accepted from the client but not yet
 written back to its socket (in the engine, or queued because the client reads
 slowly). Past ``max_pending`` a frames message is refused whole with a
 ``backpressure`` error; nothing accepted before is lost.
+
+Every reply counts against ``max_outgoing_bytes`` until it is written: hands,
+pongs, errors, ``hello``. A client that stops reading while its replies pile up
+past it is dropped: what was queued for it is freed, its sessions close, and the
+socket is closed with code 1008 (aborted if the close cannot be written).
+
+No non-finite number is sent: the session replaces a non-finite window by held
+hands (``HandFrames.held``), reported here as a ``non_finite_output`` error.
 """
 
 from __future__ import annotations
@@ -52,6 +64,8 @@ log = logging.getLogger("handprior.server")
 router = APIRouter()
 
 _SENTINEL_CLOSE = object()
+_OFF_LOOP_BYTES = 64 << 10  # messages larger than this are decoded and validated on a thread
+_CLOSE_GRACE_S = 5.0  # how long a dropped connection's close frame may wait for the client to read
 
 
 @dataclass(eq=False)
@@ -66,6 +80,7 @@ class _Session:
     accepted: int = 0  # frames accepted (== engine next_frame)
     delivered: int = 0  # frames the engine has handed back
     sent: int = 0  # frames written to the socket
+    dropped: int = 0  # frames handed back that could not be sent (never counted as sent)
     last_activity: float = field(default_factory=time.monotonic)
     closing: str | None = None  # close reason once a close has begun
     closing_since: float = 0.0
@@ -75,12 +90,13 @@ class _Session:
     conn: Any = None  # its Connection
     num_joints: int = 0
     num_channels: int = 0
+    bounds: Any = None  # the rig's FrameBounds (the physical range of its values)
     inbox: list = field(default_factory=list)  # engine work not yet handed to the worker, in order
     queued: bool = False  # in the hub's ready queue
 
     @property
     def in_flight(self) -> int:
-        return self.accepted - self.sent
+        return self.accepted - self.sent - self.dropped
 
 
 class Hub:
@@ -94,14 +110,17 @@ class Hub:
         self.sessions = 0
         self.draining = False
         self.worker: ThreadPoolExecutor | None = None
+        self.rigs: ThreadPoolExecutor | None = None
         self._ids = itertools.count(1)
+        self._groups = itertools.count(1)
 
     def start(self, engine: Any) -> None:
         self.engine = engine
         self.draining = False
-        # One worker: engine calls (rig building, frame pushes) leave the event loop
-        # but keep their arrival order.
+        # One worker: frame pushes and flushes leave the event loop but keep their
+        # arrival order. Rigs are built apart: a large one must not hold up frames.
         self.worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="handprior-ws")
+        self.rigs = ThreadPoolExecutor(max_workers=2, thread_name_prefix="handprior-rig")
         self._ready: deque[_Session] = deque()
         self._wake = asyncio.Event()
         self._pump_task = asyncio.get_running_loop().create_task(self._pump())
@@ -136,6 +155,10 @@ class Hub:
     def new_id(self) -> str:
         return f"s{next(self._ids)}"
 
+    def new_group(self) -> str:
+        """A connection's scheduling group: the engine shares the batch fairly among them."""
+        return f"c{next(self._groups)}"
+
     def reserve(self) -> bool:
         if self.sessions >= self.settings.max_sessions:
             return False
@@ -159,10 +182,15 @@ class Hub:
         task = getattr(self, "_pump_task", None)
         if task is not None:
             task.cancel()
-        if self.worker is not None:
-            self.worker.shutdown(wait=True, cancel_futures=False)
-            self.worker = None
+        for pool in (self.worker, self.rigs):
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=False)
+        self.worker = self.rigs = None
         self.engine = None
+
+
+def _parse(data: bytes | str) -> Any:
+    return P.parse(P.decode(data))
 
 
 def _coalesce(items: list[tuple]) -> list[tuple]:
@@ -213,7 +241,9 @@ async def stream(websocket: WebSocket) -> None:
             await websocket.close(code=1008, reason="a valid API key is required")
         return
     if hub.draining or hub.engine is None:
-        await websocket.close(code=1013, reason="the server is not ready or is shutting down")
+        # Accepted first: a close before the handshake completes is an HTTP 403, not a code.
+        await websocket.accept()
+        await websocket.close(code=P.CLOSE_TRY_LATER, reason="the server is not ready or is shutting down")
         return
     conn = Connection(websocket, hub)
     await conn.run()
@@ -227,9 +257,13 @@ class Connection:
         self.metrics = hub.metrics
         self.loop = asyncio.get_running_loop()
         self.out: asyncio.Queue = asyncio.Queue()
+        self.out_bytes = 0  # queued replies not yet written (max_outgoing_bytes)
+        self.group = hub.new_group()
         self.sessions: dict[str, _Session] = {}
         self.closed_ids: dict[str, None] = {}  # recently closed ids (insertion-ordered, bounded)
         self.alive = True
+        self.dropped = False  # dropped for not reading its replies
+        self._closer: asyncio.Task | None = None
         self._sessions_gone = asyncio.Event()
         self._sessions_gone.set()
         self._sender: asyncio.Task | None = None
@@ -261,6 +295,8 @@ class Connection:
                 await reaper
             except asyncio.CancelledError:
                 pass
+            if self._closer is not None:
+                await self._closer  # bounded by _CLOSE_GRACE_S
 
     async def drain(self, reason: str, timeout: float) -> None:
         for st in list(self.sessions.values()):
@@ -280,12 +316,12 @@ class Connection:
 
     async def _receive_loop(self) -> None:
         limit = self.settings.max_message_bytes
-        while True:
+        while not self.dropped:
             try:
                 message = await self.ws.receive()
             except (WebSocketDisconnect, RuntimeError):
                 return
-            if message["type"] == "websocket.disconnect":
+            if message["type"] == "websocket.disconnect" or self.dropped:
                 return
             data = message.get("bytes")
             binary = data is not None
@@ -300,7 +336,10 @@ class Connection:
                             "(split frames across several messages)")
                 continue
             try:
-                msg = P.parse(P.decode(data))
+                if size > _OFF_LOOP_BYTES:  # decoding a large message must not hold up every other connection
+                    msg = await asyncio.to_thread(_parse, data)
+                else:
+                    msg = _parse(data)
                 await self._dispatch(msg, binary)
             except P.ProtocolError as exc:
                 self._error(binary, exc.code, exc.message, **exc.extra)
@@ -316,16 +355,19 @@ class Connection:
                 item = await self.out.get()
                 if item is _SENTINEL_CLOSE:
                     try:
-                        await ws.close(code=1001 if self.hub.draining else 1000,
+                        await ws.close(code=P.CLOSE_GOING_AWAY if self.hub.draining else P.CLOSE_NORMAL,
                                        reason="server shutting down" if self.hub.draining else "")
                     except Exception:
                         pass
                     return
-                payload, st, count = item
+                payload, st, count, size = item
+                if callable(payload):  # built when its turn comes ('closed' reports what was sent)
+                    payload = payload()
                 if isinstance(payload, bytes):
                     await ws.send_bytes(payload)
                 else:
                     await ws.send_text(payload)
+                self.out_bytes -= size
                 if count:
                     st.sent += count
                     self.metrics.frames_sent.inc(count)
@@ -351,10 +393,63 @@ class Connection:
 
     # --- outgoing -----------------------------------------------------------------------
 
-    def _queue(self, msg: dict, binary: bool, st: _Session | None = None, count: int = 0) -> None:
+    def _queue(self, msg: dict | Callable[[], dict], binary: bool, st: _Session | None = None,
+               count: int = 0) -> None:
+        """Queue one reply (``msg`` may be a callable building it when its turn comes).
+        ``count``: the hand frames it carries. Every reply counts against
+        max_outgoing_bytes until written."""
         if not self.alive:
+            if count:
+                st.dropped += count
             return
-        self.out.put_nowait((P.encode(msg, binary), st, count))
+        if callable(msg):
+            payload: Any = lambda: P.encode(msg(), binary)  # noqa: E731
+            size = 256
+        else:
+            try:
+                payload = P.encode(msg, binary)
+            except (TypeError, ValueError, OverflowError):
+                log.exception("cannot encode a %r reply", msg.get("type"))
+                self.metrics.error("internal")
+                if count:
+                    st.dropped += count
+                return
+            size = len(payload)
+        self.out.put_nowait((payload, st, count, size))
+        self.out_bytes += size
+        if self.out_bytes > self.settings.max_outgoing_bytes:
+            self._drop_slow_reader()
+
+    def _drop_slow_reader(self) -> None:
+        """The client lets its replies pile up: free them, close its sessions, close
+        the socket (code 1008), and abort it if even the close cannot be written."""
+        if self.dropped:
+            return
+        queued = self.out_bytes
+        self.dropped = True
+        self.alive = False
+        log.warning("dropping a websocket connection that does not read: %d bytes of replies unread", queued)
+        self.metrics.error("slow_reader")
+        self.metrics.connections_dropped.labels(reason="slow_reader").inc()
+        while not self.out.empty():
+            self.out.get_nowait()
+        self.out_bytes = 0
+        for st in list(self.sessions.values()):
+            self._finish(st, "slow_reader", notify=False)
+        if self._sender is not None:
+            self._sender.cancel()
+        self._closer = asyncio.create_task(self._close_unread(queued))
+
+    async def _close_unread(self, queued: int) -> None:
+        reason = f"not reading: {queued} bytes of replies unread (max_outgoing_bytes)"
+        try:
+            await asyncio.wait_for(self.ws.close(code=P.CLOSE_SLOW_READER, reason=reason[:120]), _CLOSE_GRACE_S)
+            return
+        except Exception:  # noqa: BLE001 - timed out, or the peer is gone already
+            pass
+        abort = self.ws.scope.get("extensions", {}).get("handprior.abort", {}).get("abort")
+        if abort is not None:
+            abort()
 
     def _error(self, binary: bool, code: str, message: str, **extra: Any) -> None:
         self.metrics.error(code)
@@ -467,7 +562,7 @@ class Connection:
         callback = self._frames_callback(st)
         try:
             engine_session = await self.loop.run_in_executor(
-                self.hub.worker, self.hub.engine.open_session, spec, options, callback)
+                self.hub.rigs, self.hub.engine.open_session, spec, options, callback, self.group)
         except SessionError as exc:
             self.hub.release()
             self._error(binary, exc.code, exc.message, session=sid, request="open")
@@ -488,6 +583,7 @@ class Connection:
         st.conn = self
         st.num_joints = len(engine_session.joint_names)
         st.num_channels = sum(len(ch) for _, ch in engine_session.channel_layout)
+        st.bounds = engine_session.frame_bounds
         self.sessions[sid] = st
         self.closed_ids.pop(sid, None)
         self._sessions_gone.clear()
@@ -543,7 +639,7 @@ class Connection:
             return
         T = int(arrays[0].shape[0])
         try:  # the session's own checks, run here so a refusal is immediate and changes nothing
-            check_frames(form, arrays, st.num_joints, st.num_channels, first_index=st.accepted)
+            check_frames(form, arrays, st.num_joints, st.num_channels, first_index=st.accepted, bounds=st.bounds)
             check_order(st.accepted, first)
         except SessionError as exc:
             extra = {"expected_frame": st.accepted} if exc.code == "out_of_order" else {}
@@ -586,6 +682,20 @@ class Connection:
             self.metrics.error("internal")
         st.delivered = hf.first_frame + T
         st.last_delivery = time.monotonic()
+        for first, count in hf.held:
+            self._error(st.binary, "non_finite_output",
+                        f"session {st.sid!r}: the model's hands for frames {first}..{first + count - 1} were not "
+                        "finite; those frames hold the last good hands and the session's history was reset (it "
+                        "goes on with the next frames)", session=st.sid, request="frames", first_frame=first,
+                        count=count)
+        if not np.isfinite(hf.rotations).all():  # the session guards this; never send one anyway
+            log.error("session %s: non-finite hands reached the server; not sent", st.sid)
+            self._error(st.binary, "internal", f"session {st.sid!r}: the hands of frames {hf.first_frame}.."
+                        f"{hf.first_frame + T - 1} could not be sent (logged)", session=st.sid, request="frames",
+                        first_frame=int(hf.first_frame), count=T)
+            st.dropped += T
+            self._check_flushes(st)
+            return
         if st.f32:
             rotations: Any = hf.rotations.astype("<f4", copy=False).tobytes()
         else:
@@ -635,7 +745,8 @@ class Connection:
         self.hub.release()
         self.metrics.sessions_closed.labels(reason=reason).inc()
         if notify:
-            self._queue({"type": "closed", "session": st.sid, "reason": reason if reason in P.CLOSE_REASONS
-                         else "error", "frames_received": st.accepted, "frames_sent": st.delivered}, st.binary)
+            # Built when it is written: every hands message before it has gone out (or failed) by then.
+            self._queue(lambda: {"type": "closed", "session": st.sid, "reason": reason if reason in P.CLOSE_REASONS
+                                 else "error", "frames_received": st.accepted, "frames_sent": st.sent}, st.binary)
         if not self.sessions:
             self._sessions_gone.set()

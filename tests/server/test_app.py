@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from handprior_runtime.core.bvh import BvhData, format_bvh, parse_bvh
+from handprior_runtime.core.example_rigs import mixamo_rig
 from handprior_server import protocol as P
 from handprior_server.app import create_app
 from handprior_server.settings import Settings
@@ -188,6 +189,14 @@ def test_options_reach_the_session_and_the_step_cap_is_the_settings(client, clip
 
 
 def test_metrics_after_work(client):
+    # Its own work (no shared data needed): a refused BVH, then a small completion on a rig built in code.
+    assert client.post("/v1/complete", content="HIERARCHY\nROOT x {", headers={"content-type": "text/plain"}
+                       ).status_code == 422
+    rig = mixamo_rig()
+    r = client.post("/v1/complete", json={"rig": {"hierarchy": format_bvh(rig)}, "fps": 24,
+                                          "channels": np.zeros((5, rig.motion.shape[1])).tolist(),
+                                          "options": {"steps": 1}})
+    assert r.status_code == 200, r.text
     text = client.get("/metrics").text
     assert "handprior_batch_size_count" in text and "handprior_window_latency_seconds_bucket" in text
     assert "handprior_frames_per_second" in text and "handprior_queue_depth" in text

@@ -229,7 +229,9 @@ def test_backpressure_refuses_and_loses_nothing(server, clip, header):
 
     async def main():
         async with websockets.connect(server.ws) as ws:
-            await ws.send(pack(open_msg("fast", header, steps=50, commit=15)))
+            # Whole windows (commit 45) of 10 steps: frames arrive far faster than one window
+            # is generated, yet the flush at close takes seconds, not the close grace of 30.
+            await ws.send(pack(open_msg("fast", header, steps=10, commit=45)))
             opened = await recv(ws)
             assert opened["max_pending"] == MAX_PENDING
             for i in range(200):
