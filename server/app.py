@@ -56,7 +56,8 @@ def create_app(settings: Settings | None = None, engine_factory: EngineFactory |
         engine = await asyncio.to_thread(factory, settings)
         engine.start()
         app.state.engine = engine
-        app.state.completions = asyncio.Semaphore(settings.max_concurrent_completions)
+        app.state.completions = rest.CompletionLane(settings.max_concurrent_completions,
+                                                    settings.max_queued_completions)
         hub.start(engine)
         poller = asyncio.create_task(_poll_metrics(app))
         info = engine.model_info
@@ -101,6 +102,12 @@ def create_app(settings: Settings | None = None, engine_factory: EngineFactory |
             body = {"error": _slug(exc.status_code), "message": str(exc.detail)}
         return JSONResponse(body, status_code=exc.status_code, headers=getattr(exc, "headers", None))
 
+    @app.exception_handler(Exception)
+    async def _internal_error(request, exc: Exception) -> JSONResponse:
+        # A bug: logged by the server with its traceback; the client gets JSON like every other error.
+        metrics.error("internal")
+        return JSONResponse({"error": "internal", "message": "internal server error (logged)"}, status_code=500)
+
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request, exc: RequestValidationError) -> JSONResponse:
         errors = jsonable_encoder(exc.errors())
@@ -139,7 +146,8 @@ def create_app(settings: Settings | None = None, engine_factory: EngineFactory |
 
 
 def _slug(status: int) -> str:
-    return {401: "unauthorized", 404: "not_found", 405: "method_not_allowed", 413: "request_too_large",
+    return {401: "unauthorized", 404: "not_found", 405: "method_not_allowed", 408: "request_timeout",
+            413: "request_too_large",
             415: "unsupported_media_type", 422: "invalid_request", 503: "not_ready"}.get(status, f"http_{status}")
 
 
