@@ -8,7 +8,9 @@ retargeting are all real either way; only the hands are not meaningful.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
+import json
 import os
 import signal
 import socket
@@ -19,6 +21,7 @@ import warnings
 from pathlib import Path
 
 import httpx
+import msgpack
 import numpy as np
 import pytest
 
@@ -150,3 +153,60 @@ def clip(real_bvh):
 @pytest.fixture(scope="session")
 def header(real_bvh) -> str:
     return bvh_header(real_bvh)
+
+
+# --- websocket conversations ------------------------------------------------------
+
+
+def run(coro, timeout: float = 60.0):
+    return asyncio.run(asyncio.wait_for(coro, timeout))
+
+
+def pack(msg: dict) -> bytes:
+    return msgpack.packb(msg, use_bin_type=True)
+
+
+async def recv(ws, timeout: float = 30.0) -> dict:
+    raw = await asyncio.wait_for(ws.recv(), timeout)
+    return msgpack.unpackb(raw) if isinstance(raw, bytes) else json.loads(raw)
+
+
+async def until(ws, pred, timeout: float = 30.0, keep: list | None = None) -> dict:
+    """Read messages until pred(msg); the others go to ``keep``."""
+    while True:
+        msg = await recv(ws, timeout)
+        if pred(msg):
+            return msg
+        if keep is not None:
+            keep.append(msg)
+
+
+def open_msg(sid: str, header: str, **kw) -> dict:
+    return {"type": "open", "session": sid, "rig": {"hierarchy": header}, "steps": 1, "commit": 5, **kw}
+
+
+def identity_frames(T: int, J: int) -> tuple[list, list]:
+    q = np.zeros((T, J, 4))
+    q[..., 0] = 1.0
+    return [[0.0, 90.0, 0.0]] * T, q.tolist()
+
+
+def check_hands(msgs: list[dict], sid: str, total: int) -> None:
+    """Hands for ``sid`` cover 0..total-1 exactly once, in order."""
+    idx = []
+    for m in msgs:
+        if m.get("type") == "hands" and m["session"] == sid:
+            idx.extend(range(m["first_frame"], m["first_frame"] + m["count"]))
+    assert idx == list(range(total)), (sid, idx[:10], len(idx))
+
+
+def metric(server: LiveServer, name: str, **labels: str) -> float:
+    """One sample of the server's /metrics (0 when absent)."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    text = httpx.get(server.http + "/metrics", timeout=10).text
+    for family in text_string_to_metric_families(text):
+        for sample in family.samples:
+            if sample.name == name and all(sample.labels.get(k) == v for k, v in labels.items()):
+                return float(sample.value)
+    return 0.0

@@ -17,7 +17,7 @@ import websockets
 
 from handprior_runtime.core.bvh import BvhData, read_bvh, write_bvh
 
-from .helpers import REPO, start_server
+from .helpers import REPO, check_hands, identity_frames, open_msg, pack, recv, run, start_server, until
 from .helpers import clip, header, model_dir  # noqa: F401  (fixtures)
 
 MAX_PENDING = 90
@@ -33,48 +33,6 @@ def server(model_dir, tmp_path_factory):
     yield srv
     srv.stop()
     assert "Traceback" not in srv.log_text(), srv.log_text()
-
-
-def run(coro, timeout: float = 60.0):
-    return asyncio.run(asyncio.wait_for(coro, timeout))
-
-
-def pack(msg: dict) -> bytes:
-    return msgpack.packb(msg, use_bin_type=True)
-
-
-async def recv(ws, timeout: float = 30.0) -> dict:
-    raw = await asyncio.wait_for(ws.recv(), timeout)
-    return msgpack.unpackb(raw) if isinstance(raw, bytes) else json.loads(raw)
-
-
-async def until(ws, pred, timeout: float = 30.0, keep: list | None = None) -> dict:
-    """Read messages until pred(msg); the others go to ``keep``."""
-    while True:
-        msg = await recv(ws, timeout)
-        if pred(msg):
-            return msg
-        if keep is not None:
-            keep.append(msg)
-
-
-def open_msg(sid: str, header: str, **kw) -> dict:
-    return {"type": "open", "session": sid, "rig": {"hierarchy": header}, "steps": 1, "commit": 5, **kw}
-
-
-def identity_frames(T: int, J: int) -> tuple[list, list]:
-    q = np.zeros((T, J, 4))
-    q[..., 0] = 1.0
-    return [[0.0, 90.0, 0.0]] * T, q.tolist()
-
-
-def check_hands(msgs: list[dict], sid: str, total: int) -> None:
-    """Hands for ``sid`` cover 0..total-1 exactly once, in order."""
-    idx = []
-    for m in msgs:
-        if m.get("type") == "hands" and m["session"] == sid:
-            idx.extend(range(m["first_frame"], m["first_frame"] + m["count"]))
-    assert idx == list(range(total)), (sid, idx[:10], len(idx))
 
 
 def test_health_and_models_over_http(server):
