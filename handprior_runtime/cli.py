@@ -24,6 +24,9 @@ KNOWN_ERRORS: tuple[str, ...] = (
     "handprior_runtime.core.retarget.RetargetError",
     "handprior_runtime.data.build.DataBuildError",
     "handprior_runtime.model.checkpoint.CheckpointError",
+    "handprior_runtime.model.adapters.AdapterError",  # also AdapterPriorMismatch
+    "handprior_runtime.model.adapters.ControlError",
+    "handprior_runtime.model.text_encoder.TextControlUnavailable",
     "handprior_runtime.engine.errors.SessionError",
     "handprior_runtime.eval.motion_embedding.MotionAEError",
     "handprior_client.client.HandpriorError",
@@ -92,6 +95,18 @@ def _train_flags(parser: argparse.ArgumentParser) -> None:
     add_fields(parser, TrainConfig)
 
 
+def _adapter_flags(parser: argparse.ArgumentParser) -> None:
+    from handprior_runtime.model.adapter_training import add_adapter_arguments
+
+    add_adapter_arguments(parser)
+
+
+def _train_adapter(args: argparse.Namespace) -> int:
+    from handprior_runtime.model.adapter_training import run_adapter_command
+
+    return run_adapter_command(args)
+
+
 def _engine_config(args: argparse.Namespace):
     from handprior_runtime.engine.core import EngineConfig
 
@@ -110,13 +125,29 @@ def _complete(args: argparse.Namespace) -> int:
     output_file(args.output)
     opts = SessionOptions(commit=args.commit, steps=args.steps, sampler=args.sampler, guidance=args.guidance, seed=args.seed)
     opts.validate()
+    request = _control_request(args)
     engine = load_engine(args.model, _engine_config(args))
+    controls = engine.resolve_controls(request)  # a bad control fails here, before the clip is read
     t0 = time.perf_counter()
     n = complete_file(engine, args.input, args.output, args.rig, opts, progress=not args.quiet and _progress(),
-                      rig_map=args.rig_map)
+                      rig_map=args.rig_map, controls=controls)
     dt = time.perf_counter() - t0
-    print(f"wrote {args.output}: {n} frames in {dt:.2f} s ({n / dt:.0f} frames/s, {engine.backend.name} on {engine.backend.device})")
+    shown = "" if controls is None else f"; controls {controls.describe()}"
+    print(f"wrote {args.output}: {n} frames in {dt:.2f} s ({n / dt:.0f} frames/s, {engine.backend.name} on "
+          f"{engine.backend.device}{shown})")
     return 0
+
+
+def _control_request(args: argparse.Namespace):
+    """The controls of ``--attribute NAME=LEVEL`` (repeated), ``--text`` and ``--control-guidance``,
+    shape-checked before any model loads."""
+    from handprior_runtime.engine.controls import ControlRequest, parse_attribute_flags
+
+    request = ControlRequest(parse_attribute_flags(args.attribute or ()) or None, args.text, args.control_guidance)
+    request.checked_guidance()
+    if request.empty and args.control_guidance is not None:
+        raise ValueError("--control-guidance needs a control: --attribute NAME=LEVEL or --text PROMPT")
+    return None if request.empty else request
 
 
 def _export_onnx(args: argparse.Namespace) -> int:
@@ -216,6 +247,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="continue the run in --out with its saved train_config.json (flags given here change it)")
     tp.add_argument("--overwrite", action="store_true", help="start over in an --out that holds a run")
     tp.set_defaults(func=_train_prior)
+    # `handprior train adapter` (model/adapter_training.py register_adapter), its flags deferred
+    # until it is chosen: building them imports torch.
+    ta = train.add_parser("adapter", help="train a control adapter (attribute or text) on a frozen prior")
+    ta.defer(_adapter_flags)
+    ta.set_defaults(func=_train_adapter)
 
     def engine_args(q):
         q.add_argument("--model", default=None, help="checkpoint directory (default: the bundled model)")
@@ -227,6 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("-o", "--output", required=True, help="output BVH (the input's skeleton with hands)")
     c.add_argument("--rig", default="auto", help="rig preset: bandai, mixamo, smplx, auto")
     c.add_argument("--rig-map", default=None, help="JSON file mapping template joints to the rig's joints")
+    from handprior_runtime.engine import controls as C  # torch-free, like the options
     from handprior_runtime.engine import options as O  # the one source of the options' defaults (torch-free)
 
     c.add_argument("--steps", type=int, default=O.DEFAULTS.steps, help=O.describe("steps"))
@@ -235,6 +272,16 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--commit", type=int, default=O.BATCH_COMMIT,
                    help=f"frames kept per window, in [1, {O.BATCH_COMMIT}] (default: the paper's whole windows)")
     c.add_argument("--seed", type=int, default=O.DEFAULTS.seed)
+    c.add_argument("--attribute", action="append", metavar="NAME=LEVEL",
+                   help="an attribute control, level in [0, 1], repeatable: fist, spread (both hands) or "
+                        "fist_left, spread_right, ... (one hand); e.g. --attribute fist=0.8 --attribute spread=0.2")
+    c.add_argument("--text", default=None, metavar="PROMPT",
+                   help="a text control, e.g. \"waving with an open hand\" (needs the text extra: "
+                        "pip install 'handprior[text]')")
+    c.add_argument("--control-guidance", type=float, default=None, metavar="X",
+                   help=f"guidance scale of the controls, separate from --guidance, in "
+                        f"[{C.CONTROL_GUIDANCE_RANGE[0]:g}, {C.CONTROL_GUIDANCE_RANGE[1]:g}] "
+                        f"(default {C.DEFAULT_CONTROL_GUIDANCE:g})")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     engine_args(c)
     c.set_defaults(func=_complete)

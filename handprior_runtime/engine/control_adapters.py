@@ -112,12 +112,10 @@ class EngineControls:
 
     def _need(self, kind: str, what: str) -> ad.LoadedAdapter:
         if kind in self.unavailable:
-            raise control_unavailable(f"{what} control is not available on this server: {self.unavailable[kind]}; "
-                                      "nothing changed")
+            raise control_unavailable(f"{what} control is not available on this server: {self.unavailable[kind]}")
         la = self.adapters.get(kind)
         if la is None:
-            raise control_unavailable(f"{what} control is not available: no {kind} adapter is loaded for this "
-                                      "prior; nothing changed")
+            raise control_unavailable(f"{what} control is not available: no {kind} adapter is loaded for this prior")
         return la
 
     def resolve(self, request: ControlRequest | None) -> SessionControls | None:
@@ -136,7 +134,7 @@ class EngineControls:
             try:
                 parsed = ad.parse_attribute_request(request.attributes, la.config)
             except ad.ControlError as exc:
-                raise bad_control(f"{exc}; nothing changed") from None
+                raise bad_control(str(exc)) from None
             vectors["attribute"] = ad.attribute_vector(parsed, la.config)
             attributes = {str(k): float(v) for k, v in request.attributes.items()}
         if request.text is not None:
@@ -145,12 +143,12 @@ class EngineControls:
             try:
                 text = text_encoder.validate_prompt(request.text)
             except ad.ControlError as exc:
-                raise bad_control(f"{exc}; nothing changed") from None
+                raise bad_control(str(exc)) from None
             self._need("text", "text")
             try:
                 vectors["text"] = text_encoder.encode([text])[0]
             except text_encoder.TextControlUnavailable as exc:
-                raise control_unavailable(f"{exc}; nothing changed") from None
+                raise control_unavailable(str(exc)) from None
         return SessionControls(attributes, text, guidance, vectors)
 
 

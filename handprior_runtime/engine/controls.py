@@ -41,6 +41,11 @@ CONTROL_GUIDANCE_RANGE = (0.0, 20.0)
 MAX_ATTRIBUTE_KEYS = 16  # more keys than any adapter's attributes x sides: a malformed request
 
 
+def unchanged(exc: SessionError) -> SessionError:
+    """A refusal of new controls for a running session, saying that its controls stay as they were."""
+    return SessionError(exc.code, f"{exc.message}; the session's controls are unchanged")
+
+
 def bad_control(message: str) -> SessionError:
     return SessionError("bad_control", message)
 
@@ -66,7 +71,7 @@ class ControlRequest:
         g = DEFAULT_CONTROL_GUIDANCE if self.guidance is None else self.guidance
         lo, hi = CONTROL_GUIDANCE_RANGE
         if isinstance(g, bool) or not isinstance(g, Real) or not math.isfinite(g) or not lo <= g <= hi:
-            raise bad_control(f"control guidance must be a number in [{lo:g}, {hi:g}], got {g!r}; nothing changed")
+            raise bad_control(f"control guidance must be a number in [{lo:g}, {hi:g}], got {g!r}")
         return float(g)
 
     @classmethod

@@ -25,7 +25,7 @@ import torch
 from handprior_runtime.core.constants import HAND_DIM, HAND_STATE_JOINTS, HISTORY_FRAMES, ROT6D, WINDOW_FRAMES
 from handprior_runtime.engine import control_batch, samplers
 from handprior_runtime.engine.control_adapters import EngineControls, load_controls
-from handprior_runtime.engine.controls import ControlRequest, ControlsAck, SessionControls
+from handprior_runtime.engine.controls import ControlRequest, ControlsAck, SessionControls, unchanged
 from handprior_runtime.engine.backends import Backend, OnnxBackend, TorchBackend, pick_device, set_cpu_threads
 from handprior_runtime.engine.options import SessionOptions
 from handprior_runtime.engine.scheduler import Plan, Scheduler, SchedulerConfig
@@ -223,7 +223,11 @@ class BatchEngine:
             s = self.sessions.get(session_id)
         if s is None:
             raise SessionError("closed", f"no open session {session_id!r}")
-        return s.set_controls(self.resolve_controls(controls))
+        try:
+            resolved = self.resolve_controls(controls)
+        except SessionError as exc:
+            raise unchanged(exc) from None
+        return s.set_controls(resolved)
 
     def open_session(self, rig: RigSpec, options: SessionOptions, on_frames: Callable[[HandFrames], None],
                      group: str | None = None,

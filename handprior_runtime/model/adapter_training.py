@@ -18,10 +18,17 @@ The whole control is dropped (replaced by the learned null embedding) with
 prior's own condition drops (body/history null, cold start, truncated future)
 are applied as in its training so every inference branch is in distribution.
 
+End to end (``end_to_end``, the paper's "Ours (end-to-end)" row): the same
+architecture trained jointly from scratch on the same labelled subset, prior
+and adapter together; the prior from ``prior_dir`` only gives its config (and
+is not loaded for its weights). The from-scratch prior is saved in ``prior/``
+and the adapter against it.
+
 Layout of ``out_dir``::
 
     adapter_train_config.json  the run's AdapterTrainConfig (resume continues with it)
     adapter/                   the adapter (adapter.safetensors + adapter.json), latest
+    prior/                     end to end only: the prior trained with it (a checkpoint directory)
     state/                     resume state: state.safetensors (adapter + optimizer) + state.json
     train_log.jsonl            one JSON record per logged step
     loss_curve.png             the training loss
@@ -52,6 +59,7 @@ from handprior_runtime.model.network import hold_future, sample_condition_masks
 from handprior_runtime.model.training import plot_loss_curve
 
 ADAPTER_DIR = "adapter"
+PRIOR_DIR = "prior"  # end to end only
 STATE_DIR = "state"
 LOG_FILE = "train_log.jsonl"
 CURVE_FILE = "loss_curve.png"
@@ -79,6 +87,8 @@ class AdapterTrainConfig:
     ckpt_every: int = 250
     threads: int = 1  # CPU threads (a shared machine)
     device: str = "cpu"
+    end_to_end: bool = False  # train a fresh prior of the same architecture with the adapter (a baseline)
+    prior_lr: float = 3e-4  # end to end only: the from-scratch prior's learning rate (the prior recipe's)
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "log_every", "ckpt_every", "threads", "levels", "clusters"):
@@ -89,8 +99,9 @@ class AdapterTrainConfig:
         for name in ("p_drop_control", "p_drop_slot"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
-        if not self.lr > 0:
-            raise ValueError(f"lr must be > 0, got {self.lr}")
+        for name in ("lr", "prior_lr"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
 
 
 @dataclass
@@ -129,9 +140,13 @@ class _TextLabels:
         self.embeddings = torch.as_tensor(text_encoder.encode(self.texts))
 
 
-def _save_state(path: Path, adapter: ad.ControlAdapter, opt: torch.optim.Optimizer, info: dict) -> None:
+def _save_state(path: Path, adapter: ad.ControlAdapter, opt: torch.optim.Optimizer, info: dict,
+                prior: torch.nn.Module | None = None) -> None:
+    """Resume state: adapter (and, end to end, prior) weights and the optimizer."""
     path.mkdir(parents=True, exist_ok=True)
     tensors = {f"adapter.{k}": v.detach().cpu().contiguous() for k, v in adapter.state_dict().items()}
+    if prior is not None:
+        tensors.update({f"prior.{k}": v.detach().cpu().contiguous() for k, v in prior.state_dict().items()})
     osd = opt.state_dict()
     scalars: dict = {}
     for pid, st in osd["state"].items():
@@ -147,10 +162,13 @@ def _save_state(path: Path, adapter: ad.ControlAdapter, opt: torch.optim.Optimiz
     os.replace(path / ".state.json.tmp", path / "state.json")
 
 
-def _load_state(path: Path, adapter: ad.ControlAdapter, opt: torch.optim.Optimizer) -> dict:
+def _load_state(path: Path, adapter: ad.ControlAdapter, opt: torch.optim.Optimizer,
+                prior: torch.nn.Module | None = None) -> dict:
     doc = json.loads((path / "state.json").read_text())
     tensors = load_file(str(path / "state.safetensors"))
     adapter.load_state_dict({k[8:]: v for k, v in tensors.items() if k.startswith("adapter.")})
+    if prior is not None:
+        prior.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("prior.")})
     state: dict = {}
     for k, v in tensors.items():
         if k.startswith("optim."):
@@ -208,9 +226,15 @@ def train_adapter(prior_dir: str | Path, data_dir: str | Path, control: str, out
     try:
         dev = torch.device(c.device)
         loaded = load_checkpoint(prior_dir, dev)
-        prior = loaded.model.eval().requires_grad_(False)
         pcfg = loaded.config
         ds = HandWindowDataset(data_dir, "train", pcfg.history_frames, pcfg.window_frames)
+        if c.end_to_end:  # the same architecture from scratch, trained with the adapter
+            from handprior_runtime.model.network import HandPrior
+
+            torch.manual_seed(c.seed + 1)
+            prior = HandPrior(pcfg).to(dev).train()
+        else:
+            prior = loaded.model.eval().requires_grad_(False)
         clips = labelled_clips(data_dir, "train", c.fraction, c.clusters, c.seed)
         positions = windows_of_clips(ds.starts, clips)
         if positions.size == 0:
@@ -221,8 +245,10 @@ def train_adapter(prior_dir: str | Path, data_dir: str | Path, control: str, out
         adapter = ad.ControlAdapter(acfg).to(dev).train()
         # The gates start at 0 and carry the whole effect: they learn 5x faster than the rest.
         rest = [p for n, p in adapter.named_parameters() if n != "gamma"]
-        opt = torch.optim.AdamW([{"params": rest, "lr_scale": 1.0}, {"params": [adapter.gamma], "lr_scale": 5.0}],
-                                lr=c.lr, weight_decay=c.weight_decay)
+        groups = [{"params": rest, "lr_scale": 1.0}, {"params": [adapter.gamma], "lr_scale": 5.0}]
+        if c.end_to_end:
+            groups.append({"params": list(prior.parameters()), "lr_scale": c.prior_lr / c.lr})
+        opt = torch.optim.AdamW(groups, lr=c.lr, weight_decay=c.weight_decay)
 
         calibration: dict[str, attr.AttributeCalibration] = {}
         text = None
@@ -237,7 +263,7 @@ def train_adapter(prior_dir: str | Path, data_dir: str | Path, control: str, out
         out_dir.mkdir(parents=True, exist_ok=True)
         start, records = 0, []
         if resume and has_state:
-            start = int(_load_state(out_dir / STATE_DIR, adapter, opt)["step"])
+            start = int(_load_state(out_dir / STATE_DIR, adapter, opt, prior if c.end_to_end else None)["step"])
             records = [json.loads(l) for l in (out_dir / LOG_FILE).read_text().splitlines() if l.strip()]
             records = [r for r in records if r["step"] <= start]
         (out_dir / LOG_FILE).write_text("".join(json.dumps(r) + "\n" for r in records))
@@ -252,9 +278,17 @@ def train_adapter(prior_dir: str | Path, data_dir: str | Path, control: str, out
             meta["captions"] = len(text.texts)
 
         def save(step: int) -> None:
-            ad.save_adapter(out_dir / ADAPTER_DIR, adapter, loaded.meta["checksum"], calibration,
-                            dict(meta, step=step))
-            _save_state(out_dir / STATE_DIR, adapter, opt, {"step": step})
+            prior_sha = loaded.meta["checksum"]
+            if c.end_to_end:
+                from handprior_runtime.model.checkpoint import read_checkpoint_config, save_checkpoint
+
+                save_checkpoint(out_dir / PRIOR_DIR, prior, ds.stats,
+                                {"training": {"end_to_end": True, "control": control, "step": step,
+                                              "data_dir": str(data_dir.resolve()), "labelled_clips": len(clips)},
+                                 "licence": loaded.meta.get("licence"), "attribution": loaded.meta.get("attribution")})
+                prior_sha = read_checkpoint_config(out_dir / PRIOR_DIR)["sha256"]
+            ad.save_adapter(out_dir / ADAPTER_DIR, adapter, prior_sha, calibration, dict(meta, step=step))
+            _save_state(out_dir / STATE_DIR, adapter, opt, {"step": step}, prior if c.end_to_end else None)
             plot_loss_curve(records, out_dir / CURVE_FILE)
 
         schedule = CosineSchedule(pcfg.diffusion_steps).to(dev)
@@ -269,12 +303,14 @@ def train_adapter(prior_dir: str | Path, data_dir: str | Path, control: str, out
             b = ds.get_batch(pick)
             B = len(pick)
             gen = torch.Generator().manual_seed(_seed(c.seed, step, 1))
+            if c.end_to_end:  # the fresh prior's dropout: drawn per step, so a resumed run follows the same path
+                torch.manual_seed(_seed(c.seed, step, 2))
             hands = b["hands"].reshape(B, ds.L, -1).to(dev)
             history = b["history"].reshape(B, ds.P, -1).to(dev)
             t = torch.randint(0, schedule.num_steps, (B,), generator=gen).to(dev)
             noise = torch.randn(hands.shape, generator=gen).to(dev)
             keep, keep_hist, known = sample_condition_masks(pcfg, B, gen, dev)
-            with torch.no_grad():
+            with torch.set_grad_enabled(c.end_to_end):
                 cond = prior.encode_condition(hold_future(b["body"].to(dev), known), history, keep, keep_hist)
             u = torch.rand(B, generator=gen)
             state = torch.where(u < c.p_drop_control, ad.NULL, ad.ON)
@@ -291,7 +327,7 @@ def train_adapter(prior_dir: str | Path, data_dir: str | Path, control: str, out
             loss, _ = prior_loss(x0, hands, b["body_raw_wrist"].to(dev))
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(adapter.parameters(), 1.0)
+            torch.nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], 1.0)
             opt.step()
             acc += float(loss.detach())
             acc_n += 1
@@ -314,7 +350,7 @@ def train_adapter(prior_dir: str | Path, data_dir: str | Path, control: str, out
         bar.close()
         if step == start and not (out_dir / ADAPTER_DIR).is_dir():
             save(step)
-        if prior_fingerprint(prior) != fingerprint:
+        if not c.end_to_end and prior_fingerprint(prior) != fingerprint:
             raise RuntimeError("the prior's weights changed during adapter training (it must stay frozen)")
         return AdapterTrainResult(out_dir, out_dir / ADAPTER_DIR, step, last)
     finally:
@@ -324,9 +360,20 @@ def train_adapter(prior_dir: str | Path, data_dir: str | Path, control: str, out
 # --------------------------------------------------------------------------- CLI
 
 
+ADAPTER_HELP = "train a control adapter (attribute or text) on a frozen prior"
+
+
 def register_adapter(subparsers) -> argparse.ArgumentParser:
     """Add ``adapter`` to the subparsers of ``handprior train`` (flags from AdapterTrainConfig)."""
-    p = subparsers.add_parser("adapter", help="train a control adapter (attribute or text) on a frozen prior")
+    p = subparsers.add_parser("adapter", help=ADAPTER_HELP)
+    add_adapter_arguments(p)
+    p.set_defaults(func=run_adapter_command)
+    return p
+
+
+def add_adapter_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags of ``handprior train adapter`` (``handprior``'s parser adds them only once
+    the command is chosen, so its --help imports no torch)."""
     p.add_argument("--prior", required=True, help="prior checkpoint directory (e.g. handprior_runtime/assets/default_model)")
     p.add_argument("--data", required=True, help="data directory from `handprior data build`")
     p.add_argument("--control", required=True, choices=ad.KINDS)
@@ -336,10 +383,11 @@ def register_adapter(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     defaults = AdapterTrainConfig()
     for f in fields(AdapterTrainConfig):
-        p.add_argument(f"--{f.name.replace('_', '-')}", type=type(getattr(defaults, f.name)), default=None,
-                       help=f"(default {getattr(defaults, f.name)})")
-    p.set_defaults(func=run_adapter_command)
-    return p
+        flag, default = f"--{f.name.replace('_', '-')}", getattr(defaults, f.name)
+        if isinstance(default, bool):
+            p.add_argument(flag, action="store_const", const=True, default=None, help=f"(default {default})")
+        else:
+            p.add_argument(flag, type=type(default), default=None, help=f"(default {default})")
 
 
 def run_adapter_command(args: argparse.Namespace) -> int:

@@ -150,7 +150,7 @@ def test_bad_controls_are_refused_and_change_nothing(engine, rig, clip, request_
     before = s.controls
     with pytest.raises(SessionError) as err:
         engine.set_controls(s.id, request_)
-    assert err.value.code == code and words in err.value.message and "nothing changed" in err.value.message
+    assert err.value.code == code and words in err.value.message and "controls are unchanged" in err.value.message
     assert s.controls is before
     s.push_channels(clip.motion[:15])  # the session goes on
     engine.run_until_idle()

@@ -79,3 +79,33 @@ def test_cli_parser_and_readable_errors(tiny_checkpoint, tmp_path, capsys):
     assert args.func(args) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("handprior train adapter: error:") and "\n" not in err
+
+
+def test_end_to_end_trains_a_fresh_prior_with_the_adapter(tiny_checkpoint, data_dir, tmp_path, one_thread):
+    """The paper's "Ours (end-to-end)" baseline: same architecture, from scratch, same subset."""
+    from dataclasses import replace
+
+    cfg = replace(CFG, end_to_end=True)
+    res = train_adapter(tiny_checkpoint, data_dir, "attribute", tmp_path / "e2e", cfg, progress=False)
+    e2e = load_checkpoint(tmp_path / "e2e" / "prior")
+    given = load_checkpoint(tiny_checkpoint)
+    assert e2e.config == given.config and prior_fingerprint(e2e.model) != prior_fingerprint(given.model)
+    a = ad.load_adapter(res.adapter_dir, e2e.meta["checksum"])  # made for the fresh prior ...
+    with pytest.raises(ad.AdapterPriorMismatch):  # ... not for the one whose architecture it borrowed
+        ad.load_adapter(res.adapter_dir, given.meta["checksum"])
+    assert a.meta["train"]["end_to_end"] is True
+    # Resume restores the fresh prior's weights too: the same end point as the run above.
+    train_adapter(tiny_checkpoint, data_dir, "attribute", tmp_path / "part", cfg, stop_at=3, progress=False)
+    train_adapter(tiny_checkpoint, data_dir, "attribute", tmp_path / "part", None, resume=True, progress=False)
+    a_full = load_file(str(tmp_path / "e2e" / "prior" / "model.safetensors"))
+    a_part = load_file(str(tmp_path / "part" / "prior" / "model.safetensors"))
+    for k in a_full:
+        torch.testing.assert_close(a_full[k], a_part[k], rtol=0, atol=1e-5)
+
+
+def test_cli_end_to_end_flag_is_a_switch(tiny_checkpoint, tmp_path):
+    parser = argparse.ArgumentParser()
+    register_adapter(parser.add_subparsers())
+    base = ["adapter", "--prior", str(tiny_checkpoint), "--data", "d", "--control", "text", "--out", "o"]
+    assert parser.parse_args(base + ["--end-to-end"]).end_to_end is True
+    assert parser.parse_args(base).end_to_end is None  # not given: the config's default (False)
