@@ -21,6 +21,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, Strict, StrictFloat, TypeAdapter, ValidationError, create_model
 
 from handprior_runtime.engine import options as O
+from handprior_runtime.engine.controls import ControlRequest
 
 PROTOCOL_VERSION = 1
 
@@ -42,7 +43,10 @@ ERROR_CODES: dict[str, str] = {
     "out_of_order": "first_frame is not the index the session expects next",
     "backpressure": "the session has too many frames in flight; the frames were refused",
     "closed": "the session is closed",
-    "control_unavailable": "attribute and text control are not available in this version",
+    "bad_control": "a control is invalid (unknown attribute, level outside [0, 1], empty or too long prompt, "
+                   "control guidance out of range); nothing changed",
+    "control_unavailable": "the control asked for is not served here (no adapter of that kind for this prior, text "
+                           "without the text extra, the ONNX backend); nothing changed",
     "server_shutdown": "the server is shutting down and takes no new work",
     "internal": "an unexpected server fault (reported, the connection stays open)",
 }
@@ -95,9 +99,24 @@ class RigIn(_Msg):
     joints: list[JointSpec] | None = Field(None, description="alternative to hierarchy, parents first")
 
 
-class Controls(_Msg):
-    attributes: dict[str, float] | None = Field(None, description="attribute name -> level")
-    text: str | None = Field(None, max_length=1000, description="a text prompt")
+class _ControlFields(_Msg):
+    """A session's controls (docs/protocol.md, "Controls"); the names, levels and prompt
+    are the engine's to check, so every bad one is a typed ``bad_control``."""
+
+    attributes: dict[str, Num] | None = Field(
+        None, description="attribute -> level in [0, 1]: 'fist', 'spread' (both hands) or 'fist_left', "
+                          "'spread_right', ... (one hand); hello.controls lists them")
+    text: str | None = Field(None, description="a prompt naming the hands' behaviour (at most "
+                                               "hello.controls.text.max_chars characters)")
+    guidance: Num | None = Field(None, description="control guidance scale, separate from the body 'guidance' "
+                                                   "(null: hello.controls.guidance.default)")
+
+    def request(self) -> ControlRequest:
+        return ControlRequest.from_fields(self.attributes, self.text, self.guidance)
+
+
+class Controls(_ControlFields):
+    """The controls of an 'open' or of a JSON completion; nothing given: none."""
 
 
 def option_fields(*names: str, **defaults: Any) -> dict[str, Any]:
@@ -139,11 +158,11 @@ class FramesMsg(_Msg):
         None, description="(T, C) the rig's BVH channel values in the order of 'channels'")
 
 
-class SetControlsMsg(_Msg):
+class SetControlsMsg(_ControlFields):
+    """Replaces the session's controls from its next window on; no attributes and no text: none."""
+
     type: Literal["set_controls"]
     session: SessionId | None = None
-    attributes: dict[str, float] | None = None
-    text: str | None = Field(None, max_length=1000)
 
 
 class FlushMsg(_Msg):
@@ -196,7 +215,17 @@ class OpenedMsg(BaseModel):
     hand_joints: list[HandJoint] = Field(description="joints each 'hands' frame covers, in order")
     options: dict[str, Any]
     max_pending: int
-    controls_available: bool
+    controls_available: bool = Field(description="whether this server serves any control (hello.controls says which)")
+    controls: dict[str, Any] | None = Field(None, description="the session's controls from window 0 (null: none)")
+
+
+class ControlsSetMsg(BaseModel):
+    type: Literal["controls_set"]
+    session: str
+    window: int = Field(description="the session's window index from which the new controls apply")
+    first_frame: int = Field(description="the first input frame at or after that window's start (its hands "
+                                         "ease in over 'blend' frames)")
+    controls: dict[str, Any] | None = Field(description="the controls now set: attributes, text, guidance (null: none)")
 
 
 class HandsMsg(BaseModel):
@@ -247,10 +276,11 @@ class HelloReplyMsg(BaseModel):
     model: str
     limits: dict[str, Any]
     sessions: list[str]
+    controls: dict[str, Any] = Field(description="which controls this server serves (engine control_adapters.describe)")
 
 
 ServerMessage = Annotated[
-    Union[OpenedMsg, HandsMsg, FlushedMsg, ClosedMsg, ErrorMsg, PongMsg, HelloReplyMsg],
+    Union[OpenedMsg, HandsMsg, FlushedMsg, ClosedMsg, ErrorMsg, PongMsg, HelloReplyMsg, ControlsSetMsg],
     Field(discriminator="type"),
 ]
 SERVER_MESSAGE = TypeAdapter(ServerMessage)

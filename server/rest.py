@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 from handprior_runtime.core.bvh import BvhError, format_bvh, parse_bvh
 from handprior_runtime.core.retarget import RetargetError
 from handprior_runtime.engine.complete import write_hands
+from handprior_runtime.engine.controls import ControlRequest, parse_attribute_flags
 from handprior_runtime.engine.options import BATCH_COMMIT, DEFAULTS, SessionOptions
 from handprior_runtime.engine.session import RigSpec, SessionError
 
@@ -43,10 +44,22 @@ class _Forbid(BaseModel):
 
 CompleteOptions = create_model("CompleteOptions", __base__=_Forbid, __doc__="Options of a JSON completion request.",
                                **_CLIP_FIELDS)
-# The query string of a BVH completion: the same options, and the rig preset.
+# The query string of a BVH completion: the same options, the rig preset, and the controls
+# in the CLI's form (`handprior complete --attribute fist=0.8 --text ... --control-guidance 2`).
 CompleteQuery = create_model(
     "CompleteQuery", __doc__="Options of a BVH completion request (query string).", **_CLIP_FIELDS,
-    rig=(P.RigPreset, Field("auto", description="joint-name preset; 'auto' detects it")))
+    rig=(P.RigPreset, Field("auto", description="joint-name preset; 'auto' detects it")),
+    attribute=(list[str] | None, Field(None, description="an attribute control NAME=LEVEL, level in [0, 1], "
+                                                          "repeatable: ?attribute=fist=0.8&attribute=spread=0.2")),
+    text=(str | None, Field(None, description="a text control: a prompt naming the hands' behaviour")),
+    control_guidance=(float | None, Field(None, description="guidance scale of the controls (default: "
+                                                             "/v1/models controls.guidance.default)")))
+
+
+def query_controls(query: BaseModel) -> ControlRequest | None:
+    """A BVH request's controls from its query string (``bad_control`` if malformed)."""
+    request = ControlRequest(parse_attribute_flags(query.attribute or ()) or None, query.text, query.control_guidance)
+    return None if request.empty and request.guidance is None else request
 
 
 def clip_options(given: BaseModel, fps: float = DEFAULTS.fps, max_pending: int = DEFAULTS.max_pending) -> SessionOptions:
@@ -63,6 +76,8 @@ class CompleteJsonRequest(create_model("_ClipRate", __base__=_Forbid, **P.option
         None, description="(T, J, 4) local quaternions w, x, y, z of the rig's joints, in hierarchy order")
     channels: list[list[P.Num]] | None = Field(None, description="(T, C) the rig's BVH channel values")
     options: CompleteOptions = Field(default_factory=CompleteOptions)
+    controls: P.Controls | None = Field(None, description="the clip's controls (attributes, text, guidance); "
+                                                          "null: none")
 
 
 class CompleteJsonResponse(BaseModel):
@@ -92,6 +107,9 @@ class ModelInfo(BaseModel):
     checksum: str | None = None
     backend: str | None = None
     device: str | None = None
+    controls: dict[str, Any] | None = Field(None, description="the controls served: per kind whether it is "
+                                                              "available (and why not), attribute names and ranges, "
+                                                              "the prompt limit, the control guidance")
 
 
 class ModelList(BaseModel):
@@ -162,6 +180,9 @@ _COMPLETE_BODY = {
         "Or send `application/json` (CompleteJsonRequest: the rig plus per-frame arrays) and get the hand "
         "joints' local quaternions back as JSON (CompleteJsonResponse); options then come from its "
         "`options` field and the query string is ignored.\n\n"
+        "Controls (see `/v1/models` for what is served): `?attribute=fist=0.8&attribute=spread=0.2`, "
+        "`?text=...`, `?control_guidance=2` for BVH; the `controls` field (`attributes`, `text`, `guidance`) for "
+        "JSON. A bad control is 422 `bad_control`, one not served here 422 `control_unavailable`.\n\n"
         "Limits: the body may hold at most `max_request_bytes` (413 `request_too_large`) and the clip at most "
         "`max_clip_frames` frames (413 `clip_too_long`), and must arrive within `body_timeout_s` (408). At most "
         "`max_concurrent_completions` run at once and `max_queued_completions` more wait; beyond, 503 `busy` with "
@@ -233,8 +254,9 @@ async def _complete(request: Request, engine, settings, m, query, is_json: bool,
     options = clip_options(query)
     try:
         options.validate(max_steps=settings.max_steps)
+        controls = query_controls(query)
         out = await lane.run(request, lambda cancel: _complete_text(engine, text, query.rig, options,
-                                                                    settings.max_clip_frames, cancel))
+                                                                    settings.max_clip_frames, cancel, controls))
     except _ClientGone:
         return _gone(m)
     except SessionError as exc:
@@ -321,7 +343,7 @@ def _gone(m) -> Response:
 
 
 def _complete_text(engine, text: str, rig: str, options: SessionOptions, max_frames: int,
-                   cancel: threading.Event) -> str:
+                   cancel: threading.Event, controls: ControlRequest | None = None) -> str:
     """The completed BVH of a clip, as `handprior complete` writes it (the clip streams
     through one session; see engine.complete), stopping early once ``cancel`` is set."""
     clip = parse_bvh(text, "<upload>")  # cheap next to inference; rejects bad input before a session opens
@@ -331,7 +353,7 @@ def _complete_text(engine, text: str, rig: str, options: SessionOptions, max_fra
         raise ValueError("<upload>: the clip has no frames")
     options = replace(options, fps=clip.fps, max_pending=max(options.max_pending, clip.num_frames))
     session, quats = _stream_clip(engine, RigSpec(preset=rig, hierarchy=text), options, "channels",
-                                  (clip.motion,), cancel)
+                                  (clip.motion,), cancel, controls)
     return format_bvh(write_hands(clip, session.rig.data, session.rig.hand_indices, quats))
 
 
@@ -369,9 +391,10 @@ async def _complete_json(request: Request, body: bytes, engine, settings, m, lan
         options.validate(max_steps=settings.max_steps)
         spec = RigSpec(preset=req.rig.preset, joint_map=req.rig.joint_map, hierarchy=req.rig.hierarchy,
                        joints=None if req.rig.joints is None else [j.model_dump() for j in req.rig.joints])
+        controls = None if req.controls is None else req.controls.request()
         del req
         hand_joints, quats = await lane.run(request, lambda cancel: _complete_arrays(engine, spec, options, form,
-                                                                                     arrays, cancel))
+                                                                                     arrays, cancel, controls))
     except _ClientGone:
         return _gone(m)
     except P.ProtocolError as exc:
@@ -393,17 +416,18 @@ def _jsonable_errors(exc: ValidationError) -> list[dict]:
 
 
 def _complete_arrays(engine, spec: RigSpec, options: SessionOptions, form: str, arrays,
-                     cancel: threading.Event) -> tuple[list, np.ndarray]:
-    session, quats = _stream_clip(engine, spec, options, form, arrays, cancel)
+                     cancel: threading.Event, controls: ControlRequest | None = None) -> tuple[list, np.ndarray]:
+    session, quats = _stream_clip(engine, spec, options, form, arrays, cancel, controls)
     body = set(session.joint_names)
     hand_joints = [dict(h, added=h["name"] not in body) for h in session.hand_joints]
     return hand_joints, quats.astype(np.float64)
 
 
 def _stream_clip(engine, spec: RigSpec, options: SessionOptions, form: str, arrays,
-                 cancel: threading.Event) -> tuple[Any, np.ndarray]:
-    """Push a whole clip through one session and wait for every hand frame; the
-    session closes (leaving the engine's batch) when done, failed or cancelled."""
+                 cancel: threading.Event, controls: ControlRequest | None = None) -> tuple[Any, np.ndarray]:
+    """Push a whole clip through one session (with ``controls``, resolved here: off the
+    loop) and wait for every hand frame; the session closes (leaving the engine's
+    batch) when done, failed or cancelled."""
     if cancel.is_set():
         raise _ClientGone()
     chunks: list[np.ndarray] = []
@@ -418,7 +442,7 @@ def _stream_clip(engine, spec: RigSpec, options: SessionOptions, form: str, arra
         if got >= total:
             done.set()
 
-    session = engine.open_session(spec, options, on_frames)
+    session = engine.open_session(spec, options, on_frames, controls=controls)
     try:
         if form == "quaternions":
             session.push_quaternions(*arrays)

@@ -16,6 +16,9 @@ Per connection there are three tasks on the event loop:
 Opening a session (parsing the rig, preparing the retargeter) runs on a pool of
 its own, so a large rig delays only its own client, never another session's
 frames; messages over 64 KiB are decoded and validated off the event loop.
+A session's controls (``open``'s ``controls``, ``set_controls``) are resolved on
+that pool too (a new text prompt is embedded there), then applied by the worker
+in order with the session's frames and acknowledged with ``controls_set``.
 
 The engine calls ``on_frames`` from its own thread; the callback only hops onto
 the loop (``call_soon_threadsafe``), where the frames are checked for order and
@@ -38,6 +41,7 @@ hands (``HandFrames.held``), reported here as a ``non_finite_output`` error.
 from __future__ import annotations
 
 import asyncio
+import functools
 import itertools
 import logging
 import time
@@ -51,6 +55,7 @@ from fastapi import APIRouter, WebSocket
 from starlette.responses import JSONResponse
 from starlette.websockets import WebSocketDisconnect
 
+from handprior_runtime.engine.controls import unchanged
 from handprior_runtime.engine.frames import check_frames, check_order
 from handprior_runtime.engine.session import HandFrames, RigSpec, SessionError
 
@@ -126,7 +131,8 @@ class Hub:
         self._pump_task = asyncio.get_running_loop().create_task(self._pump())
 
     def submit(self, st: _Session, item: tuple) -> None:
-        """Queue engine work for a session: ('frames', form, arrays, first) or ('flush',)."""
+        """Queue engine work for a session: ('frames', form, arrays, first), ('flush',) or
+        ('controls', resolved controls, binary)."""
         st.inbox.append(item)
         if not st.queued:
             st.queued = True
@@ -216,6 +222,9 @@ def _run_batch(loop: asyncio.AbstractEventLoop, batch: list[tuple[_Session, list
                     _, form, arrays, first = item
                     push = st.engine.push_quaternions if form == "quaternions" else st.engine.push_channels
                     push(*arrays, first)
+                elif item[0] == "controls":  # resolved already; applied in order with the frames around it
+                    ack = st.engine.set_controls(item[1])
+                    loop.call_soon_threadsafe(st.conn._controls_set, st, ack, item[2])
                 else:
                     st.engine.flush()
             except Exception as exc:  # noqa: BLE001 - reported to the client, the session ends
@@ -480,10 +489,7 @@ class Connection:
         elif isinstance(msg, P.CloseMsg):
             self._begin_close(st, "client", flush=msg.flush)
         elif isinstance(msg, P.SetControlsMsg):
-            self._error(binary, "control_unavailable",
-                        "attribute and text control are not available in this version of handprior: the "
-                        "control adapters are not trained yet; the session continues unchanged",
-                        session=st.sid, request="set_controls")
+            await self._set_controls(st, msg, binary)
 
     def _hello(self) -> dict:
         s = self.settings
@@ -494,7 +500,30 @@ class Connection:
                 "model": str(info.get("name", "")),
                 "limits": {"max_sessions": s.max_sessions, "max_message_bytes": s.max_message_bytes,
                            "max_pending_frames": s.max_pending_frames, "idle_timeout_s": s.idle_timeout_s},
-                "sessions": list(self.sessions)}
+                "sessions": list(self.sessions), "controls": info.get("controls", {"available": False})}
+
+    # --- controls ---------------------------------------------------------------------------
+
+    async def _set_controls(self, st: _Session, msg: P.SetControlsMsg, binary: bool) -> None:
+        """Resolve the controls off the loop (a new prompt is embedded: the first one loads the
+        text encoder), then queue them in order with the session's frames; the worker applies
+        them and :meth:`_controls_set` acks. This connection's later messages wait for it, so
+        they keep their order; a refusal changes nothing."""
+        try:
+            resolved = await self.loop.run_in_executor(self.hub.rigs, self.hub.engine.resolve_controls, msg.request())
+        except SessionError as exc:
+            exc = unchanged(exc)
+            self._error(binary, exc.code, exc.message, session=st.sid, request="set_controls")
+            return
+        if st.done or st.closing is not None:
+            self._error(binary, "closed", f"session {st.sid!r} closed before its controls could be set",
+                        session=st.sid, request="set_controls")
+            return
+        self.hub.submit(st, ("controls", resolved, binary))
+
+    def _controls_set(self, st: _Session, ack, binary: bool) -> None:  # loop thread
+        if not st.done:
+            self._queue(ack.to_message(st.sid), binary)
 
     def _resolve(self, msg: Any, binary: bool) -> _Session | None:
         kind = msg.type
@@ -561,8 +590,10 @@ class Connection:
         st = _Session(sid=sid or "", binary=binary, f32=msg.arrays == "f32", max_pending=options.max_pending)
         callback = self._frames_callback(st)
         try:
+            # Its controls are resolved there too (off the loop: a prompt is embedded).
             engine_session = await self.loop.run_in_executor(
-                self.hub.rigs, self.hub.engine.open_session, spec, options, callback, self.group)
+                self.hub.rigs, functools.partial(self.hub.engine.open_session, spec, options, callback, self.group,
+                                                 controls=None if msg.controls is None else msg.controls.request()))
         except SessionError as exc:
             self.hub.release()
             self._error(binary, exc.code, exc.message, session=sid, request="open")
@@ -599,16 +630,12 @@ class Connection:
             "hand_joints": hand_joints,
             "options": {**{k: getattr(options, k) for k in P.STREAM_OPTIONS}, "arrays": msg.arrays},
             "max_pending": options.max_pending,
-            "controls_available": False,
+            "controls_available": bool(self.hub.engine.model_info.get("controls", {}).get("available")),
+            "controls": None if engine_session.controls is None else engine_session.controls.describe(),
         }, binary)
         if self.hub.draining:  # shutdown began while the rig was being built
             self._begin_close(st, "server_shutdown", flush=False)
             return
-        if msg.controls is not None and (msg.controls.attributes or msg.controls.text):
-            self._error(binary, "control_unavailable",
-                        "the session is open, but its initial controls were ignored: attribute and text control "
-                        "are not available in this version of handprior (the control adapters are not trained "
-                        "yet)", session=sid, request="open")
 
     def _frames_callback(self, st: _Session) -> Callable[[HandFrames], None]:
         loop = self.loop
@@ -661,7 +688,7 @@ class Connection:
         message = exc.message if isinstance(exc, SessionError) else "internal server error (logged)"
         extra = {"first_frame": item[3], "count": int(item[2][0].shape[0])} if item[0] == "frames" else {}
         self._error(st.binary, code, f"{message}; the session is closed", session=st.sid,
-                    request="frames" if item[0] == "frames" else "flush", **extra)
+                    request={"frames": "frames", "controls": "set_controls"}.get(item[0], "flush"), **extra)
         self._finish(st, "error")
 
     def _backpressure(self, st: _Session, binary: bool, T: int, first: int | None) -> None:

@@ -154,13 +154,14 @@ def test_bad_input_gets_typed_errors_and_nothing_else_breaks(server, clip, heade
             await expect("bad_rig", pack(open_msg("r", "HIERARCHY\nROOT only\n{\n OFFSET 0 0 0\n}\n")))
             await expect("bad_options", pack(open_msg("o", header, commit=0)))
             await expect("bad_options", pack(open_msg("o", header, steps=1000)))
-            await expect("control_unavailable", pack({"type": "set_controls", "session": "ok", "text": "wave"}))
-            # open with initial controls: opened, then control_unavailable
-            await ws.send(pack(open_msg("ctl", header, controls={"attributes": {"happy": 1.0}})))
+            await expect("bad_control", pack({"type": "set_controls", "session": "ok", "attributes": {"happy": 1.0}}),
+                         session="ok", request="set_controls")
+            await expect("bad_control", pack(open_msg("bad", header, controls={"attributes": {"happy": 1.0}})),
+                         session="bad", request="open")  # refused whole: nothing opens
+            # open with initial controls: opened with them
+            await ws.send(pack(open_msg("ctl", header, controls={"attributes": {"fist": 0.5}})))
             o = await until(ws, lambda m: m.get("session") == "ctl", keep=others)
-            assert o["type"] == "opened"
-            e = await until(ws, lambda m: m.get("session") == "ctl", keep=others)
-            assert e["code"] == "control_unavailable"
+            assert o["type"] == "opened" and o["controls"]["attributes"] == {"fist": 0.5}
             await ws.send(pack({"type": "close", "session": "ctl"}))
             assert (await until(ws, lambda m: m.get("session") == "ctl", keep=others))["type"] == "closed"
             await expect("closed", pack({"type": "frames", "session": "ctl", "channels": [clip.motion[0].tolist()]}))
@@ -262,7 +263,8 @@ def test_client_library_and_stream_cli(server, tmp_path, clip, header):
         async with Client.connect(server.ws, encoding="json") as client:
             s = await client.open({"hierarchy": header}, commit=5, steps=1)
             await s.send_channels(clip.motion[:12])
-            await s.set_controls(text="wave")
+            ack = await s.set_controls(attributes={"fist": 0.8})
+            assert ack["type"] == "controls_set" and ack["controls"]["attributes"] == {"fist": 0.8}
             await s.flush()
             frames = []
             async for ev in s.events():
@@ -271,7 +273,7 @@ def test_client_library_and_stream_cli(server, tmp_path, clip, header):
                 if ev["type"] == "flushed":
                     break
             assert ev["next_frame"] == 12 and frames[0] == 0
-            assert [e.code for e in s.errors] == ["control_unavailable"]
+            assert not s.errors
             assert (await s.close())["reason"] == "client"
             assert await client.ping() < 5
 

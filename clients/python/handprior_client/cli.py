@@ -46,6 +46,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         p.add_argument(f"--{name}", type=O.type_of(name), default=O.default(name), help=O.describe(name))
     p.add_argument("--rig", default=None, help="joint-name preset (bandai, mixamo, smplx) or a JSON joint map file; "
                                                 "default: detected")
+    p.add_argument("--attribute", action="append", metavar="NAME=LEVEL",
+                   help="an attribute control, level in [0, 1], repeatable (e.g. --attribute fist=0.8)")
+    p.add_argument("--text", default=None, metavar="PROMPT", help="a text control (the server needs the text extra)")
+    p.add_argument("--control-guidance", type=float, default=None, metavar="X",
+                   help="guidance scale of the controls (default: the server's)")
     p.add_argument("--api-key", default=None, help="API key (default: $HANDPRIOR_API_KEY)")
     p.add_argument("--json", action="store_true", help="JSON text messages instead of msgpack (debugging)")
 
@@ -56,13 +61,26 @@ def main(argv: list[str] | None = None) -> int:
     return run_stream(p.parse_args(argv))
 
 
+def control_fields(attributes: list[str] | None, text: str | None, guidance: float | None) -> dict | None:
+    """The ``controls`` of an ``open`` from the flags (None: no controls)."""
+    from handprior_runtime.engine.controls import parse_attribute_flags
+
+    attrs = parse_attribute_flags(attributes or ())
+    if not attrs and text is None:
+        if guidance is not None:
+            raise ValueError("--control-guidance needs a control: --attribute NAME=LEVEL or --text PROMPT")
+        return None
+    return {"attributes": attrs or None, "text": text, "guidance": guidance}
+
+
 def run_stream(args: argparse.Namespace) -> int:
     try:
+        controls = control_fields(args.attribute, args.text, args.control_guidance)
         stats = asyncio.run(stream_file(
             args.input, args.output, url=args.url, realtime=args.realtime, commit=args.commit, steps=args.steps,
             guidance=args.guidance, seed=args.seed, rig=args.rig,
             api_key=args.api_key or os.environ.get("HANDPRIOR_API_KEY") or None,
-            encoding="json" if args.json else "msgpack"))
+            encoding="json" if args.json else "msgpack", controls=controls))
     except HandpriorError as exc:
         print(f"handprior stream: server error: {exc}", file=sys.stderr)
         return 1
@@ -86,7 +104,7 @@ def rig_message(header: str, rig: str | None) -> dict:
 async def stream_file(src: str | Path, dst: str | Path, *, url: str, realtime: bool = False,
                       commit: int = O.DEFAULTS.commit, steps: int = O.DEFAULTS.steps,
                       guidance: float = O.DEFAULTS.guidance, seed: int = O.DEFAULTS.seed, rig: str | None = None,
-                      api_key: str | None = None, encoding: str = "msgpack") -> dict:
+                      api_key: str | None = None, encoding: str = "msgpack", controls: dict | None = None) -> dict:
     text = Path(src).read_text(encoding="utf-8-sig")
     clip = read_bvh(src)
     m = _MOTION.search(text)
@@ -97,7 +115,7 @@ async def stream_file(src: str | Path, dst: str | Path, *, url: str, realtime: b
     t0 = time.perf_counter()
     async with Client.connect(url, api_key=api_key, encoding=encoding) as client:
         session = await client.open(rig_message(header, rig), fps=clip.fps, commit=commit, steps=steps,
-                                    guidance=guidance, seed=seed)
+                                    guidance=guidance, seed=seed, controls=controls)
         if session.num_channels != clip.motion.shape[1]:
             raise ValueError(f"the server reads {session.num_channels} channels per frame for this rig, the clip "
                              f"has {clip.motion.shape[1]}")

@@ -6,6 +6,12 @@
         async for hands in session.hands():            # HandFrames(first_frame, rotations (T, H, 4))
             ...
 
+Controls (attribute levels, a text prompt, their guidance scale) go with the
+``open`` or any time later; they apply from the session's next window::
+
+    session = await client.open(rig=..., controls={"attributes": {"fist": 0.8}})
+    ack = await session.set_controls(text="waving with an open hand")   # {"window": 3, "first_frame": 45, ...}
+
 Messages are msgpack with float32 binary arrays (``encoding="json"`` for
 debugging). Sends never wait for replies, only for room: a session keeps at most
 ``max_pending`` frames in flight (the server's limit from the ``opened`` reply),
@@ -62,6 +68,7 @@ class Session:
         self.hand_joints: list[dict] = opened["hand_joints"]
         self.options: dict = opened["options"]
         self.max_pending: int = opened["max_pending"]
+        self.controls: dict | None = opened.get("controls")  # the session's controls (None: none)
         self.opened = opened
         self.sent = 0  # frames sent
         self.received = 0  # hand frames received
@@ -70,6 +77,7 @@ class Session:
         self._events: asyncio.Queue = asyncio.Queue()
         self._room = asyncio.Event()
         self._room.set()
+        self._control_acks: list[asyncio.Future] = []  # set_controls calls waiting for their reply, in order
 
     @property
     def in_flight(self) -> int:
@@ -115,9 +123,24 @@ class Session:
         self.sent += T
         await self.client._send(msg)
 
-    async def set_controls(self, attributes: dict[str, float] | None = None, text: str | None = None) -> None:
-        """Not available yet: the server answers with a ``control_unavailable`` error event."""
-        await self.client._send({"type": "set_controls", "session": self.id, "attributes": attributes, "text": text})
+    async def set_controls(self, attributes: dict[str, float] | None = None, text: str | None = None,
+                           guidance: float | None = None, wait: bool = True, timeout: float = 60.0) -> dict | None:
+        """New controls from the session's next window on: attribute levels in [0, 1] (e.g.
+        ``{"fist": 0.8, "spread_left": 0.2}``), a text prompt, or both, with their control guidance
+        scale (None: the server's default); nothing given switches control off. With ``wait``,
+        returns the server's ``controls_set`` reply (``window``, ``first_frame``, ``controls``)
+        or raises :class:`HandpriorError` (``bad_control``, ``control_unavailable``; the session
+        goes on with its controls unchanged)."""
+        msg = {"type": "set_controls", "session": self.id, "attributes": attributes, "text": text,
+               "guidance": guidance}
+        fut = asyncio.get_running_loop().create_future()
+        self._control_acks.append(fut)
+        await self.client._send(msg)
+        if not wait:
+            return None
+        reply = await asyncio.wait_for(fut, timeout)
+        self.controls = reply.get("controls")
+        return reply
 
     async def flush(self) -> None:
         """Ask for every pending frame now; a ``flushed`` event follows the last of them."""
@@ -152,12 +175,13 @@ class Session:
 
     async def hands(self, raise_errors: bool = True) -> AsyncIterator[HandFrames]:
         """Hand frames in order until the session is closed. Error events raise
-        :class:`HandpriorError` (except ``control_unavailable``) unless ``raise_errors`` is False."""
+        :class:`HandpriorError` unless ``raise_errors`` is False (a refused ``set_controls``
+        is :meth:`set_controls`' to report: the stream goes on)."""
         async for msg in self.events():
             kind = msg.get("type")
             if kind == "hands":
                 yield HandFrames(int(msg["first_frame"]), msg["_array"])
-            elif kind == "error" and raise_errors and msg.get("code") != "control_unavailable":
+            elif kind == "error" and raise_errors and msg.get("request") != "set_controls":
                 raise HandpriorError(msg)
 
     def _deliver(self, msg: dict) -> None:
@@ -174,6 +198,17 @@ class Session:
             self.received += count
         elif kind == "closed":
             self.closed = msg
+            for fut in self._control_acks:
+                if not fut.done():
+                    fut.set_exception(HandpriorError({"code": "closed", "message": f"session {self.id} closed"}))
+            self._control_acks.clear()
+        elif kind == "controls_set" or (kind == "error" and msg.get("request") == "set_controls"):
+            if self._control_acks:
+                fut = self._control_acks.pop(0)
+                if not fut.done():
+                    fut.set_result(msg) if kind == "controls_set" else fut.set_exception(HandpriorError(msg))
+            if kind == "error":
+                self.errors.append(HandpriorError(msg))
         elif kind == "error":
             self.errors.append(HandpriorError(msg))
         self._events.put_nowait(msg)
@@ -211,8 +246,10 @@ class Client:
                    seed: int = DEFAULTS.seed, sampler: str = DEFAULTS.sampler, blend: int = DEFAULTS.blend,
                    session: str | None = None, max_pending: int | None = None, controls: dict | None = None,
                    timeout: float = 60.0) -> Session:
-        """Open a session; raises :class:`HandpriorError` if the server refuses it.
-        The options' defaults and ranges are ``handprior_runtime.engine.options.SessionOptions``'."""
+        """Open a session; raises :class:`HandpriorError` if the server refuses it (also for
+        bad ``controls``: ``{"attributes": {...}, "text": "...", "guidance": 2.0}``, see
+        :meth:`Session.set_controls`). The options' defaults and ranges are
+        ``handprior_runtime.engine.options.SessionOptions``'."""
         sid = session or f"c{self._prefix}-{next(self._ids)}"
         msg = {"type": "open", "session": sid, "rig": rig, "fps": float(fps), "commit": commit, "steps": steps,
                "guidance": float(guidance), "eta": float(eta), "seed": seed, "sampler": sampler, "blend": blend,
