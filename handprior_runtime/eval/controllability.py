@@ -159,24 +159,30 @@ def attribute_controllability(prior, loaded_adapter: ad.LoadedAdapter, data_dir:
     )
 
 
-def plot_attribute_controllability(result: AttributeControllability, path: str | Path) -> None:
-    """Requested against measured level (mean +- std over the test bodies), the prior alone dashed."""
+def plot_attribute_controllability(results: "AttributeControllability | list[AttributeControllability]",
+                                   path: str | Path) -> None:
+    """Requested against measured level (mean +- std over the test bodies), one curve per
+    result (e.g. per control guidance, all of one attribute), the prior alone dashed."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
+    results = results if isinstance(results, list) else [results]
+    name = results[0].attribute
     fig = Figure(figsize=(5, 4), dpi=100)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
-    ax.errorbar(result.levels, result.measured_mean, yerr=result.measured_std, fmt="o-", capsize=3, label="adapter")
-    ax.axhline(result.prior_mean, ls="--", color="grey", label="prior alone")
+    for r in results:
+        label = f"adapter, control guidance {r.settings.get('control_scale', 1.0):g} (Spearman {r.spearman_levels:.2f})"
+        ax.errorbar(r.levels, r.measured_mean, yerr=r.measured_std, fmt="o-", capsize=3, label=label)
+    ax.axhline(results[0].prior_mean, ls="--", color="grey", label="prior alone")
     ax.plot([0, 1], [0, 1], ":", color="k", lw=0.8, label="requested = measured")
-    ax.set_xlabel(f"requested {result.attribute} level")
-    ax.set_ylabel(f"measured {result.attribute} (calibrated)")
+    ax.set_xlabel(f"requested {name} level")
+    ax.set_ylabel(f"measured {name} (calibrated)")
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
-    ax.set_title(f"{result.attribute}: Spearman {result.spearman_levels:.2f} (levels), "
-                 f"{result.spearman_samples:.2f} (samples)", fontsize=9)
-    ax.legend(fontsize=8)
+    ax.set_title(f"{name}: measured on {results[0].windows} test bodies; Spearman over samples "
+                 + ", ".join(f"{r.spearman_samples:.2f}" for r in results), fontsize=8)
+    ax.legend(fontsize=7)
     ax.grid(True, alpha=0.3)
     fig.tight_layout()
     fig.savefig(str(path))

@@ -1,6 +1,6 @@
 """`handprior eval`: the prior evaluation of paper section 4 on a data directory.
 
-    handprior eval --model DIR --data DIR [--out DIR] [--quick] [--sweep] [--wild]
+    handprior eval --model DIR --data DIR [--out DIR] [--quick] [--sweep] [--wild] [--controllability]
 
 What it does, all on the data directory's *test* split (clips of a
 ``handprior data build`` directory, their real or synthetic hands as ground
@@ -19,7 +19,9 @@ truth; nothing here depends on how the hands were made), one module per stage:
    ``skeleton_strip.png``); with ``--sweep`` (:mod:`sweep`) ``sweep.json`` /
    ``sweep.md`` / ``sweep.png`` (sampler, guidance and commit against speed),
    with ``--wild`` (:mod:`wild`) ``wild.json`` / ``wild.md`` and the BVH files
-   of the in-the-wild runs.
+   of the in-the-wild runs; with ``--controllability`` (:mod:`control_stage`)
+   ``controllability.json`` / ``controllability.md`` / ``controllability_fist.png``
+   (the control adapters' controllability and the prior's metrics with them).
 
 Caches in ``--out`` (reused by a later run on the same data): ``motion_ae/``,
 ``baselines/regressor/`` and ``ablations/<variant>/`` (train_prior runs).
@@ -103,6 +105,10 @@ def _run_eval(model_dir, data_dir, out_dir, settings: EvalSettings, log) -> dict
     t_start = time.perf_counter()
     loaded = load_checkpoint(model_dir)
     torch.set_num_threads(st.threads)
+    if st.controllability:  # its adapters are checked now, not after the rest of the evaluation
+        from handprior_runtime.eval.control_stage import check
+
+        check(loaded, st)
 
     manifest = {}
     if (data_dir / "manifest.json").is_file():
@@ -180,6 +186,10 @@ def _run_eval(model_dir, data_dir, out_dir, settings: EvalSettings, log) -> dict
     if st.wild:
         doc["wild"] = run_wild(engine, clips[: st.wild_clips], replace(opts, seed=seeds[0]), out, log,
                                reference=preds[0][: st.wild_clips])
+    if st.controllability:
+        from handprior_runtime.eval.control_stage import run_stage
+
+        doc["controllability"] = run_stage(loaded, data_dir, out, st, clips, seeds, opts, ae, gt_emb, log)
     doc["seconds"] = round(time.perf_counter() - t_start, 1)
     report.write_json(out / "metrics.json", doc)
     log(f"wrote {out / 'metrics.json'} and {out / 'results.md'} ({doc['seconds']} s)")
@@ -227,4 +237,6 @@ def _eval_command(args) -> int:
     print((Path(args.out) / "results.md").read_text())
     if "wild" in doc:
         print((Path(args.out) / "wild.md").read_text())
+    if "controllability" in doc:
+        print((Path(args.out) / "controllability.md").read_text())
     return 0

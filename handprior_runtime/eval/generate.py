@@ -56,9 +56,11 @@ def rig_quats_to_hands(quats: np.ndarray, rig, on_rig: Motion) -> np.ndarray:
     return hand_state(tm)
 
 
-def generate(engine, clips: list[EvalClip], seeds: list[int], options: SessionOptions) -> tuple[list[list[np.ndarray]], float]:
+def generate(engine, clips: list[EvalClip], seeds: list[int], options: SessionOptions,
+             controls=None) -> tuple[list[list[np.ndarray]], float]:
     """Hands for every (seed, clip) through engine sessions: all sessions of a
-    chunk are opened and fed at once, then the engine runs them together.
+    chunk are opened and fed at once, then the engine runs them together, each with
+    ``controls`` (engine/controls.py; None: the prior alone).
     Returns (hands[seed][clip] (T, 32, 6), wall seconds of the streaming)."""
     spec = template_rig_spec()
     rig = build_rig(spec)
@@ -75,7 +77,7 @@ def generate(engine, clips: list[EvalClip], seeds: list[int], options: SessionOp
             got: list = []
             T = clips[ci].num_frames
             opts = replace(options, seed=int(seeds[si]), fps=MODEL_FPS, max_pending=max(options.max_pending, T + 1))
-            s = engine.open_session(spec, opts, got.append)
+            s = engine.open_session(spec, opts, got.append, controls=controls)
             s.push_quaternions(inputs[ci].root, inputs[ci].quats)
             s.flush()
             open_.append((si, ci, s, got))

@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import MISSING, dataclass, field, fields, replace
 
 from handprior_runtime.engine import options
+from handprior_runtime.engine.controls import DEFAULT_CONTROL_GUIDANCE, ControlRequest
 from handprior_runtime.engine.options import Sampler, SessionOptions
 
 # The baselines of baselines.py, in table order.
@@ -74,6 +75,21 @@ class EvalSettings:
     captured: str | None = _setting(None, "a folder of BVH clips with captured fingers, any rig: compare the "
                                           "model's hands with them (captured.md, eval/captured.py); --data then "
                                           "only supplies the mean-pose baseline and may be left out")
+    controllability: bool = _setting(False, "also the control adapters (controllability.md): measured fist tightness "
+                                            "per requested level with Spearman, the text match rate against the prior "
+                                            "alone (and --end-to-end), and the prior's metrics with the adapters "
+                                            "loaded and off, and with controls applied")
+    adapters: tuple[str, ...] = _setting((), "control adapter directories for --controllability (default: the "
+                                             "bundled ones, which fit the bundled prior only)")
+    control_windows: int | None = _setting(None, "test bodies per requested level or prompt (--controllability)",
+                                           full=32, quick=8)
+    control_rollout: int = _setting(3, "windows streamed per test body of --controllability (the first continues "
+                                       "the ground-truth history and is not measured when more than 1)")
+    control_guidance: float = _setting(DEFAULT_CONTROL_GUIDANCE, "control guidance of the controlled runs, "
+                                                                 "separate from --guidance (--controllability)")
+    end_to_end: str | None = _setting(None, "a run directory of `handprior train adapter --control text "
+                                            "--end-to-end`: its text match rate joins the table (the paper's "
+                                            "'Ours (end-to-end)' row)")
     plots: bool = _setting(True, "write the PNG plots")
     seed: int = _setting(0, "the first seed; seed + k is sample k of every body")
 
@@ -87,6 +103,9 @@ class EvalSettings:
             if "resolve" in f.metadata and value is not None and (isinstance(value, bool) or value < 1):
                 raise ValueError(f"{f.name} must be an integer >= 1, got {value!r}")
         self.session_options().validate()
+        ControlRequest(guidance=self.control_guidance).checked_guidance()
+        if isinstance(self.control_rollout, bool) or self.control_rollout < 1:
+            raise ValueError(f"control_rollout must be an integer >= 1, got {self.control_rollout!r}")
 
     def resolved(self) -> "EvalSettings":
         """Every ``None`` replaced by its full or ``--quick`` default."""

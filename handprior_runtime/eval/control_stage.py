@@ -1,0 +1,210 @@
+"""``handprior eval --controllability``: the control adapters on the prior under test.
+
+Three measurements, written to ``controllability.json``, ``controllability.md`` and
+``controllability_fist.png`` in the report folder:
+
+1. Attribute controllability (:mod:`controllability`): the fist tightness measured
+   on hands generated at each requested level over the test bodies, at control
+   guidance 1 and ``control_guidance``, with Spearman correlations; finger spread
+   likewise at ``control_guidance``.
+2. Text controllability: how often the generated hands match the prompt's hand
+   behaviour, for the text adapter on the frozen prior against the prior alone and,
+   given ``end_to_end``, against the same architecture trained from scratch with the
+   text control on the same labelled subset (``handprior train adapter --end-to-end``).
+3. The prior's own metrics (FID, jerk, ...; :mod:`scoring`) through the engine's
+   streaming path: with no adapter loaded, with the adapters loaded and every
+   session's control off (the hands must be identical), and with controls applied
+   (FID and jerk against the prior's).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from handprior_runtime.engine.controls import ControlRequest
+from handprior_runtime.eval import controllability as ctl
+from handprior_runtime.eval import report
+from handprior_runtime.eval.scoring import RESULT_COLUMNS, score
+
+# The controlled runs of the quality table: (label, request); guidance is the stage's.
+QUALITY_CONTROLS: tuple[tuple[str, dict], ...] = (
+    ("fist 0.2", {"attributes": {"fist": 0.2}}),
+    ("fist 0.8", {"attributes": {"fist": 0.8}}),
+    ("text: clenches both hands into tight fists", {"text": "clenches both hands into tight fists"}),
+    ("text: waves with the fingers spread open", {"text": "waves with the fingers spread open"}),
+)
+WITHIN = 0.10  # FID and jerk with a control applied: at most 10% worse than the prior's
+
+
+def _engine(loaded, st, adapters):
+    from handprior_runtime.engine.core import Engine, EngineConfig
+
+    return Engine(loaded, EngineConfig(device=st.device, backend="torch", max_wait_ms=0.0, max_batch=256,
+                                       threads=st.threads, max_sessions=512, adapters=adapters))
+
+
+def check(loaded, st) -> None:
+    """Refuse, before any work, a stage without an adapter for this prior (or with one for another)."""
+    from handprior_runtime.engine.control_adapters import load_controls
+
+    served = load_controls(loaded.meta["checksum"], tuple(st.adapters) or None)
+    if not served.adapters:
+        raise ValueError("--controllability: no control adapter fits this prior ("
+                         + "; ".join(f"{k}: {v}" for k, v in served.unavailable.items())
+                         + "); give adapter directories with --adapters")
+
+
+def run_stage(loaded, data_dir: Path, out: Path, st, clips, seeds, opts, ae, gt_emb, log) -> dict:
+    """The stage (see the module docstring); returns its JSON document."""
+    from handprior_runtime.eval.generate import generate
+    from handprior_runtime.model.checkpoint import load_checkpoint
+    from handprior_runtime.model import adapters as ad
+
+    check(loaded, st)
+    engine = _engine(loaded, st, tuple(st.adapters) or None)
+    served = engine.controls
+    doc: dict = {"adapters": served.files, "control_guidance": st.control_guidance, "windows": st.control_windows}
+
+    # 1. attributes
+    la = served.adapters.get("attribute")
+    if la is not None:
+        scales = sorted({1.0, float(st.control_guidance)})
+        fist = [ctl.attribute_controllability(loaded.model, la, data_dir, "fist", num_windows=st.control_windows,
+                                              opts=opts, control_scale=s, seed=st.seed, rollout=st.control_rollout)
+                for s in scales]
+        spread = ctl.attribute_controllability(loaded.model, la, data_dir, "spread", num_windows=st.control_windows,
+                                               opts=opts, control_scale=st.control_guidance, seed=st.seed,
+                                               rollout=st.control_rollout)
+        doc["attribute"] = [r.to_dict() for r in fist + [spread]]
+        if st.plots:
+            ctl.plot_attribute_controllability(fist, out / "controllability_fist.png")
+        log("attribute: fist Spearman (levels) " + ", ".join(f"{r.spearman_levels:.2f} at cs {s:g}"
+                                                              for r, s in zip(fist, scales)))
+
+    # 2. text
+    lt = served.adapters.get("text") if served.available("text") else None
+    if lt is not None:
+        text = ctl.text_controllability(loaded.model, lt, data_dir, num_windows=st.control_windows, opts=opts,
+                                        control_scale=st.control_guidance, seed=st.seed, rollout=st.control_rollout)
+        doc["text"] = text.to_dict()
+        if st.end_to_end:
+            e2e_prior = load_checkpoint(Path(st.end_to_end) / "prior")
+            e2e_adapter = ad.load_adapter(Path(st.end_to_end) / "adapter", e2e_prior.meta["checksum"])
+            e2e = ctl.text_controllability(e2e_prior.model, e2e_adapter, data_dir, num_windows=st.control_windows,
+                                           opts=opts, control_scale=st.control_guidance, seed=st.seed,
+                                           rollout=st.control_rollout)
+            doc["text_end_to_end"] = dict(e2e.to_dict(), run=str(st.end_to_end), step=e2e_adapter.meta.get("step"))
+        log(f"text: match rate {text.adapter_match_rate:.2f} (prior alone {text.prior_match_rate:.2f})")
+
+    # 3. the prior's metrics with the adapters
+    rows: dict[str, dict] = {}
+    frames = sum(c.num_frames for c in clips) * len(seeds)
+
+    def run(label: str, eng, controls=None) -> list:
+        preds, wall = generate(eng, clips, seeds, opts, controls=controls)
+        rows[label] = {**score(preds, clips, ae, gt_emb), "fps": frames / wall}
+        log(f"quality, {label}: FID {rows[label]['fid']:.3f}, jerk {rows[label]['jerk']:.4f}")
+        return preds
+
+    bare = run("prior, no adapter loaded", _engine(loaded, st, ()))
+    off = run("prior, adapters loaded, control off", engine)
+    doc["off_max_abs_difference"] = float(max(np.abs(a - b).max() for sa, sb in zip(bare, off) for a, b in zip(sa, sb)))
+    for label, fields in QUALITY_CONTROLS:
+        if "text" in fields and lt is None or "attributes" in fields and la is None:
+            continue
+        run(f"control {label}", engine, ControlRequest(guidance=st.control_guidance, **fields))
+    base = rows["prior, no adapter loaded"]
+    for m in rows.values():
+        for k in ("fid", "jerk"):
+            m[f"{k}_vs_prior"] = m[k] / base[k] if base[k] else float("nan")
+        m["within_10pct"] = bool(m["fid_vs_prior"] <= 1 + WITHIN and m["jerk_vs_prior"] <= 1 + WITHIN)
+    doc["quality"] = rows
+    (out / "controllability.md").write_text(controllability_md(doc))
+    report.write_json(out / "controllability.json", doc)
+    return doc
+
+
+def _f(v, pattern: str = "{:.2f}") -> str:
+    return report.fmt(v, pattern)
+
+
+def controllability_md(doc: dict) -> str:
+    """controllability.md: the three tables, with what they measure."""
+    lines = ["# Control adapters: controllability and the prior's quality with them", ""]
+    attrs = doc.get("attribute", [])
+    if attrs:
+        fist = [r for r in attrs if r["attribute"] == "fist"]
+        lines += [
+            "## Attribute control (fist tightness)",
+            "",
+            f"Measured fist tightness (calibrated to [0, 1] by the adapter's own calibration; data/attributes.py) of "
+            f"hands generated over {fist[0]['windows']} test bodies, each streamed for "
+            f"{fist[0]['settings'].get('rollout')} windows (the first after the ground-truth history is not "
+            "measured), mean ± std per requested level; the prior alone on the same bodies and noise for reference.",
+            "",
+            "| requested level | " + " | ".join(f"measured, control guidance {r['settings']['control_scale']:g}"
+                                               for r in fist) + " |",
+            "|---:|" + "---:|" * len(fist),
+        ]
+        for i, level in enumerate(fist[0]["levels"]):
+            lines.append(f"| {level:g} | " + " | ".join(f"{r['measured_mean'][i]:.2f} ± {r['measured_std'][i]:.2f}"
+                                                      for r in fist) + " |")
+        lines += [
+            "| prior alone | " + " | ".join(f"{r['prior_mean']:.2f}" for r in fist) + " |",
+            "| Spearman, level means | " + " | ".join(_f(r["spearman_levels"]) for r in fist) + " |",
+            "| Spearman, every sample | " + " | ".join(_f(r["spearman_samples"]) for r in fist) + " |",
+            "",
+        ]
+        for r in attrs:
+            if r["attribute"] != "fist":
+                lines += [f"Finger spread at control guidance {r['settings']['control_scale']:g}: measured "
+                          + ", ".join(f"{m:.2f}" for m in r["measured_mean"]) + " for requested "
+                          + ", ".join(f"{v:g}" for v in r["levels"]) + f" (prior alone {r['prior_mean']:.2f}); "
+                          f"Spearman {_f(r['spearman_levels'])} (level means), {_f(r['spearman_samples'])} (samples).",
+                          ""]
+    text = doc.get("text")
+    if text:
+        lines += [
+            "## Text control",
+            "",
+            f"How often the generated hands match the prompt's hand behaviour over {text['windows']} test bodies: "
+            "a prompt names clenched or open hands, and the measured fist tightness (calibrated on the test split's "
+            "own hands) must lie on that side of 0.5. Control guidance "
+            f"{text['settings']['control_scale']:g}; the same bodies and noise for every row.",
+            "",
+            "| Method | match rate | " + " | ".join(f"'{p}'" for p in text["prompts"]) + " |",
+            "|---|---:|" + "---:|" * len(text["prompts"]),
+            "| Prior alone (no control) | " + f"{text['prior_match_rate']:.2f} | "
+            + " | ".join(f"{v['prior_match']:.2f}" for v in text["prompts"].values()) + " |",
+            "| **Ours (text adapter on the frozen prior)** | " + f"{text['adapter_match_rate']:.2f} | "
+            + " | ".join(f"{v['adapter_match']:.2f}" for v in text["prompts"].values()) + " |",
+        ]
+        e2e = doc.get("text_end_to_end")
+        if e2e:
+            lines.append(f"| Ours (end-to-end: from scratch on the same subset, {e2e.get('step')} steps) | "
+                         f"{e2e['adapter_match_rate']:.2f} | "
+                         + " | ".join(f"{v['adapter_match']:.2f}" for v in e2e["prompts"].values()) + " |")
+        lines.append("")
+    q = doc.get("quality", {})
+    if q:
+        cols = [c for c in RESULT_COLUMNS if c[0] != "diversity"] + [("diversity", "Diversity ↑", "{:.3f}")]
+        lines += [
+            "## The prior's quality with the adapters",
+            "",
+            "The prior's evaluation (the test clips and seeds of results.md) through the engine's streaming path, "
+            f"control guidance {doc['control_guidance']:g}. The adapters loaded with every control off give the same "
+            f"hands as no adapter at all (largest difference {doc['off_max_abs_difference']:.1e}); with a control "
+            f"applied FID and jerk should stay within {100 * WITHIN:.0f}% of the prior's.",
+            "",
+            "| Run | " + " | ".join(c[1] for c in cols) + " | FID / prior | jerk / prior | within 10% |",
+            "|---|" + "---:|" * (len(cols) + 2) + "---|",
+        ]
+        for label, m in q.items():
+            lines.append(f"| {label} | " + " | ".join(report.fmt(m.get(k), f) for k, _, f in cols)
+                         + f" | {_f(m['fid_vs_prior'])} | {_f(m['jerk_vs_prior'])} | "
+                         + ("yes" if m["within_10pct"] else "**no**") + " |")
+        lines.append("")
+    return "\n".join(lines)
+

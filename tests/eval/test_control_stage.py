@@ -1,0 +1,110 @@
+"""`handprior eval --controllability` on real (tiny) data, a briefly trained prior and
+adapters for it: the tables, the plot, the end-to-end row, and the adapters loaded
+with every control off giving exactly the prior's hands."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from handprior_runtime.cli import build_parser
+from handprior_runtime.data import attributes as attr
+from handprior_runtime.model import adapters as ad
+from handprior_runtime.model import text_encoder
+from handprior_runtime.model.adapter_training import AdapterTrainConfig, train_adapter
+from handprior_runtime.model.checkpoint import load_checkpoint
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+KINDS = ("attribute", "text") if text_encoder.available() else ("attribute",)
+
+
+@pytest.fixture(scope="module")
+def adapters(trained_tiny, tmp_path_factory):
+    """Adapters for the trained tiny prior with open gates (untrained: only the plumbing is under test)."""
+    loaded = load_checkpoint(trained_tiny)
+    out = tmp_path_factory.mktemp("adapters")
+    dirs = []
+    for kind in KINDS:
+        torch.manual_seed(1)
+        a = ad.ControlAdapter(ad.AdapterConfig.for_prior(kind, loaded.config)).eval()
+        with torch.no_grad():
+            a.gamma.fill_(0.5)
+        cal = {n: attr.AttributeCalibration(n, 0.0, 0.5) for n in attr.ATTRIBUTES} if kind == "attribute" else None
+        dirs.append(str(ad.save_adapter(out / kind, a, loaded.meta["checksum"], cal)))
+    return dirs
+
+
+@pytest.fixture(scope="module")
+def e2e_run(trained_tiny, built_data, tmp_path_factory):
+    if "text" not in KINDS:
+        return None
+    out = tmp_path_factory.mktemp("e2e") / "run"
+    cfg = AdapterTrainConfig(steps=4, batch_size=4, fraction=1.0, clusters=2, log_every=2, ckpt_every=4,
+                             end_to_end=True)
+    train_adapter(trained_tiny, built_data, "text", out, cfg, progress=False)
+    return str(out)
+
+
+@pytest.fixture(scope="module")
+def stage_run(trained_tiny, built_data, adapters, e2e_run, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ctlrun") / "eval"
+    flags = ["eval", "--model", str(trained_tiny), "--data", str(built_data), "--out", str(out), "--quick",
+             "--baselines", "none", "--seeds", "2", "--max-frames", "60", "--steps", "2", "--ae-steps", "15",
+             "--device", "cpu", "--controllability", "--control-windows", "3", "--control-rollout", "1", "--adapters", ",".join(adapters)]
+    if e2e_run:
+        flags += ["--end-to-end", e2e_run]
+    args = build_parser().parse_args(flags)
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        rc = args.func(args)
+    return rc, out, printed.getvalue()
+
+
+def test_the_stage_writes_its_tables_and_plot(stage_run):
+    rc, out, printed = stage_run
+    assert rc == 0 and "# Control adapters" in printed
+    doc = json.loads((out / "controllability.json").read_text())
+    assert doc == json.loads((out / "metrics.json").read_text())["controllability"]
+    fist = [r for r in doc["attribute"] if r["attribute"] == "fist"]
+    assert [r["settings"]["control_scale"] for r in fist] == [1.0, 2.0]  # 1 and the default control guidance
+    assert all(len(r["measured_mean"]) == 5 and r["windows"] == 3 for r in fist)
+    assert (out / "controllability_fist.png").stat().st_size > 1000
+    md = (out / "controllability.md").read_text()
+    assert "| Spearman, level means |" in md and "| prior alone |" in md
+    if "text" in KINDS:
+        assert "| **Ours (text adapter on the frozen prior)** |" in md and "| Ours (end-to-end" in md
+        assert 0.0 <= doc["text_end_to_end"]["adapter_match_rate"] <= 1.0 and doc["text_end_to_end"]["step"] == 4
+
+
+def test_adapters_loaded_and_off_are_the_prior_and_controls_are_scored(stage_run):
+    _, out, _ = stage_run
+    doc = json.loads((out / "controllability.json").read_text())
+    q = doc["quality"]
+    assert doc["off_max_abs_difference"] == 0.0
+    bare, off = q["prior, no adapter loaded"], q["prior, adapters loaded, control off"]
+    for k in ("fid", "jerk", "mpjpe_cm", "root_err_deg", "diversity"):
+        assert off[k] == bare[k], k
+    assert off["fid_vs_prior"] == 1.0 and off["within_10pct"]
+    controlled = [k for k in q if k.startswith("control ")]
+    assert "control fist 0.8" in controlled and len(controlled) == 2 * len(KINDS)
+    for k in controlled:
+        assert np.isfinite(q[k]["fid"]) and np.isfinite(q[k]["jerk_vs_prior"])
+    assert q["control fist 0.8"]["fid"] != bare["fid"]  # the gates are open: a control changes the hands
+
+
+def test_no_fitting_adapter_is_a_clear_error(trained_tiny, built_data, tmp_path):
+    from handprior_runtime.eval.evaluate import run_eval
+    from handprior_runtime.eval.settings import EvalSettings
+
+    st = EvalSettings(quick=True, baselines=(), seeds=1, max_frames=60, steps=1, ae_steps=5, device="cpu",
+                      controllability=True, plots=False)
+    with pytest.raises(ValueError, match="no control adapter fits this prior"):
+        run_eval(trained_tiny, built_data, tmp_path / "e", st)
+    with pytest.raises(Exception, match="control guidance"):
+        replace(st, control_guidance=-1.0)
