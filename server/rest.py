@@ -384,7 +384,8 @@ async def _complete_json(request: Request, body: bytes, engine, settings, m, lan
         return error_response(413, "clip_too_long", f"the clip has {T} frames; at most "
                                                     f"{settings.max_clip_frames} are accepted")
     try:
-        msg = P.FramesMsg(type="frames", root=req.root, rotations=req.rotations, channels=req.channels)
+        # Validated already (the same array types): constructed, not copied again.
+        msg = P.FramesMsg.model_construct(type="frames", root=req.root, rotations=req.rotations, channels=req.channels)
         form, arrays = P.frames_from_message(msg, 0, 0)
         # The whole clip is pushed at once: it must fit under the pending limit.
         options = clip_options(req.options, fps=req.fps, max_pending=max(DEFAULTS.max_pending, T))

@@ -363,9 +363,11 @@ class StreamSession:
     # --- resampling to the model rate ---------------------------------------
 
     def _make_model_frames(self) -> None:
-        """Template poses and body features of every model frame the input allows."""
+        """Template poses and body features of the model frames the next window can
+        see (at most L past the last with hands): a whole clip pushed at once is
+        converted window by window, so its memory stays that of one window."""
         tl = self.timeline
-        ks = np.arange(tl.made, tl.makeable())
+        ks = np.arange(tl.made, min(tl.makeable(), tl.done + WINDOW_FRAMES))
         if len(ks) == 0:
             return
         R, P = interpolate(tl.input_time(ks), tl.received, self._input["rot"], self._input["pos"],
