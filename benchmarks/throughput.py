@@ -1,12 +1,19 @@
 """Throughput of the inference engine, measured in one run on one machine.
 
     python benchmarks/throughput.py [--quick] [--json FILE] [--model DIR] [--steps 8]
+    python benchmarks/throughput.py --controls [--quick] [--json FILE]
 
 Reports generated hand frames per second for one stream and in aggregate for
 1, 4, 16 and 64 concurrent sessions (commit 45 and 15), per-window latency
 p50/p99, the denoiser's FLOPs per generated frame and the fraction of this
 machine's matrix-multiply peak it reaches (the peak measured in the same run),
 for the torch and ONNX Runtime backends. Real model, real BVH bodies.
+
+``--controls``: the cost of the control adapters instead (torch backend, the
+bundled adapters): aggregate frames per second with every session controlled
+(attribute, text, and attribute with its control guidance equal to the body
+guidance, which needs no body-only branch) against no session controlled, for
+1, 4 and 16 sessions at commit 15 and 45.
 """
 
 from __future__ import annotations
@@ -54,10 +61,11 @@ def _clip():
     return data, path.read_text().split("MOTION")[0]
 
 
-def run_case(engine: Engine, body, hierarchy: str, sessions: int, commit: int, steps: int, frames: int) -> dict:
+def run_case(engine: Engine, body, hierarchy: str, sessions: int, commit: int, steps: int, frames: int,
+             controls=None) -> dict:
     """``sessions`` streams each pushing ``frames`` frames in chunks of ``commit``
-    (as a live source would), all served by one engine; wall time until every
-    frame is answered."""
+    (as a live source would), all served by one engine, each with ``controls``
+    (None: none); wall time until every frame is answered."""
     got = [0] * sessions
     opened = []
     for k in range(sessions):
@@ -65,7 +73,8 @@ def run_case(engine: Engine, body, hierarchy: str, sessions: int, commit: int, s
             got[k] += len(f.rotations)
 
         opened.append(engine.open_session(RigSpec(preset="bandai", hierarchy=hierarchy),
-                                          SessionOptions(commit=commit, steps=steps, seed=k, max_pending=10**6), cb))
+                                          SessionOptions(commit=commit, steps=steps, seed=k, max_pending=10**6), cb,
+                                          controls=controls))
     engine.stats()  # reset counters
     motion = body.motion
     t0 = time.perf_counter()
@@ -130,6 +139,82 @@ def denoiser_rate(engine: Engine, batch: int, seconds: float = 1.0) -> float:
     return n / (time.perf_counter() - t0)
 
 
+def controlled_denoiser_ms(engine: Engine, batch: int, controls, repeats: int = 7) -> float:
+    """Best-of time (ms) of one engine step's denoiser work for ``batch`` windows that all have
+    ``controls`` (None: none): the call the runner makes, rows and hooks included."""
+    from handprior_runtime.engine import control_batch, samplers
+
+    cfg = engine.loaded.config
+    body = np.zeros((batch, cfg.window_frames, cfg.num_body_joints, cfg.body_feat_dim), np.float32)
+    hist = np.zeros((batch, cfg.history_frames, 32, 6), np.float32)
+    c = engine.backend.encode(body, hist, np.ones(batch, bool))
+    g = torch.full((batch,), SessionOptions().guidance)
+    plan = control_batch.plan(engine.backend, [controls] * batch, g.tolist())
+    rows = [(c, k) for k in range(batch)] + ([] if plan is None else [(c, k) for k in plan.body_rows])
+    cond = engine.backend.batch(rows, nulls=batch)
+    x = torch.randn(batch, cfg.window_frames, cfg.hand_dim)
+    t = torch.full((batch,), 10, dtype=torch.long)
+
+    def step():
+        if plan is None:
+            return samplers.combine_guidance(engine.backend.denoise(torch.cat([x, x]), torch.cat([t, t]), cond), g)
+        return plan.denoise(engine.backend, x, t, cond, g)
+
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        step()
+        best = min(best, time.perf_counter() - t0)
+    return 1000 * best
+
+
+def controls_cost(model: str, steps: int, quick: bool) -> dict:
+    """The adapters' cost (see the module docstring). On a shared CPU each case is run
+    ``rounds`` times, interleaved with the others, and the best round is kept."""
+    from handprior_runtime.engine.controls import ControlRequest
+
+    body, hierarchy = _clip()
+    engine = Engine(load_checkpoint(model), EngineConfig(backend="torch", device="cpu", max_wait_ms=0.0))
+    served = engine.model_info["controls"]
+    kinds = {"none": None}
+    if served["attribute"]["available"]:
+        kinds["attribute"] = engine.resolve_controls(ControlRequest({"fist": 0.8}))
+        kinds["attribute, control guidance = body guidance"] = engine.resolve_controls(
+            ControlRequest({"fist": 0.8}, guidance=SessionOptions().guidance))
+    if served["text"]["available"]:
+        kinds["text"] = engine.resolve_controls(ControlRequest(text="waving with an open hand"))
+    if len(kinds) == 1:
+        raise SystemExit(f"no control is served for {model}: {served}")
+    counts, frames, rounds = ([1, 4, 16], 180, 2) if quick else ([1, 4, 16], 450, 3)
+    one_stream(engine, body, hierarchy, steps, 90)  # warm up
+    best: dict[tuple, dict] = {}
+    for _ in range(rounds):
+        for commit in (15, 45):
+            for n in counts:
+                for kind, controls in kinds.items():
+                    r = dict(run_case(engine, body, hierarchy, n, commit, steps, frames, controls), controls=kind)
+                    key = (commit, n, kind)
+                    if key not in best or r["fps_aggregate"] > best[key]["fps_aggregate"]:
+                        best[key] = r
+    cases = list(best.values())
+    for c in cases:
+        c["cost_vs_none"] = round(best[(c["commit"], c["sessions"], "none")]["fps_aggregate"] / c["fps_aggregate"], 3)
+    denoiser = [{"windows": b, "controls": kind, "ms": round(controlled_denoiser_ms(engine, b, controls), 2)}
+                for b in (1, 16, 64) for kind, controls in kinds.items()]
+    for d in denoiser:
+        d["cost_vs_none"] = round(d["ms"] / next(e["ms"] for e in denoiser
+                                                 if e["windows"] == d["windows"] and e["controls"] == "none"), 3)
+    print(f"\ncontrols (torch, {steps} steps, control guidance {served['guidance']['default']:g}, body guidance "
+          f"{SessionOptions().guidance:g}); cost = time per frame against no controls; best of {rounds} rounds")
+    print(f"{'commit':>6} {'sessions':>8} {'controls':<46} {'agg fps':>9} {'cost':>6}")
+    for c in cases:
+        print(f"{c['commit']:>6} {c['sessions']:>8} {c['controls']:<46} {c['fps_aggregate']:>9} {c['cost_vs_none']:>6}")
+    print(f"\n{'windows':>7} {'controls':<46} {'step ms':>8} {'cost':>6}   (one denoiser step, best of 7)")
+    for d in denoiser:
+        print(f"{d['windows']:>7} {d['controls']:<46} {d['ms']:>8} {d['cost_vs_none']:>6}")
+    return {"controls": served, "rounds": rounds, "cases": cases, "denoiser_step": denoiser}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", default=str(BUNDLED_MODEL))
@@ -137,9 +222,18 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer frames and session counts (about a minute)")
     ap.add_argument("--backends", default="torch,onnx")
     ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--controls", action="store_true", help="measure the control adapters' cost instead")
+    ap.add_argument("--threads", type=int, default=None, help="CPU threads (default: cores)")
     args = ap.parse_args(argv)
 
-    threads = set_cpu_threads()
+    threads = set_cpu_threads(args.threads)
+    if args.controls:
+        results = {"machine": {"cpu": platform.processor() or platform.machine(), "threads": threads,
+                               "torch": torch.__version__}, **controls_cost(args.model, args.steps, args.quick)}
+        if args.json:
+            Path(args.json).write_text(json.dumps(results, indent=2))
+            print(f"\nwrote {args.json}")
+        return 0
     body, hierarchy = _clip()
     loaded = load_checkpoint(args.model)
     cfg = loaded.config

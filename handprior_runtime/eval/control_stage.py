@@ -5,8 +5,9 @@ Three measurements, written to ``controllability.json``, ``controllability.md`` 
 
 1. Attribute controllability (:mod:`controllability`): the fist tightness measured
    on hands generated at each requested level over the test bodies, at control
-   guidance 1 and ``control_guidance``, with Spearman correlations; finger spread
-   likewise at ``control_guidance``.
+   guidance 1, the body guidance (where the body-only branch is not needed) and
+   ``control_guidance``, with Spearman correlations; finger spread likewise at
+   ``control_guidance``.
 2. Text controllability: how often the generated hands match the prompt's hand
    behaviour, for the text adapter on the frozen prior against the prior alone and,
    given ``end_to_end``, against the same architecture trained from scratch with the
@@ -70,7 +71,7 @@ def run_stage(loaded, data_dir: Path, out: Path, st, clips, seeds, opts, ae, gt_
     # 1. attributes
     la = served.adapters.get("attribute")
     if la is not None:
-        scales = sorted({1.0, float(st.control_guidance)})
+        scales = sorted({1.0, float(opts.guidance), float(st.control_guidance)})  # 1, the body's, the chosen
         fist = [ctl.attribute_controllability(loaded.model, la, data_dir, "fist", num_windows=st.control_windows,
                                               opts=opts, control_scale=s, seed=st.seed, rollout=st.control_rollout)
                 for s in scales]

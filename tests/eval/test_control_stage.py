@@ -72,7 +72,7 @@ def test_the_stage_writes_its_tables_and_plot(stage_run):
     doc = json.loads((out / "controllability.json").read_text())
     assert doc == json.loads((out / "metrics.json").read_text())["controllability"]
     fist = [r for r in doc["attribute"] if r["attribute"] == "fist"]
-    assert [r["settings"]["control_scale"] for r in fist] == [1.0, 2.0]  # 1 and the default control guidance
+    assert [r["settings"]["control_scale"] for r in fist] == [1.0, 1.5, 2.0]  # 1, the body's, the default
     assert all(len(r["measured_mean"]) == 5 and r["windows"] == 3 for r in fist)
     assert (out / "controllability_fist.png").stat().st_size > 1000
     md = (out / "controllability.md").read_text()
