@@ -38,9 +38,11 @@ from handprior_runtime.engine.controls import (
     control_unavailable,
 )
 from handprior_runtime.model import adapters as ad
+from handprior_runtime.model.adapter_training import AdapterTrainConfig
 
 BUNDLED_ADAPTERS = Path(__file__).parents[1] / "assets" / "default_adapters"
 BUNDLED_PRIOR = Path(__file__).parents[1] / "assets" / "default_model"
+BUNDLED_PRIOR_ARG = "handprior_runtime/assets/default_model"  # as the retrain command names it (from the checkout)
 
 # What each attribute's level means (for hello and /v1/models).
 ATTRIBUTE_DOCS = {
@@ -49,11 +51,17 @@ ATTRIBUTE_DOCS = {
 }
 
 
-def retrain_command(kind: str, prior_dir: str | Path = "handprior_runtime/assets/default_model",
-                    data_dir: str = "DATA") -> str:
-    """The one command that retrains (and re-bundles) the default ``kind`` adapter."""
-    return (f"handprior train adapter --prior {prior_dir} --data {data_dir} --control {kind} "
-            f"--out runs/adapter-{kind} && cp runs/adapter-{kind}/adapter/* "
+def retrain_command(kind: str, train: dict | None = None, data_dir: str = "DATA") -> str:
+    """The one command that retrains the default ``kind`` adapter on the bundled prior and
+    re-bundles it; ``train``: the AdapterTrainConfig fields the stale one was trained with
+    (its adapter.json meta), so the new one is trained the same way."""
+    from dataclasses import asdict
+
+    defaults = asdict(AdapterTrainConfig())
+    flags = "".join(f" --{k.replace('_', '-')} {v}" for k, v in (train or {}).items()
+                    if k in defaults and v != defaults[k] and not isinstance(v, bool))
+    return (f"handprior train adapter --prior {BUNDLED_PRIOR_ARG} --data {data_dir} --control {kind}{flags} "
+            f"--out runs/adapter-{kind} --overwrite && cp runs/adapter-{kind}/adapter/adapter.* "
             f"handprior_runtime/assets/default_adapters/{kind}/")
 
 
@@ -165,11 +173,11 @@ def load_controls(prior_sha256: str, adapters: Sequence[str | Path] | None = Non
         fits = [d for d in dirs if docs[d].get("prior_sha256") == prior_sha256]
         stale = [d for d in dirs if d not in fits]
         if stale and prior_sha256 == _bundled_prior_sha():
-            kinds = [docs[d]["config"]["kind"] for d in stale]
             raise ad.AdapterPriorMismatch(
                 f"the bundled control adapters {', '.join(map(str, stale))} were trained on another prior "
                 f"(weights sha256 {docs[stale[0]].get('prior_sha256')}) than the bundled prior ({prior_sha256}); "
-                "retrain them on it: " + "; ".join(retrain_command(k) for k in kinds))
+                "retrain them on it: " + "; ".join(
+                    retrain_command(docs[d]["config"]["kind"], docs[d].get("meta", {}).get("train")) for d in stale))
         dirs = fits
         if stale and not fits:
             reason = ("the bundled adapters belong to the bundled prior, not to this one; train adapters for it "

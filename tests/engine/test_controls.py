@@ -205,3 +205,33 @@ def test_controlled_sessions_on_cuda_match_the_cpu(tiny_checkpoint, adapter_dirs
         outs.append(np.stack(_stream(eng, rig, clip, [(1, eng.resolve_controls(ControlRequest({"fist": 0.9}))),
                                                       (2, None)])))
     np.testing.assert_allclose(outs[1], outs[0], atol=1e-3)
+
+
+def test_stale_bundled_adapters_on_the_bundled_prior_are_refused_with_the_retrain_commands(tmp_path, monkeypatch):
+    """The prior was replaced and the bundled adapters were not retrained: the engine refuses
+    to start, naming the command that retrains and re-bundles each, trained as it was."""
+    import json
+    import shutil
+
+    from handprior_runtime.engine import control_adapters as ca
+    from handprior_runtime.model.checkpoint import read_checkpoint_config
+
+    for d in ca.bundled_adapter_dirs():
+        shutil.copytree(d, tmp_path / d.name)
+        doc = json.loads((tmp_path / d.name / ad.CONFIG_FILE).read_text())
+        doc["prior_sha256"] = "0" * 64  # trained on an earlier prior
+        (tmp_path / d.name / ad.CONFIG_FILE).write_text(json.dumps(doc))
+    monkeypatch.setattr(ca, "BUNDLED_ADAPTERS", tmp_path)
+    bundled_sha = read_checkpoint_config(ca.BUNDLED_PRIOR)["sha256"]
+    with pytest.raises(ad.AdapterPriorMismatch) as err:
+        load_controls(bundled_sha)
+    msg = str(err.value)
+    assert "trained on another prior" in msg and f"than the bundled prior ({bundled_sha})" in msg
+    for d in ca.bundled_adapter_dirs():
+        kind = d.name
+        train = json.loads((d / ad.CONFIG_FILE).read_text())["meta"]["train"]
+        command = ca.retrain_command(kind, train)
+        assert command in msg and f"default_adapters/{kind}/" in command
+        for k, v in train.items():  # its own recipe, where it differs from the defaults
+            if v != getattr(ca.AdapterTrainConfig(), k, v) and not isinstance(v, bool):
+                assert f"--{k.replace('_', '-')} {v}" in command
