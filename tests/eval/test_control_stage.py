@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from handprior_runtime.cli import build_parser
+from handprior_runtime.cli import main
 from handprior_runtime.data import attributes as attr
 from handprior_runtime.model import adapters as ad
 from handprior_runtime.model import text_encoder
@@ -59,10 +59,8 @@ def stage_run(trained_tiny, built_data, adapters, e2e_run, tmp_path_factory):
              "--device", "cpu", "--controllability", "--control-windows", "3", "--control-rollout", "1", "--adapters", ",".join(adapters)]
     if e2e_run:
         flags += ["--end-to-end", e2e_run]
-    args = build_parser().parse_args(flags)
-    printed = io.StringIO()
-    with contextlib.redirect_stdout(printed):
-        rc = args.func(args)
+    with contextlib.redirect_stdout(io.StringIO()) as printed:  # `handprior eval` itself, flags and all
+        rc = main(flags)
     return rc, out, printed.getvalue()
 
 
