@@ -357,6 +357,11 @@ class StreamSession:
         """Drop whatever is pending and leave the engine (closing twice is harmless)."""
         with self._lock:
             self.state = SessionState.CLOSED
+            # Nothing reads the frame buffers once closed: freed now, not when the
+            # last reference (a callback, a window in flight) lets go of the session.
+            self._input.clear()
+            self._model.clear()
+            self._history = None
         if self._on_close is not None:
             self._on_close(self.id)
 

@@ -102,6 +102,10 @@ class FrameRows:
     def span(self, name: str, start: int, stop: int) -> np.ndarray:
         return self._arrays[name][start - self.base : stop - self.base]
 
+    def clear(self) -> None:
+        """Forget every row (the frame numbering stays)."""
+        self._arrays = {k: v[:0].copy() for k, v in self._arrays.items()}
+
     def drop_before(self, frame: int, chunk: int = 256) -> None:
         """Forget the rows before ``frame``, once more than ``chunk`` of them piled up."""
         cut = frame - self.base
