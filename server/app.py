@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import logging
 from typing import Any, Callable
 
@@ -23,7 +24,7 @@ from starlette.staticfiles import StaticFiles
 
 from handprior_runtime import __version__
 
-from . import rest, stream, viewer
+from . import memory, rest, stream, viewer
 from .deps import require_api_key
 from .metrics import Metrics
 from .settings import Settings
@@ -151,10 +152,12 @@ def _slug(status: int) -> str:
             415: "unsupported_media_type", 422: "invalid_request", 503: "not_ready"}.get(status, f"http_{status}")
 
 
-async def _poll_metrics(app: FastAPI, period: float = 1.0) -> None:
-    while True:
+async def _poll_metrics(app: FastAPI, period: float = 1.0, release_every: int = 5) -> None:
+    for n in itertools.count(1):
         await asyncio.sleep(period)
         try:
             app.state.metrics.poll(app.state.engine)
         except Exception:  # metrics must never take the server down
             log.exception("polling engine stats")
+        if n % release_every == 0:
+            memory.release()  # what bursts of work freed goes back to the system
