@@ -24,6 +24,12 @@ import httpx
 import msgpack
 import numpy as np
 import pytest
+from websockets.client import ClientProtocol
+from websockets.frames import Opcode
+from websockets.protocol import State
+from websockets.uri import parse_uri
+
+from handprior_runtime.core.bvh import BvhData, BvhJoint, format_bvh
 
 REPO = Path(__file__).resolve().parents[2]
 CLIENT_DIR = REPO / "clients" / "python"
@@ -210,3 +216,73 @@ def metric(server: LiveServer, name: str, **labels: str) -> float:
             if sample.name == name and all(sample.labels.get(k) == v for k, v in labels.items()):
                 return float(sample.value)
     return 0.0
+
+
+class RawWebsocket:
+    """A websocket client on a plain socket (websockets' sans-I/O protocol), so the
+    test decides exactly when it reads: real client libraries read in the background."""
+
+    def __init__(self, url: str) -> None:
+        uri = parse_uri(url)
+        self.sock = socket.create_connection((uri.host, uri.port), timeout=10)
+        self.proto = ClientProtocol(uri, max_size=None)
+        self.proto.send_request(self.proto.connect())
+        self._flush()
+        while self.proto.state is State.CONNECTING:
+            self.proto.receive_data(self.sock.recv(65536))
+        assert self.proto.state is State.OPEN, self.proto.handshake_exc
+        self.proto.events_received()  # the handshake response
+
+    def _flush(self) -> None:
+        self.sock.sendall(b"".join(self.proto.data_to_send()))
+
+    def send(self, msg: dict, timeout: float | None = None) -> bool:
+        """False if the socket would not take it within ``timeout`` (the peer stopped reading)."""
+        self.proto.send_binary(pack(msg))
+        self.sock.settimeout(timeout)
+        try:
+            self._flush()
+            return True
+        except (socket.timeout, OSError):
+            return False
+        finally:
+            self.sock.settimeout(None)
+
+    def read_until_closed(self, timeout: float = 20.0) -> tuple[list[dict], int | None]:
+        """Messages until the close frame (its code), EOF or a reset (None)."""
+        msgs: list[dict] = []
+        self.sock.settimeout(timeout)
+        while True:
+            try:
+                data = self.sock.recv(1 << 20)
+            except (ConnectionResetError, socket.timeout):
+                return msgs, None
+            if not data:
+                return msgs, None
+            self.proto.receive_data(data)
+            for frame in self.proto.events_received():
+                if frame.opcode is Opcode.CLOSE:
+                    return msgs, self.proto.close_rcvd.code if self.proto.close_rcvd else None
+                if frame.opcode is Opcode.BINARY:
+                    msgs.append(msgpack.unpackb(frame.data))
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def rig_with_extra_joints(rig: BvhData, extra: int) -> str:
+    """``rig``'s HIERARCHY text with ``extra`` more joints under its root."""
+    joints = list(rig.joints) + [BvhJoint(f"extra_{k}", 0, np.array([0.0, 0.01, 0.0]),
+                                          ("Zrotation", "Xrotation", "Yrotation"), np.zeros(3)) for k in range(extra)]
+    return format_bvh(BvhData(joints, rig.frame_time, np.zeros((0, sum(len(j.channels) for j in joints)))))
+
+
+def flood_pings(ws: RawWebsocket, hierarchy: str, size: int = 100_000, limit: int = 2000) -> int:
+    """Open a session, then ask for big pongs without reading them; the pings sent
+    before the socket stopped taking more (at most ``limit``)."""
+    ws.send(open_msg("unread", hierarchy))
+    big = "x" * size
+    for k in range(limit):
+        if not ws.send({"type": "ping", "id": big}, timeout=2.0):
+            return k
+    return limit

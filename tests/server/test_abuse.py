@@ -14,21 +14,29 @@ import socket
 import time
 
 import httpx
-import msgpack
 import numpy as np
 import pytest
 import torch
 import websockets
-from websockets.client import ClientProtocol
-from websockets.frames import Opcode
-from websockets.protocol import State
-from websockets.uri import parse_uri
 
-from handprior_runtime.core.bvh import BvhData, BvhJoint, format_bvh
+from handprior_runtime.core.bvh import BvhData, format_bvh
 from handprior_runtime.core.example_rigs import mixamo_rig
 from handprior_runtime.model.checkpoint import load_checkpoint, save_checkpoint
 
-from .helpers import check_hands, identity_frames, metric, open_msg, pack, recv, run, start_server, until
+from .helpers import (
+    RawWebsocket,
+    flood_pings,
+    rig_with_extra_joints,
+    check_hands,
+    identity_frames,
+    metric,
+    open_msg,
+    pack,
+    recv,
+    run,
+    start_server,
+    until,
+)
 from .helpers import model_dir  # noqa: F401  (fixture)
 
 MAX_OUTGOING = 1 << 20
@@ -199,15 +207,9 @@ def test_non_finite_output_is_held_reported_and_the_session_recovers(poison_mode
 # --- 2. a huge rig ---------------------------------------------------------------------------
 
 
-def _with_extra_joints(rig: BvhData, extra: int) -> str:
-    joints = list(rig.joints) + [BvhJoint(f"extra_{k}", 0, np.array([0.0, 0.01, 0.0]),
-                                          ("Zrotation", "Xrotation", "Yrotation"), np.zeros(3)) for k in range(extra)]
-    return format_bvh(BvhData(joints, rig.frame_time, np.zeros((0, sum(len(j.channels) for j in joints)))))
-
-
 def test_a_huge_rig_is_refused_at_once_and_other_streams_go_on(server, rig, hierarchy):
-    huge = _with_extra_joints(rig, 6000)  # the issue's 10,000-joint rig, scaled to the message limit
-    at_cap = _with_extra_joints(rig, 512 - len(rig.joints))
+    huge = rig_with_extra_joints(rig, 6000)  # the issue's 10,000-joint rig, scaled to the message limit
+    at_cap = rig_with_extra_joints(rig, 512 - len(rig.joints))
 
     async def other():
         async with websockets.connect(server.ws) as ws:
@@ -238,73 +240,12 @@ def test_a_huge_rig_is_refused_at_once_and_other_streams_go_on(server, rig, hier
 # --- 3. a client that stops reading ----------------------------------------------------------
 
 
-class RawWebsocket:
-    """A websocket client on a plain socket (websockets' sans-I/O protocol), so the
-    test decides exactly when it reads: real client libraries read in the background."""
-
-    def __init__(self, url: str) -> None:
-        uri = parse_uri(url)
-        self.sock = socket.create_connection((uri.host, uri.port), timeout=10)
-        self.proto = ClientProtocol(uri, max_size=None)
-        self.proto.send_request(self.proto.connect())
-        self._flush()
-        while self.proto.state is State.CONNECTING:
-            self.proto.receive_data(self.sock.recv(65536))
-        assert self.proto.state is State.OPEN, self.proto.handshake_exc
-        self.proto.events_received()  # the handshake response
-
-    def _flush(self) -> None:
-        self.sock.sendall(b"".join(self.proto.data_to_send()))
-
-    def send(self, msg: dict, timeout: float | None = None) -> bool:
-        """False if the socket would not take it within ``timeout`` (the peer stopped reading)."""
-        self.proto.send_binary(pack(msg))
-        self.sock.settimeout(timeout)
-        try:
-            self._flush()
-            return True
-        except (socket.timeout, OSError):
-            return False
-        finally:
-            self.sock.settimeout(None)
-
-    def read_until_closed(self, timeout: float = 20.0) -> tuple[list[dict], int | None]:
-        """Messages until the close frame (its code), EOF or a reset (None)."""
-        msgs: list[dict] = []
-        self.sock.settimeout(timeout)
-        while True:
-            try:
-                data = self.sock.recv(1 << 20)
-            except (ConnectionResetError, socket.timeout):
-                return msgs, None
-            if not data:
-                return msgs, None
-            self.proto.receive_data(data)
-            for frame in self.proto.events_received():
-                if frame.opcode is Opcode.CLOSE:
-                    return msgs, self.proto.close_rcvd.code if self.proto.close_rcvd else None
-                if frame.opcode is Opcode.BINARY:
-                    msgs.append(msgpack.unpackb(frame.data))
-
-    def close(self) -> None:
-        self.sock.close()
-
-
-def _flood_pings(ws: RawWebsocket, hierarchy: str, size: int = 100_000, limit: int = 2000) -> int:
-    ws.send(open_msg("unread", hierarchy))
-    big = "x" * size
-    for k in range(limit):
-        if not ws.send({"type": "ping", "id": big}, timeout=2.0):
-            return k
-    return limit
-
-
 def test_a_client_that_stops_reading_is_dropped_and_memory_stays_bounded(server, hierarchy):
     rss_before = metric(server, "process_resident_memory_bytes")
     drops_before = metric(server, "handprior_connections_dropped_total", reason="slow_reader")
     comes_back, never_reads = RawWebsocket(server.ws), RawWebsocket(server.ws)
     try:
-        sent = [_flood_pings(ws, hierarchy) for ws in (comes_back, never_reads)]
+        sent = [flood_pings(ws, hierarchy) for ws in (comes_back, never_reads)]
         # It stopped taking pings because the server dropped it, not because pings ran out.
         assert all(n < 2000 for n in sent), sent
         msgs, code = comes_back.read_until_closed()

@@ -280,26 +280,27 @@ def test_client_library_and_stream_cli(server, tmp_path, clip, header):
     run(lib())
 
 
-def test_short_load_loses_and_duplicates_nothing(server):
-    report = _load(server, clients=4, seconds=3.0)
+def test_short_load_loses_and_duplicates_nothing(server, real_bvh):
+    report = _load(server, real_bvh, clients=4, seconds=3.0)
     assert report["lost"] == 0 and report["duplicated"] == 0
     assert all(r["in_order"] and not r["errors"] and r["closed"] == "client" for r in report["per_client"])
 
 
-def _load(server, clients: int, seconds: float) -> dict:
+def _load(server, clip, clients: int, seconds: float) -> dict:
+    """ws_load's clients streaming ``clip`` (the shared data's: the fixture skips without it)."""
     spec = importlib.util.spec_from_file_location("ws_load", REPO / "benchmarks" / "ws_load.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    report = run(mod.run_load(server.ws, clients, seconds, steps=2), timeout=seconds * 20 + 120)
+    report = run(mod.run_load(server.ws, clients, seconds, steps=2, clip=clip), timeout=seconds * 20 + 120)
     print(json.dumps({k: v for k, v in report.items() if k != "per_client"}))
     return report
 
 
 @pytest.mark.slow
-def test_load_16_clients_20_seconds(model_dir, tmp_path_factory):
+def test_load_16_clients_20_seconds(model_dir, tmp_path_factory, real_bvh):
     srv = start_server(tmp_path_factory.mktemp("load"), model_dir, env={"HANDPRIOR_MAX_SESSIONS": "32"})
     try:
-        report = _load(srv, clients=16, seconds=20.0)
+        report = _load(srv, real_bvh, clients=16, seconds=20.0)
     finally:
         srv.stop()
     assert report["lost"] == 0 and report["duplicated"] == 0
@@ -372,11 +373,11 @@ def test_api_key_on_a_real_server(model_dir, tmp_path_factory):
 
 
 @pytest.mark.requires_cuda
-def test_load_on_cuda(model_dir, tmp_path_factory):
+def test_load_on_cuda(model_dir, tmp_path_factory, real_bvh):
     srv = start_server(tmp_path_factory.mktemp("cuda"), model_dir,
                        env={"HANDPRIOR_DEVICE": "cuda", "HANDPRIOR_MAX_SESSIONS": "32"})
     try:
-        report = _load(srv, clients=16, seconds=5.0)
+        report = _load(srv, real_bvh, clients=16, seconds=5.0)
     finally:
         srv.stop()
     assert report["lost"] == 0 and report["duplicated"] == 0
