@@ -88,6 +88,14 @@ async def _stream(ws, sid: str, rig: BvhData, frames: int, in_flight: int = 10, 
             answered += m["count"]
 
 
+async def _one_stream(server, sid: str, rig: BvhData, hierarchy: str, frames: int) -> list[dict]:
+    """A well-behaved character on its own connection (see _stream)."""
+    async with websockets.connect(server.ws) as ws:
+        await ws.send(pack(open_msg(sid, hierarchy)))
+        assert (await recv(ws))["type"] == "opened"
+        return await _stream(ws, sid, rig, frames)
+
+
 def _hands_finite(msgs: list[dict]) -> None:
     for m in msgs:
         if m["type"] == "hands":
@@ -211,12 +219,6 @@ def test_a_huge_rig_is_refused_at_once_and_other_streams_go_on(server, rig, hier
     huge = rig_with_extra_joints(rig, 6000)  # the issue's 10,000-joint rig, scaled to the message limit
     at_cap = rig_with_extra_joints(rig, 512 - len(rig.joints))
 
-    async def other():
-        async with websockets.connect(server.ws) as ws:
-            await ws.send(pack(open_msg("steady", hierarchy)))
-            assert (await recv(ws))["type"] == "opened"
-            return await _stream(ws, "steady", rig, 30)
-
     async def abuser():
         async with websockets.connect(server.ws) as ws:
             await ws.send(pack(open_msg("huge", huge)))
@@ -226,7 +228,7 @@ def test_a_huge_rig_is_refused_at_once_and_other_streams_go_on(server, rig, hier
             assert (await recv(ws))["type"] == "opened"
 
     async def main():
-        return (await asyncio.gather(other(), abuser()))[0]
+        return (await asyncio.gather(_one_stream(server, "steady", rig, hierarchy, 30), abuser()))[0]
 
     msgs = run(main())
     check_hands(msgs, "steady", 30)
@@ -309,12 +311,6 @@ def test_rest_completions_are_bounded_and_cancelled_when_the_client_goes(server,
 def test_churn_leaves_no_windows_behind_and_costs_the_others_nothing(server, rig, hierarchy):
     cancelled_before = metric(server, "handprior_windows_cancelled_total")
 
-    async def canary():
-        async with websockets.connect(server.ws) as ws:
-            await ws.send(pack(open_msg("canary", hierarchy)))
-            assert (await recv(ws))["type"] == "opened"
-            return await _stream(ws, "canary", rig, 60)
-
     async def churner():
         for k in range(12):
             ws = await websockets.connect(server.ws)
@@ -326,7 +322,7 @@ def test_churn_leaves_no_windows_behind_and_costs_the_others_nothing(server, rig
             ws.transport.abort()  # gone without a close
 
     async def main():
-        return (await asyncio.gather(canary(), churner()))[0]
+        return (await asyncio.gather(_one_stream(server, "canary", rig, hierarchy, 60), churner()))[0]
 
     msgs = run(main(), timeout=120)
     check_hands(msgs, "canary", 60)
