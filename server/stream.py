@@ -499,7 +499,8 @@ class Connection:
         return {"type": "hello", "protocol": P.PROTOCOL_VERSION, "server": f"handprior {__version__}",
                 "model": str(info.get("name", "")),
                 "limits": {"max_sessions": s.max_sessions, "max_message_bytes": s.max_message_bytes,
-                           "max_pending_frames": s.max_pending_frames, "idle_timeout_s": s.idle_timeout_s},
+                           "max_pending_frames": s.max_pending_frames, "idle_timeout_s": s.idle_timeout_s,
+                           "max_outgoing_bytes": s.max_outgoing_bytes},
                 "sessions": list(self.sessions), "controls": info.get("controls", {"available": False})}
 
     # --- controls ---------------------------------------------------------------------------
