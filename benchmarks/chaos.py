@@ -9,8 +9,9 @@ cannot delay its clock, while in this process, all at once:
 
 * huge rigs: 8000-joint hierarchies (about 1 MB, the message limit) and rigs at
   the 512-joint cap, opened over and over;
-* absurd values: a "poisoned" session sends 1e30 and 1e308 channel values, roots
-  at 1e39, booleans, NaN, between its good frames;
+* absurd values: a "poisoned" session streams good frames at 30 FPS with one
+  absurd message after each (1e30 and 1e308 channel values, roots at 1e39,
+  booleans, NaN);
 * ping floods: connections ask for 100 kB pongs and never read them;
 * churn: open, a few frames, abrupt disconnect (TCP abort), as fast as it goes;
 * drops: sessions streaming at 30 FPS whose connections are aborted mid-stream;
@@ -246,11 +247,10 @@ class Abuse:
             while not self.stop.is_set():
                 await ws.send(pack({"type": "frames", "session": "poisoned", **bad_rows[k % len(bad_rows)]}))
                 k += 1
-                for _ in range(3):  # then good frames, as a well-behaved client would (in flight <= 60)
-                    if accepted - answered < 60:
-                        await ws.send(pack({"type": "frames", "session": "poisoned", "first_frame": accepted,
-                                            "channels": good[accepted].tobytes()}))
-                        accepted += 1
+                if accepted - answered < 60:  # then a good frame, at 30 FPS, flow-controlled
+                    await ws.send(pack({"type": "frames", "session": "poisoned", "first_frame": accepted,
+                                        "channels": good[accepted].tobytes()}))
+                    accepted += 1
                 await asyncio.sleep(1 / FPS)
             await ws.send(pack({"type": "close", "session": "poisoned"}))
             closed = await asyncio.wait_for(read, 60)
