@@ -15,7 +15,8 @@ Three measurements, written to ``controllability.json``, ``controllability.md`` 
 3. The prior's own metrics (FID, jerk, ...; :mod:`scoring`) through the engine's
    streaming path: with no adapter loaded, with the adapters loaded and every
    session's control off (the hands must be identical), and with controls applied
-   (FID and jerk against the prior's).
+   (FID and jerk against the prior's; FID also against the real windows of the kind
+   asked for, :class:`MatchedReference`); the end-to-end model's likewise.
 """
 
 from __future__ import annotations
@@ -29,14 +30,49 @@ from handprior_runtime.eval import controllability as ctl
 from handprior_runtime.eval import report
 from handprior_runtime.eval.scoring import RESULT_COLUMNS, score
 
-# The controlled runs of the quality table: (label, request); guidance is the stage's.
-QUALITY_CONTROLS: tuple[tuple[str, dict], ...] = (
-    ("fist 0.2", {"attributes": {"fist": 0.2}}),
-    ("fist 0.8", {"attributes": {"fist": 0.8}}),
-    ("text: clenches both hands into tight fists", {"text": "clenches both hands into tight fists"}),
-    ("text: waves with the fingers spread open", {"text": "waves with the fingers spread open"}),
+# The controlled runs of the quality table: (label, request, the band of calibrated fist
+# tightness their hands ask for: the real windows they are compared with); guidance is the stage's.
+QUALITY_CONTROLS: tuple[tuple[str, dict, tuple[float, float]], ...] = (
+    ("fist 0.2", {"attributes": {"fist": 0.2}}, (0.1, 0.3)),
+    ("fist 0.8", {"attributes": {"fist": 0.8}}, (0.7, 0.9)),
+    ("text: clenches both hands into tight fists", {"text": "clenches both hands into tight fists"}, (0.5, 1.0)),
+    ("text: waves with the fingers spread open", {"text": "waves with the fingers spread open"}, (0.0, 0.5)),
 )
 WITHIN = 0.10  # FID and jerk with a control applied: at most 10% worse than the prior's
+REFERENCE_WINDOWS = 4000  # real training windows the matched FID draws its reference from
+
+
+class MatchedReference:
+    """Real (training) hand windows with their calibrated fist tightness. A control asks for
+    hands the data shows less often than its typical ones, so next to the FID against the
+    test split (the data's own distribution) a controlled run gets the FID against the real
+    windows of the kind it asked for: is it a realistic hand of that kind?"""
+
+    def __init__(self, data_dir: Path, ae, calibration, seed: int) -> None:
+        from handprior_runtime.data import attributes as attr
+        from handprior_runtime.eval.motion_embedding import embed_windows
+        from handprior_runtime.eval.scoring import train_window_sample
+
+        self.ae = ae
+        self.windows = train_window_sample(data_dir, REFERENCE_WINDOWS, seed)
+        raw = attr.window_attribute("fist", self.windows).numpy()
+        cal = calibration or attr.AttributeCalibration.fit("fist", raw)
+        self.fist = cal(raw).mean(-1)  # (N,) both hands
+        self.emb = embed_windows(ae, self.windows)
+
+    def fid(self, preds: list, band: tuple[float, float] = (0.0, 1.0)) -> tuple[float, int]:
+        """(mean over seeds of the FID of ``preds[seed][clip]`` against the reference windows in
+        ``band``, how many there are)."""
+        from handprior_runtime.eval import metrics as M
+        from handprior_runtime.eval.motion_embedding import clip_windows, embed_windows
+
+        lo, hi = band
+        ref = self.emb[(self.fist >= lo) & (self.fist <= hi)]
+        if len(ref) < 2:
+            return float("nan"), len(ref)
+        per_seed = [M.fid(embed_windows(self.ae, np.concatenate([clip_windows(h) for h in seed])), ref)
+                    for seed in preds]
+        return float(np.mean(per_seed)), len(ref)
 
 
 def _engine(loaded, st, adapters):
@@ -102,25 +138,36 @@ def run_stage(loaded, data_dir: Path, out: Path, st, clips, seeds, opts, ae, gt_
     # 3. the prior's metrics with the adapters
     rows: dict[str, dict] = {}
     frames = sum(c.num_frames for c in clips) * len(seeds)
+    ref = MatchedReference(data_dir, ae, la.calibration.get("fist") if la is not None else None, st.seed)
 
-    def run(label: str, eng, controls=None) -> list:
+    def run(label: str, eng, controls=None, band=(0.0, 1.0)) -> list:
         preds, wall = generate(eng, clips, seeds, opts, controls=controls)
-        rows[label] = {**score(preds, clips, ae, gt_emb), "fps": frames / wall}
-        log(f"quality, {label}: FID {rows[label]['fid']:.3f}, jerk {rows[label]['jerk']:.4f}")
+        matched, n = ref.fid(preds, band)
+        rows[label] = {**score(preds, clips, ae, gt_emb), "fps": frames / wall, "fid_matched": matched,
+                       "matched_band": list(band), "matched_windows": n}
+        log(f"quality, {label}: FID {rows[label]['fid']:.3f} (matched {matched:.3f}), jerk {rows[label]['jerk']:.4f}")
         return preds
 
     bare = run("prior, no adapter loaded", _engine(loaded, st, ()))
     off = run("prior, adapters loaded, control off", engine)
     doc["off_max_abs_difference"] = float(max(np.abs(a - b).max() for sa, sb in zip(bare, off) for a, b in zip(sa, sb)))
-    for label, fields in QUALITY_CONTROLS:
-        if "text" in fields and lt is None or "attributes" in fields and la is None:
-            continue
-        run(f"control {label}", engine, ControlRequest(guidance=st.control_guidance, **fields))
+    usable = [(label, fields, band) for label, fields, band in QUALITY_CONTROLS
+              if not ("text" in fields and lt is None or "attributes" in fields and la is None)]
+    for label, fields, band in usable:
+        run(f"control {label}", engine, ControlRequest(guidance=st.control_guidance, **fields), band)
+    if st.end_to_end and lt is not None:  # the from-scratch model's quality, for the text table's last row
+        e2e_engine = _engine(e2e_prior, st, (str(Path(st.end_to_end) / "adapter"),))
+        run("end-to-end model, no control", e2e_engine)
+        for label, fields, band in usable:
+            if "text" in fields:
+                run(f"end-to-end model, {label}", e2e_engine, ControlRequest(guidance=st.control_guidance, **fields),
+                    band)
     base = rows["prior, no adapter loaded"]
     for m in rows.values():
-        for k in ("fid", "jerk"):
-            m[f"{k}_vs_prior"] = m[k] / base[k] if base[k] else float("nan")
-        m["within_10pct"] = bool(m["fid_vs_prior"] <= 1 + WITHIN and m["jerk_vs_prior"] <= 1 + WITHIN)
+        m["fid_vs_prior"] = m["fid"] / base["fid"] if base["fid"] else float("nan")
+        m["fid_matched_vs_prior"] = m["fid_matched"] / base["fid_matched"] if base["fid_matched"] else float("nan")
+        m["jerk_vs_prior"] = m["jerk"] / base["jerk"] if base["jerk"] else float("nan")
+        m["within_10pct"] = bool(m["fid_matched_vs_prior"] <= 1 + WITHIN and m["jerk_vs_prior"] <= 1 + WITHIN)
     doc["quality"] = rows
     (out / "controllability.md").write_text(controllability_md(doc))
     report.write_json(out / "controllability.json", doc)
@@ -196,15 +243,22 @@ def controllability_md(doc: dict) -> str:
             "",
             "The prior's evaluation (the test clips and seeds of results.md) through the engine's streaming path, "
             f"control guidance {doc['control_guidance']:g}. The adapters loaded with every control off give the same "
-            f"hands as no adapter at all (largest difference {doc['off_max_abs_difference']:.1e}); with a control "
-            f"applied FID and jerk should stay within {100 * WITHIN:.0f}% of the prior's.",
+            f"hands as no adapter at all (largest difference {doc['off_max_abs_difference']:.1e}). FID is against "
+            "the test split, the data's own distribution, which a control moves away from on purpose when it asks "
+            "for hands the data rarely shows; *matched FID* is against the real training windows of the kind the "
+            f"run asks for (calibrated fist tightness in the band shown, from {REFERENCE_WINDOWS} sampled windows; "
+            "all of them for runs without control). Within 10%: matched FID and jerk at most 10% above the "
+            "prior's.",
             "",
-            "| Run | " + " | ".join(c[1] for c in cols) + " | FID / prior | jerk / prior | within 10% |",
-            "|---|" + "---:|" * (len(cols) + 2) + "---|",
+            "| Run | " + " | ".join(c[1] for c in cols) + " | matched FID ↓ (band, windows) | FID / prior | "
+            "matched FID / prior | jerk / prior | within 10% |",
+            "|---|" + "---:|" * (len(cols) + 4) + "---|",
         ]
         for label, m in q.items():
+            lo, hi = m["matched_band"]
             lines.append(f"| {label} | " + " | ".join(report.fmt(m.get(k), f) for k, _, f in cols)
-                         + f" | {_f(m['fid_vs_prior'])} | {_f(m['jerk_vs_prior'])} | "
+                         + f" | {_f(m['fid_matched'], '{:.3f}')} ({lo:g}-{hi:g}, {m['matched_windows']}) | "
+                         f"{_f(m['fid_vs_prior'])} | {_f(m['fid_matched_vs_prior'])} | {_f(m['jerk_vs_prior'])} | "
                          + ("yes" if m["within_10pct"] else "**no**") + " |")
         lines.append("")
     return "\n".join(lines)

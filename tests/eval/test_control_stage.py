@@ -94,6 +94,10 @@ def test_adapters_loaded_and_off_are_the_prior_and_controls_are_scored(stage_run
     for k in controlled:
         assert np.isfinite(q[k]["fid"]) and np.isfinite(q[k]["jerk_vs_prior"])
     assert q["control fist 0.8"]["fid"] != bare["fid"]  # the gates are open: a control changes the hands
+    assert q["control fist 0.8"]["matched_band"] == [0.7, 0.9] and bare["matched_band"] == [0.0, 1.0]
+    assert np.isfinite(bare["fid_matched"]) and bare["matched_windows"] > 2
+    if "text" in KINDS:  # the end-to-end model is scored too
+        assert {"end-to-end model, no control", "end-to-end model, text: waves with the fingers spread open"} <= set(q)
 
 
 def test_no_fitting_adapter_is_a_clear_error(trained_tiny, built_data, tmp_path):
