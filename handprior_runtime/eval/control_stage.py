@@ -60,14 +60,17 @@ class MatchedReference:
         self.fist = cal(raw).mean(-1)  # (N,) both hands
         self.emb = embed_windows(ae, self.windows)
 
-    def fid(self, preds: list, band: tuple[float, float] = (0.0, 1.0)) -> tuple[float, int]:
+    def fid(self, preds: list, band: tuple[float, float] = (0.0, 1.0), size: int | None = None) -> tuple[float, int]:
         """(mean over seeds of the FID of ``preds[seed][clip]`` against the reference windows in
-        ``band``, how many there are)."""
+        ``band``, how many there are). ``size``: a fixed random subset of that many instead (FID
+        grows as the reference shrinks, so rows are compared at the same reference size)."""
         from handprior_runtime.eval import metrics as M
         from handprior_runtime.eval.motion_embedding import clip_windows, embed_windows
 
         lo, hi = band
         ref = self.emb[(self.fist >= lo) & (self.fist <= hi)]
+        if size is not None and size < len(ref):
+            ref = ref[np.random.default_rng(0).choice(len(ref), size, replace=False)]
         if len(ref) < 2:
             return float("nan"), len(ref)
         per_seed = [M.fid(embed_windows(self.ae, np.concatenate([clip_windows(h) for h in seed])), ref)
@@ -164,8 +167,11 @@ def run_stage(loaded, data_dir: Path, out: Path, st, clips, seeds, opts, ae, gt_
                     band)
     base = rows["prior, no adapter loaded"]
     for m in rows.values():
+        # The prior's hands against as many reference windows (any kind) as the row's band holds.
+        m["prior_fid_same_size"], _ = ref.fid(bare, size=m["matched_windows"])
         m["fid_vs_prior"] = m["fid"] / base["fid"] if base["fid"] else float("nan")
-        m["fid_matched_vs_prior"] = m["fid_matched"] / base["fid_matched"] if base["fid_matched"] else float("nan")
+        m["fid_matched_vs_prior"] = (m["fid_matched"] / m["prior_fid_same_size"] if m["prior_fid_same_size"]
+                                     else float("nan"))
         m["jerk_vs_prior"] = m["jerk"] / base["jerk"] if base["jerk"] else float("nan")
         m["within_10pct"] = bool(m["fid_matched_vs_prior"] <= 1 + WITHIN and m["jerk_vs_prior"] <= 1 + WITHIN)
     doc["quality"] = rows
@@ -247,8 +253,9 @@ def controllability_md(doc: dict) -> str:
             "the test split, the data's own distribution, which a control moves away from on purpose when it asks "
             "for hands the data rarely shows; *matched FID* is against the real training windows of the kind the "
             f"run asks for (calibrated fist tightness in the band shown, from {REFERENCE_WINDOWS} sampled windows; "
-            "all of them for runs without control). Within 10%: matched FID and jerk at most 10% above the "
-            "prior's.",
+            "all of them for runs without control); its ratio is to the prior's FID against as many reference "
+            "windows of any kind (a small reference inflates FID). Within 10%: matched FID and jerk at most 10% "
+            "above the prior's.",
             "",
             "| Run | " + " | ".join(c[1] for c in cols) + " | matched FID ↓ (band, windows) | FID / prior | "
             "matched FID / prior | jerk / prior | within 10% |",
