@@ -270,3 +270,17 @@ def test_a_server_without_the_text_extra_says_so(model_dir, tmp_path_factory, cl
     finally:
         srv.stop()
     assert "Traceback" not in srv.log_text(), srv.log_text()
+
+
+def test_the_stream_command_takes_controls(server, clip, tmp_path):
+    from handprior_runtime.cli import main
+
+    short = tmp_path / "short.bvh"
+    short.write_text(format_bvh(BvhData(clip.joints, clip.frame_time, clip.motion[:30])))
+    out = tmp_path / "out.bvh"
+    assert main(["stream", str(short), "--url", server.ws, "-o", str(out), "--commit", "15", "--steps", "1",
+                 "--attribute", "fist=0.9", "--control-guidance", "2.5"]) == 0
+    assert parse_bvh(out.read_text()).num_frames == 30
+    assert main(["stream", str(short), "--url", server.ws, "-o", str(tmp_path / "no.bvh"),
+                 "--attribute", "grip=0.9"]) == 1  # the server's refusal of the open: no session, no file
+    assert not (tmp_path / "no.bvh").exists()
