@@ -151,11 +151,20 @@ class PriorConfig:
         return replace(self, **changes)
 
 
+# The wrist relative to its forearm and body orientations in the facing frame:
+# 900-step runs on the captured-wrist build gave a wrist error of 21.2 deg
+# (forearm, local or global body rotations alike) against 29.5 for the paper's
+# facing-frame wrist and 33.0 for a straight wrist; global body rotations had the
+# lowest validation loss (0.1123 / 0.1133 / 0.1443). README "Wrist representation".
+_REPRESENTATION = {"wrist_frame": "forearm", "body_rotations": "global"}
+
 CONFIGS: dict[str, PriorConfig] = {
     # The paper's configuration (latent 256).
-    "paper": PriorConfig(latent_dim=256, num_layers=4, num_heads=4, ff_mult=4, dropout=0.1, gate_hidden=128),
+    "paper": PriorConfig(latent_dim=256, num_layers=4, num_heads=4, ff_mult=4, dropout=0.1, gate_hidden=128,
+                         **_REPRESENTATION),
     # Small and fast: one denoise call at batch 2 in a few ms on 2 CPU cores.
-    "default": PriorConfig(latent_dim=128, num_layers=4, num_heads=4, ff_mult=2, dropout=0.1, gate_hidden=64),
+    "default": PriorConfig(latent_dim=128, num_layers=4, num_heads=4, ff_mult=2, dropout=0.1, gate_hidden=64,
+                           **_REPRESENTATION),
     # For tests.
     "tiny": PriorConfig(latent_dim=32, num_layers=2, num_heads=2, ff_mult=2, dropout=0.0, gate_hidden=16),
 }
