@@ -81,34 +81,50 @@ class Timeline:
 class FrameRows:
     """Per-frame arrays that share one frame numbering: row 0 of each is frame
     ``base``. Arrays may hold different numbers of rows (some steps run ahead of
-    others); the oldest rows are dropped in chunks, so appends stay cheap."""
+    others). Rows live in buffers that grow by doubling, so an append copies only
+    the new rows (a stream appends one frame at a time: copying the whole array
+    each time cost a megabyte of allocation per frame and session); the oldest rows
+    are dropped in chunks. The arrays handed out are views: read them before the
+    next :meth:`drop_before`, which moves rows within the buffers."""
 
     def __init__(self, **empty: np.ndarray) -> None:
         self.base = 0
-        self._arrays = dict(empty)
+        self._buffers = dict(empty)
+        self._rows = {name: len(a) for name, a in empty.items()}
 
     def append(self, **rows: np.ndarray) -> None:
         for name, new in rows.items():
-            self._arrays[name] = np.concatenate([self._arrays[name], new])
+            n, buf = self._rows[name], self._buffers[name]
+            need = n + len(new)
+            if need > len(buf):
+                grown = np.empty((max(need, 2 * len(buf), 16),) + buf.shape[1:], dtype=buf.dtype)
+                grown[:n] = buf[:n]
+                self._buffers[name] = buf = grown
+            buf[n:need] = new
+            self._rows[name] = need
 
     def __getitem__(self, name: str) -> np.ndarray:
         """All kept rows of ``name`` (row 0 is frame ``base``)."""
-        return self._arrays[name]
+        return self._buffers[name][: self._rows[name]]
 
     def at(self, name: str, frames: np.ndarray) -> np.ndarray:
         """The rows of frames ``frames`` (stream frame numbers)."""
-        return self._arrays[name][np.asarray(frames) - self.base]
+        return self[name][np.asarray(frames) - self.base]
 
     def span(self, name: str, start: int, stop: int) -> np.ndarray:
-        return self._arrays[name][start - self.base : stop - self.base]
+        return self[name][start - self.base : stop - self.base]
 
     def clear(self) -> None:
-        """Forget every row (the frame numbering stays)."""
-        self._arrays = {k: v[:0].copy() for k, v in self._arrays.items()}
+        """Forget every row and free the buffers (the frame numbering stays)."""
+        self._buffers = {k: v[:0].copy() for k, v in self._buffers.items()}
+        self._rows = dict.fromkeys(self._rows, 0)
 
     def drop_before(self, frame: int, chunk: int = 256) -> None:
         """Forget the rows before ``frame``, once more than ``chunk`` of them piled up."""
         cut = frame - self.base
         if cut > chunk:
-            self._arrays = {k: v[cut:] for k, v in self._arrays.items()}
+            for name, buf in self._buffers.items():
+                keep = max(self._rows[name] - cut, 0)
+                buf[:keep] = buf[cut : cut + keep].copy()
+                self._rows[name] = keep
             self.base = frame
