@@ -152,7 +152,7 @@ def _slug(status: int) -> str:
             415: "unsupported_media_type", 422: "invalid_request", 503: "not_ready"}.get(status, f"http_{status}")
 
 
-async def _poll_metrics(app: FastAPI, period: float = 1.0, release_every: int = 5) -> None:
+async def _poll_metrics(app: FastAPI, period: float = 1.0, release_every: int = 1) -> None:
     for n in itertools.count(1):
         await asyncio.sleep(period)
         try:
