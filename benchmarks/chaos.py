@@ -13,8 +13,10 @@ cannot delay its clock, while in this process, all at once:
   absurd message after each (1e30 and 1e308 channel values, roots at 1e39,
   booleans, NaN);
 * ping floods: connections ask for 100 kB pongs and never read them;
-* churn: open, a few frames, abrupt disconnect (TCP abort), as fast as it goes;
-* drops: sessions streaming at 30 FPS whose connections are aborted mid-stream;
+* churn: open, 20 frames, abrupt disconnect (TCP abort), 15 times a second (the
+  issue's 300 cycles in 20 s);
+* drops: a session streaming at 30 FPS whose connection is aborted after 3 s, again
+  and again;
 * REST quitters: whole-clip completions whose clients give up after 1 s;
 * slow-loris: sockets that never finish their request headers.
 
@@ -108,6 +110,8 @@ async def _canary(url: str, http: str, seconds: float, warmup: float) -> dict:
 
     arrivals: list[float] = []
     frames: list[int] = []
+    sent_at = np.full(total, np.nan)
+    latency: list[float] = []
     nonfinite = 0
     errors: list[dict] = []
     closed: dict | None = None
@@ -125,6 +129,7 @@ async def _canary(url: str, http: str, seconds: float, warmup: float) -> dict:
                 delay = start + i / FPS - time.monotonic()
                 if delay > 0:
                     await asyncio.sleep(delay)
+                sent_at[i] = time.monotonic()
                 await ws.send(pack({"type": "frames", "session": "canary", "first_frame": i,
                                     "channels": motion[i].tobytes()}))
             await ws.send(pack({"type": "close", "session": "canary"}))
@@ -137,6 +142,7 @@ async def _canary(url: str, http: str, seconds: float, warmup: float) -> dict:
                 rot = np.frombuffer(msg["rotations"], "<f4").reshape(msg["count"], H, 4)
                 nonfinite += int((~np.isfinite(rot)).sum())
                 frames.extend(range(msg["first_frame"], msg["first_frame"] + msg["count"]))
+                latency.extend(arrivals[-1] - sent_at[msg["first_frame"]: msg["first_frame"] + msg["count"]])
             elif msg["type"] == "error":
                 errors.append(msg)
             elif msg["type"] == "closed":
@@ -155,6 +161,9 @@ async def _canary(url: str, http: str, seconds: float, warmup: float) -> dict:
         "nonfinite_values": nonfinite, "errors": errors[:5], "closed": closed,
         "max_gap_s": float(max(measured)) if measured else math.inf,
         "gap_p50_s": float(np.median(measured)) if measured else math.inf,
+        # From sending a body frame to receiving its hands (commit 15 alone is 0.5 s of it).
+        "latency_p50_s": float(np.percentile(latency, 50)), "latency_p99_s": float(np.percentile(latency, 99)),
+        "latency_max_s": float(np.max(latency)), "stream_s": float(arrivals[-1] - start) if arrivals else math.inf,
         "seconds": seconds, "healthz": health, "rss": rss,
     }
 
@@ -283,13 +292,13 @@ class Abuse:
 
         async def once() -> None:
             ws = await websockets.connect(self.url)
-            await ws.send(self.open_msg("churn", commit=5))
+            await ws.send(self.open_msg("churn"))
             if msgpack.unpackb(await asyncio.wait_for(ws.recv(), 10))["type"] == "opened":
                 for r in rows:
                     await ws.send(pack({"type": "frames", "channels": r}))
             ws.transport.abort()
             self.count("churn", "open + 20 frames + abort")
-        await self._loop("churn", once, 0.02)
+        await self._loop("churn", once, 0.05)  # the pace: 300 cycles in 20 s
 
     async def drops(self) -> None:
         motion = _motion(self.rig, 90).astype("<f4")
@@ -352,7 +361,7 @@ async def run_chaos(url: str, http: str, seconds: float, warmup: float) -> dict:
     stop = asyncio.Event()
     abuse = Abuse(url, http, stop)
     tasks = [asyncio.create_task(c) for c in (abuse.huge_rigs(), abuse.ping_floods(), abuse.churn(), abuse.drops(),
-                                              abuse.drops(), abuse.rest_quitters(), abuse.slow_loris())]
+                                              abuse.rest_quitters(), abuse.slow_loris())]
     poisoned = asyncio.create_task(abuse.absurd())
     canary_result = await asyncio.to_thread(results.get, True, seconds + 120)
     stop.set()
@@ -400,7 +409,9 @@ def text_report(report: dict) -> str:
     measured = [
         f"{c['frames_sent']} frames sent, {c['hands_frames']} back; lost {c['lost']}, duplicated {c['duplicated']}, "
         f"reordered {c['reordered']}",
-        f"longest gap {c['max_gap_s']:.2f} s (p50 {c['gap_p50_s']:.2f} s)",
+        f"longest gap {c['max_gap_s']:.2f} s (p50 {c['gap_p50_s']:.2f} s); frame to hands p50 "
+        f"{c['latency_p50_s']:.2f} s, p99 {c['latency_p99_s']:.2f} s; last hands {c['stream_s']:.1f} s after the "
+        f"first frame ({c['seconds']:g} s streamed)",
         f"{c['nonfinite_values']} non-finite values",
         f"{p['good_frames_back']} of {p['good_frames_sent']} good frames back in order, "
         f"{p['nonfinite_values']} non-finite",
