@@ -621,13 +621,17 @@ class HandPrior(nn.Module):
         return self.denoise(x_t, t, self.encode_condition(body, history, cond_mask, history_mask))
 
 
-class ConditionEncoder(nn.Module):
-    """Export wrapper: the per-window half (tensors in, tuple of tensors out)."""
+class _ExportWrapper(nn.Module):
+    """A half of the prior with plain tensors in and out, for export."""
 
     def __init__(self, prior: HandPrior):
         super().__init__()
         self.prior = prior
         self.train(prior.training)
+
+
+class ConditionEncoder(_ExportWrapper):
+    """Export wrapper: the per-window half (tensors in, tuple of tensors out)."""
 
     def forward(
         self,
@@ -641,13 +645,8 @@ class ConditionEncoder(nn.Module):
         return tuple(self.prior.encode_condition(body, history, cond_mask, history_mask))
 
 
-class DenoiseStep(nn.Module):
+class DenoiseStep(_ExportWrapper):
     """Export wrapper: one denoiser call on a precomputed condition."""
-
-    def __init__(self, prior: HandPrior):
-        super().__init__()
-        self.prior = prior
-        self.train(prior.training)
 
     def forward(
         self,
