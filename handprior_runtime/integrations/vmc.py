@@ -15,6 +15,8 @@ import os
 import signal
 import sys
 
+from handprior_runtime.engine import options
+
 
 def parse_endpoint(text: str, flag: str) -> tuple[str, int]:
     """'HOST:PORT', '[v6]:PORT' or ':PORT' (loopback) -> (host, port)."""
@@ -46,10 +48,11 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="the sender's frame rate (default: measured from its first frames)")
     p.add_argument("--commit", type=int, default=10,
                    help="frames per generated window: lower is fresher hands and more compute (1..45, default 10)")
-    p.add_argument("--steps", type=int, default=8)
-    p.add_argument("--sampler", default="ddim", choices=["ddim", "ddpm"])
-    p.add_argument("--guidance", type=float, default=1.5)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=options.default("steps"), help=options.describe("steps"))
+    p.add_argument("--sampler", default=options.default("sampler"), choices=list(options.SAMPLERS),
+                   help=options.describe("sampler"))
+    p.add_argument("--guidance", type=float, default=options.default("guidance"), help=options.describe("guidance"))
+    p.add_argument("--seed", type=int, default=options.default("seed"), help=options.describe("seed"))
     p.add_argument("--model", default=None, help="checkpoint directory for the local engine (default: bundled)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda (local engine)")
     p.add_argument("--backend", default="auto", help="auto, torch, onnx (local engine)")
