@@ -76,6 +76,9 @@ def serve(settings) -> None:
         # Frames between max_message_bytes and ws_max_size get a typed 'message_too_large' error;
         # only far larger ones make the websocket library drop the connection (close code 1009).
         ws_max_size=max(4 * settings.max_message_bytes, 1 << 20),
+        # No permessage-deflate: compressing costs the event loop about 2 ms per 40 kB JSON hands
+        # message (every connection waits for it), and float32 hands barely compress (7.7 -> 7.1 kB).
+        ws_per_message_deflate=False,
         timeout_graceful_shutdown=int(settings.shutdown_timeout_s) + 5,
     )
     # uvicorn says where it listens only for sockets it binds itself.

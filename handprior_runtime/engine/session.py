@@ -17,9 +17,12 @@ State machine: OPEN -> (FLUSHING) -> CLOSED; errors name the state expected.
 from __future__ import annotations
 
 import enum
+import hashlib
+import json
 import re
 import threading
 import uuid
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -125,7 +128,37 @@ class Rig:
 
 
 def build_rig(spec: RigSpec) -> Rig:
-    """Validate a client's rig and prepare it; raises SessionError('bad_rig')."""
+    """Validate a client's rig and prepare it; raises SessionError('bad_rig').
+    Rigs of up to RIG_CACHE_JOINTS joints are kept (the last RIG_CACHE_SIZE): a
+    character that reconnects, or many sessions of one rig, cost one build (about
+    10 ms of Python, GIL held, for a 53-joint rig). A Rig is never modified after
+    it is built, so sessions share it."""
+    key = _rig_key(spec)
+    with _RIG_LOCK:
+        rig = _RIG_CACHE.get(key)
+        if rig is not None:
+            _RIG_CACHE.move_to_end(key)
+            return rig
+    rig = _build_rig(spec)
+    if len(rig.data.joints) <= RIG_CACHE_JOINTS:
+        with _RIG_LOCK:
+            _RIG_CACHE[key] = rig
+            while len(_RIG_CACHE) > RIG_CACHE_SIZE:
+                _RIG_CACHE.popitem(last=False)
+    return rig
+
+
+RIG_CACHE_SIZE, RIG_CACHE_JOINTS = 64, 160
+_RIG_CACHE: OrderedDict[bytes, Rig] = OrderedDict()
+_RIG_LOCK = threading.Lock()
+
+
+def _rig_key(spec: RigSpec) -> bytes:
+    text = json.dumps([spec.preset, spec.joint_map, spec.hierarchy, spec.joints], sort_keys=True, default=repr)
+    return hashlib.blake2b(text.encode("utf-8", "surrogatepass"), digest_size=16).digest()
+
+
+def _build_rig(spec: RigSpec) -> Rig:
     try:
         data = _rig_hierarchy(spec)
         if spec.joint_map is not None:
