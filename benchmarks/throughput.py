@@ -13,7 +13,8 @@ for the torch and ONNX Runtime backends. Real model, real BVH bodies.
 bundled adapters): aggregate frames per second with every session controlled
 (attribute, text, and attribute with its control guidance equal to the body
 guidance, which needs no body-only branch) against no session controlled, for
-1, 4 and 16 sessions at commit 15 and 45.
+1, 4 and 16 sessions (``--quick``: 1 and 16) at commit 15 and 45, and the time of
+one denoiser step for 1, 16 and 64 windows.
 """
 
 from __future__ import annotations
@@ -139,7 +140,7 @@ def denoiser_rate(engine: Engine, batch: int, seconds: float = 1.0) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def controlled_denoiser_ms(engine: Engine, batch: int, controls, repeats: int = 7) -> float:
+def controlled_denoiser_ms(engine: Engine, batch: int, controls, repeats: int = 15) -> float:
     """Best-of time (ms) of one engine step's denoiser work for ``batch`` windows that all have
     ``controls`` (None: none): the call the runner makes, rows and hooks included."""
     from handprior_runtime.engine import control_batch, samplers
@@ -185,7 +186,7 @@ def controls_cost(model: str, steps: int, quick: bool) -> dict:
         kinds["text"] = engine.resolve_controls(ControlRequest(text="waving with an open hand"))
     if len(kinds) == 1:
         raise SystemExit(f"no control is served for {model}: {served}")
-    counts, frames, rounds = ([1, 4, 16], 180, 2) if quick else ([1, 4, 16], 450, 3)
+    counts, frames, rounds = ([1, 16], 180, 3) if quick else ([1, 4, 16], 450, 3)
     one_stream(engine, body, hierarchy, steps, 90)  # warm up
     best: dict[tuple, dict] = {}
     for _ in range(rounds):
@@ -209,7 +210,7 @@ def controls_cost(model: str, steps: int, quick: bool) -> dict:
     print(f"{'commit':>6} {'sessions':>8} {'controls':<46} {'agg fps':>9} {'cost':>6}")
     for c in cases:
         print(f"{c['commit']:>6} {c['sessions']:>8} {c['controls']:<46} {c['fps_aggregate']:>9} {c['cost_vs_none']:>6}")
-    print(f"\n{'windows':>7} {'controls':<46} {'step ms':>8} {'cost':>6}   (one denoiser step, best of 7)")
+    print(f"\n{'windows':>7} {'controls':<46} {'step ms':>8} {'cost':>6}   (one denoiser step, best of 15)")
     for d in denoiser:
         print(f"{d['windows']:>7} {d['controls']:<46} {d['ms']:>8} {d['cost_vs_none']:>6}")
     return {"controls": served, "rounds": rounds, "cases": cases, "denoiser_step": denoiser}
