@@ -5,7 +5,10 @@
 Without ``--url`` it starts its own ``handprior serve`` on a free loopback port
 (the bundled model unless ``--model``, on the CPU). A *canary* character streams
 at 30 FPS (commit 15) from its own process, so the abusers' client-side work
-cannot delay its clock, while in this process, all at once:
+cannot delay its clock. It streams alone for ``--warmup`` s; then each abuser
+below acts once (the first use of each code path: lazy imports, thread pools,
+allocator high-water marks), the RSS baseline is taken, and for ``--seconds``
+they all run at once, again and again:
 
 * huge rigs: 8000-joint hierarchies (about 1 MB, the message limit) and rigs at
   the 512-joint cap, opened over and over;
@@ -22,10 +25,12 @@ cannot delay its clock, while in this process, all at once:
 
 It reports (text table, and ``--json``) whether the canary lost, duplicated or
 reordered anything, its longest wait between ``hands`` messages (at most 2 s
-to pass), any non-finite value it received; whether the poisoned session's good
-frames all came back, finite; the server's RSS growth over the run (from its
-``/metrics``; under 100 MB to pass) and ``/healthz`` answering throughout; and
-what each abuser did and got. Exit status 0 when every check passes.
+to pass), its frame-to-hands latency, any non-finite value it received; whether
+the poisoned session's good frames all came back, finite; the server's RSS
+growth from the baseline to the peak under abuse (from its ``/metrics``, sampled
+every second; under 100 MB to pass), and from the cold start too; ``/healthz``
+answering throughout; and what each abuser did and got. Exit status 0 when every
+check passes.
 """
 
 from __future__ import annotations
@@ -80,14 +85,15 @@ def _motion(rig, frames: int) -> np.ndarray:
 # --- the canary (its own process) ----------------------------------------------------------
 
 
-def canary_main(url: str, http: str, seconds: float, warmup: float, out: mp.Queue) -> None:
-    out.put(asyncio.run(_canary(url, http, seconds, warmup)))
+def canary_main(url: str, http: str, done, warmup: float, out: mp.Queue) -> None:
+    out.put(asyncio.run(_canary(url, http, done, warmup)))
 
 
-async def _canary(url: str, http: str, seconds: float, warmup: float) -> dict:
+async def _canary(url: str, http: str, done, warmup: float, most_s: float = 600.0) -> dict:
+    """Stream at 30 FPS until ``done`` (a multiprocessing Event) is set."""
     rig, hierarchy = _rig()
-    total = int(round(seconds * FPS))
-    motion = _motion(rig, total).astype("<f4")
+    motion = _motion(rig, int(60 * FPS)).astype("<f4")  # looped
+    total = int(most_s * FPS)
     stop = asyncio.Event()
     health = {"checks": 0, "failures": 0, "max_latency_s": 0.0}
     rss: list[tuple[float, float]] = []
@@ -111,6 +117,7 @@ async def _canary(url: str, http: str, seconds: float, warmup: float) -> dict:
     arrivals: list[float] = []
     frames: list[int] = []
     sent_at = np.full(total, np.nan)
+    sent = 0
     latency: list[float] = []
     nonfinite = 0
     errors: list[dict] = []
@@ -125,13 +132,17 @@ async def _canary(url: str, http: str, seconds: float, warmup: float) -> dict:
         start = time.monotonic()
 
         async def send() -> None:
+            nonlocal sent
             for i in range(total):
+                if done.is_set():
+                    break
                 delay = start + i / FPS - time.monotonic()
                 if delay > 0:
                     await asyncio.sleep(delay)
                 sent_at[i] = time.monotonic()
                 await ws.send(pack({"type": "frames", "session": "canary", "first_frame": i,
-                                    "channels": motion[i].tobytes()}))
+                                    "channels": motion[i % len(motion)].tobytes()}))
+                sent = i + 1
             await ws.send(pack({"type": "close", "session": "canary"}))
 
         sender = asyncio.create_task(send())
@@ -153,9 +164,9 @@ async def _canary(url: str, http: str, seconds: float, warmup: float) -> dict:
     await health_task
     gaps = np.diff([start] + arrivals)
     measured = [g for a, g in zip(arrivals, gaps) if a - start > warmup]
-    expected = list(range(total))
+    expected = list(range(sent))
     return {
-        "frames_sent": total, "hands_frames": len(frames),
+        "frames_sent": sent, "hands_frames": len(frames),
         "lost": len(set(expected) - set(frames)), "duplicated": len(frames) - len(set(frames)),
         "reordered": int(sum(1 for a, b in zip(frames, frames[1:]) if b != a + 1)),
         "nonfinite_values": nonfinite, "errors": errors[:5], "closed": closed,
@@ -164,7 +175,7 @@ async def _canary(url: str, http: str, seconds: float, warmup: float) -> dict:
         # From sending a body frame to receiving its hands (commit 15 alone is 0.5 s of it).
         "latency_p50_s": float(np.percentile(latency, 50)), "latency_p99_s": float(np.percentile(latency, 99)),
         "latency_max_s": float(np.max(latency)), "stream_s": float(arrivals[-1] - start) if arrivals else math.inf,
-        "seconds": seconds, "healthz": health, "rss": rss,
+        "seconds": sent / FPS, "healthz": health, "rss": rss, "start": start,
     }
 
 
@@ -189,6 +200,8 @@ class Abuse:
         self.at_cap = pack({"type": "open", "session": "cap", "steps": 2,
                             "rig": {"hierarchy": rig_with_extra_joints(self.rig, 512 - len(self.rig.joints))}})
         self.counts: dict[str, dict] = {}
+        self.warmed: set[str] = set()  # abusers that have acted once
+        self.go = asyncio.Event()  # then they wait for this (the RSS baseline is taken between)
 
     def count(self, abuser: str, what: str, n: int = 1) -> None:
         c = self.counts.setdefault(abuser, {})
@@ -203,6 +216,8 @@ class Abuse:
                 await body()
             except (OSError, websockets.WebSocketException, asyncio.TimeoutError, httpx.HTTPError) as exc:
                 self.count(name, f"client error {type(exc).__name__}")
+            self.warmed.add(name)
+            await self.go.wait()
             await asyncio.sleep(pause)
 
     async def huge_rigs(self) -> None:
@@ -351,33 +366,54 @@ class Abuse:
 
 
 async def run_chaos(url: str, http: str, seconds: float, warmup: float) -> dict:
+    """The canary alone for ``warmup`` s; then every abuser acts once (the first use of
+    each code path: lazy imports, pools, allocator high-water marks) and the RSS
+    baseline is taken; then ``seconds`` of abuse, all at once."""
     ctx = mp.get_context("spawn")
     results: mp.Queue = ctx.Queue()
-    canary = ctx.Process(target=canary_main, args=(url, http, seconds, warmup, results), daemon=True)
+    done = ctx.Event()
+    canary = ctx.Process(target=canary_main, args=(url, http, done, warmup, results), daemon=True)
     canary.start()
-    await asyncio.sleep(warmup)  # the canary alone first: the RSS baseline
-    async with httpx.AsyncClient(base_url=http, timeout=10) as client:
-        rss_start = _rss_from_metrics((await client.get("/metrics")).text)
+    await asyncio.sleep(warmup)
+    rss_cold = await _rss(http)
     stop = asyncio.Event()
     abuse = Abuse(url, http, stop)
-    tasks = [asyncio.create_task(c) for c in (abuse.huge_rigs(), abuse.ping_floods(), abuse.churn(), abuse.drops(),
-                                              abuse.rest_quitters(), abuse.slow_loris())]
+    looped = [abuse.huge_rigs(), abuse.ping_floods(), abuse.churn(), abuse.drops(), abuse.rest_quitters()]
+    tasks = [asyncio.create_task(c) for c in looped]
+    while len(abuse.warmed) < len(looped):  # each has acted once; now they wait for go
+        await asyncio.sleep(0.1)
+    rss_start = await _rss(http)
+    abuse_start = time.monotonic()
+    abuse.go.set()
+    tasks.append(asyncio.create_task(abuse.slow_loris()))
     poisoned = asyncio.create_task(abuse.absurd())
-    canary_result = await asyncio.to_thread(results.get, True, seconds + 120)
+    await asyncio.sleep(seconds)
     stop.set()
+    abuse_end = time.monotonic()
     await asyncio.gather(*tasks, return_exceptions=True)
     poisoned_result = await poisoned
+    done.set()
+    canary_result = await asyncio.to_thread(results.get, True, 300)
     await asyncio.sleep(3)  # let the last dropped connections go
+    rss_end = await _rss(http)
     async with httpx.AsyncClient(base_url=http, timeout=10) as client:
         metrics_text = (await client.get("/metrics")).text
     canary.join(10)
     samples = canary_result.pop("rss")
-    rss = [r for _, r in samples] + [_rss_from_metrics(metrics_text)]
+    during = [r for t, r in samples if abuse_start <= t <= abuse_end + 3] or [rss_start]
+    t0 = canary_result.pop("start")
     return {"canary": canary_result, "poisoned_session": poisoned_result, "abusers": abuse.counts,
-            "rss_start_mb": rss_start / 1e6, "rss_peak_mb": max(rss) / 1e6, "rss_end_mb": rss[-1] / 1e6,
-            "rss_growth_mb": (max(rss) - rss_start) / 1e6,
-            "rss_samples_mb": [(round(t - samples[0][0], 1), round(r / 1e6)) for t, r in samples],
+            "abuse_s": abuse_end - abuse_start, "abuse_window_s": (abuse_start - t0, abuse_end - t0),
+            "rss_cold_mb": rss_cold / 1e6, "rss_start_mb": rss_start / 1e6, "rss_peak_mb": max(during) / 1e6,
+            "rss_end_mb": rss_end / 1e6, "rss_growth_mb": (max(during) - rss_start) / 1e6,
+            "rss_growth_from_cold_mb": (max(during) - rss_cold) / 1e6,
+            "rss_samples_mb": [(round(t - t0, 1), round(r / 1e6)) for t, r in samples],
             "server_metrics": _server_counts(metrics_text)}
+
+
+async def _rss(http: str) -> float:
+    async with httpx.AsyncClient(base_url=http, timeout=10) as client:
+        return _rss_from_metrics((await client.get("/metrics")).text)
 
 
 def _server_counts(text: str) -> dict:
@@ -394,7 +430,8 @@ def _server_counts(text: str) -> dict:
 def checks(report: dict) -> dict[str, bool]:
     c, p = report["canary"], report["poisoned_session"]
     return {
-        "canary loses, duplicates, reorders nothing": c["lost"] == c["duplicated"] == c["reordered"] == 0,
+        "canary loses, duplicates, reorders nothing": c["lost"] == c["duplicated"] == c["reordered"] == 0
+        and report["abuse_s"] >= 20,
         f"canary waits at most {MAX_GAP_S:g} s between hands": c["max_gap_s"] <= MAX_GAP_S,
         "canary receives no non-finite value": c["nonfinite_values"] == 0,
         "poisoned session's good frames come back, finite": p["back_in_order_once"] and p["nonfinite_values"] == 0,
@@ -407,16 +444,17 @@ def text_report(report: dict) -> str:
     c, p = report["canary"], report["poisoned_session"]
     lines = ["| check | measured | pass |", "|---|---|:---:|"]
     measured = [
-        f"{c['frames_sent']} frames sent, {c['hands_frames']} back; lost {c['lost']}, duplicated {c['duplicated']}, "
-        f"reordered {c['reordered']}",
+        f"{c['frames_sent']} frames ({c['seconds']:.0f} s, {report['abuse_s']:.0f} s of it under abuse), "
+        f"{c['hands_frames']} back; lost {c['lost']}, duplicated {c['duplicated']}, reordered {c['reordered']}",
         f"longest gap {c['max_gap_s']:.2f} s (p50 {c['gap_p50_s']:.2f} s); frame to hands p50 "
         f"{c['latency_p50_s']:.2f} s, p99 {c['latency_p99_s']:.2f} s; last hands {c['stream_s']:.1f} s after the "
-        f"first frame ({c['seconds']:g} s streamed)",
+        f"first frame ({c['seconds']:.1f} s streamed)",
         f"{c['nonfinite_values']} non-finite values",
         f"{p['good_frames_back']} of {p['good_frames_sent']} good frames back in order, "
         f"{p['nonfinite_values']} non-finite",
-        f"{report['rss_start_mb']:.0f} MB -> peak {report['rss_peak_mb']:.0f} MB "
-        f"(+{report['rss_growth_mb']:.0f} MB), end {report['rss_end_mb']:.0f} MB",
+        f"{report['rss_start_mb']:.0f} MB after one round of each abuser -> peak {report['rss_peak_mb']:.0f} MB "
+        f"(+{report['rss_growth_mb']:.0f} MB), end {report['rss_end_mb']:.0f} MB; cold start "
+        f"{report['rss_cold_mb']:.0f} MB (+{report['rss_growth_from_cold_mb']:.0f} MB to the peak)",
         f"{c['healthz']['checks']} checks, {c['healthz']['failures']} failed, slowest "
         f"{c['healthz']['max_latency_s'] * 1000:.0f} ms",
     ]
@@ -451,7 +489,8 @@ def start_server(model: str | None) -> tuple[subprocess.Popen, str]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--seconds", type=float, default=25.0, help="how long the canary streams (at least 20)")
+    p.add_argument("--seconds", type=float, default=25.0, help="how long every abuser runs at once, the canary "
+                                                              "streaming throughout (at least 20 to pass)")
     p.add_argument("--warmup", type=float, default=2.0, help="seconds the canary streams alone first")
     p.add_argument("--url", default=None, help="an existing server's websocket (default: start one)")
     p.add_argument("--model", default=None, help="model directory for the server started here")
