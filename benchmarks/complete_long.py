@@ -25,6 +25,7 @@ sys.path.insert(0, str(ROOT))
 from handprior_runtime.core.bvh import BvhData, read_bvh, write_bvh  # noqa: E402
 from handprior_runtime.engine.complete import complete_file  # noqa: E402
 from handprior_runtime.engine.core import EngineConfig, load_engine  # noqa: E402
+from handprior_runtime.engine.options import BATCH_COMMIT, DEFAULTS  # noqa: E402
 from handprior_runtime.engine.session import SessionOptions  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "bandai-namco" / "dataset-1" / "data"
@@ -43,7 +44,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=9000)
     ap.add_argument("--backend", default="auto")
-    ap.add_argument("--steps", type=int, default=8)
+    ap.add_argument("--steps", type=int, default=DEFAULTS.steps)
     ap.add_argument("--model", default=None)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -54,7 +55,7 @@ def main(argv=None) -> int:
         warm = Path(tmp) / "warm.bvh"
         write_bvh(warm, BvhData(clip.joints, clip.frame_time, clip.motion[:200]))
         engine = load_engine(args.model, EngineConfig(backend=args.backend, device="cpu"))
-        opts = SessionOptions(commit=45, steps=args.steps)
+        opts = SessionOptions(commit=BATCH_COMMIT, steps=args.steps)
         complete_file(engine, warm, dst, "bandai", opts, progress=False)  # warm-up (first-call allocations)
         t0 = time.perf_counter()
         n = complete_file(engine, src, dst, "bandai", opts, progress=False)

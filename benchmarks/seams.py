@@ -52,7 +52,7 @@ def main(argv=None) -> int:
     ap.add_argument("--clips", type=int, default=20)
     ap.add_argument("--max-frames", type=int, default=300)
     ap.add_argument("--commits", default="45,15")
-    ap.add_argument("--steps", type=int, default=8)
+    ap.add_argument("--steps", type=int, default=SessionOptions().steps)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     loaded = load_checkpoint(args.model)

@@ -37,6 +37,7 @@ from handprior_runtime.core.bvh import read_bvh  # noqa: E402
 from handprior_runtime.model.checkpoint import load_checkpoint  # noqa: E402
 from handprior_runtime.engine.core import BUNDLED_MODEL, Engine, EngineConfig  # noqa: E402
 from handprior_runtime.model.network import denoiser_flops  # noqa: E402
+from handprior_runtime.engine.options import BATCH_COMMIT, DEFAULTS  # noqa: E402
 from handprior_runtime.engine.session import RigSpec, SessionOptions  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "bandai-namco" / "dataset-1" / "data"
@@ -106,7 +107,7 @@ def one_stream(engine: Engine, body, hierarchy: str, steps: int, frames: int) ->
     """A whole clip through one session, windows back to back (commit 45)."""
     got = []
     s = engine.open_session(RigSpec(preset="bandai", hierarchy=hierarchy),
-                            SessionOptions(commit=45, steps=steps, max_pending=10**6), got.append)
+                            SessionOptions(commit=BATCH_COMMIT, steps=steps, max_pending=10**6), got.append)
     motion = np.concatenate([body.motion] * (frames // len(body.motion) + 1))[:frames]
     engine.stats()
     t0 = time.perf_counter()
@@ -219,7 +220,7 @@ def controls_cost(model: str, steps: int, quick: bool) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", default=str(BUNDLED_MODEL))
-    ap.add_argument("--steps", type=int, default=8)
+    ap.add_argument("--steps", type=int, default=DEFAULTS.steps)
     ap.add_argument("--quick", action="store_true", help="fewer frames and session counts (about a minute)")
     ap.add_argument("--backends", default="torch,onnx")
     ap.add_argument("--json", default=None, help="write the results here")

@@ -34,6 +34,7 @@ from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from handprior_runtime.engine.options import DEFAULTS  # noqa: E402
 from tests.integrations.vmc_peers import Receiver, frame_messages, load_clip, message  # noqa: E402
 
 CLIP = REPO.parent / "shared" / "data" / "bandai-namco" / "dataset-1" / "data" / "dataset-1_bow_active_001.bvh"
@@ -134,7 +135,7 @@ def main() -> None:
     p.add_argument("--senders", type=int, nargs="+", default=[1, 4])
     p.add_argument("--seconds", type=float, default=20.0, help="streaming time per sender count")
     p.add_argument("--commit", type=int, default=10)
-    p.add_argument("--steps", type=int, default=8)
+    p.add_argument("--steps", type=int, default=DEFAULTS.steps)
     p.add_argument("--model", default=None)
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1, help="the engine's CPU threads (1: no contention on small machines)")

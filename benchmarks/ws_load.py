@@ -37,6 +37,8 @@ import numpy as np
 import websockets
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+from handprior_runtime.engine.options import DEFAULTS  # noqa: E402  (torch-free)
 DEFAULT_CLIP = REPO.parent / "shared" / "data" / "bandai-namco" / "dataset-1" / "data" / "dataset-1_bow_active_001.bvh"
 
 
@@ -50,7 +52,8 @@ def _bvh(path: Path) -> tuple[str, np.ndarray, float]:
 
 
 async def run_client(url: str, index: int, header: str, motion: np.ndarray, seconds: float, fps: float = 30.0,
-                     commit: int = 15, steps: int = 8, api_key: str | None = None, seed: int = 0) -> dict:
+                     commit: int = DEFAULTS.commit, steps: int = DEFAULTS.steps, api_key: str | None = None,
+                     seed: int = 0) -> dict:
     """Stream ``seconds`` of frames at ``fps``; return this client's statistics."""
     headers = {"Authorization": f"Bearer {api_key}"} if api_key else None
     total = max(1, int(round(seconds * fps)))
@@ -157,7 +160,8 @@ def summarize(results: list[dict], fps: float, commit: int, budget: float | None
     }
 
 
-async def run_load(url: str, clients: int, seconds: float, fps: float = 30.0, commit: int = 15, steps: int = 8,
+async def run_load(url: str, clients: int, seconds: float, fps: float = 30.0, commit: int = DEFAULTS.commit,
+                   steps: int = DEFAULTS.steps,
                    clip: Path = DEFAULT_CLIP, api_key: str | None = None, budget: float | None = None) -> dict:
     header, motion, _ = _bvh(clip)
     t0 = time.perf_counter()
@@ -202,8 +206,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clients", type=int, default=16)
     p.add_argument("--seconds", type=float, default=20.0)
     p.add_argument("--fps", type=float, default=30.0)
-    p.add_argument("--commit", type=int, default=15)
-    p.add_argument("--steps", type=int, default=8)
+    p.add_argument("--commit", type=int, default=DEFAULTS.commit)
+    p.add_argument("--steps", type=int, default=DEFAULTS.steps)
     p.add_argument("--url", default=None, help="an existing server's websocket (default: start one)")
     p.add_argument("--model", default=None, help="model directory for the started server")
     p.add_argument("--device", default="auto")

@@ -25,7 +25,7 @@ def build(out_dir: Path) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"handprior_blender-{version()}.zip"
     with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
-        for f in sorted(PACKAGE.glob("*.py")):
+        for f in sorted([*PACKAGE.glob("*.py"), PACKAGE / "options.json"]):
             z.write(f, f"handprior_blender/{f.name}")
     return path
 

@@ -124,3 +124,28 @@ def default(name: str) -> Any:
 def type_of(name: str) -> Any:
     """The annotation of option ``name`` (int, float or the Sampler literal)."""
     return _TYPES[name]
+
+
+# The options the Blender add-on offers. The add-on runs in Blender's own Python,
+# which has no handprior, so it reads them from a JSON file generated from the
+# fields above (``python -m handprior_runtime.engine.options``); a test checks
+# that the file it ships matches this module.
+ADDON_OPTIONS: tuple[str, ...] = ("steps", "guidance", "seed", "sampler", "commit")
+
+
+def addon_schema(max_steps: int | None = None) -> dict[str, dict]:
+    """name -> {"default", "lo", "hi", "doc"} of the add-on's options; whole clips,
+    so commit defaults to BATCH_COMMIT."""
+    out: dict[str, dict] = {}
+    for name in ADDON_OPTIONS:
+        lo, hi = bounds(name, max_steps)
+        value = BATCH_COMMIT if name == "commit" else default(name)
+        out[name] = {"default": value, "lo": lo, "hi": hi, "doc": _FIELDS[name].metadata["doc"]}
+    out["sampler"]["choices"] = list(SAMPLERS)
+    return out
+
+
+if __name__ == "__main__":
+    import json
+
+    print(json.dumps(addon_schema(), indent=1))

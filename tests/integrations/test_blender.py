@@ -74,6 +74,17 @@ def test_addon_zip_holds_the_package(addon_zip):
 
     names = zipfile.ZipFile(addon_zip).namelist()
     assert "handprior_blender/__init__.py" in names and "handprior_blender/local_complete.py" in names
+    assert "handprior_blender/options.json" in names
+
+
+def test_addon_options_are_generated_from_the_engine_options():
+    """The add-on's defaults and bounds come from engine/options.py, the one source;
+    regenerate with `python -m handprior_runtime.engine.options > clients/blender/handprior_blender/options.json`."""
+    from handprior_runtime.engine.options import DEFAULTS, addon_schema
+
+    shipped = json.loads((REPO / "clients/blender/handprior_blender/options.json").read_text())
+    assert shipped == json.loads(json.dumps(addon_schema())), "options.json is stale: regenerate it"
+    assert shipped["guidance"]["default"] == DEFAULTS.guidance and shipped["steps"]["default"] == DEFAULTS.steps
 
 
 @pytest.fixture(scope="module")

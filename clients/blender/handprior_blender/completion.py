@@ -21,6 +21,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 LOCAL_SCRIPT = Path(__file__).with_name("local_complete.py")
+# The options' defaults, bounds and help, generated from handprior's
+# engine/options.py (the one source; Blender's Python cannot import it).
+OPTIONS: dict = json.loads(Path(__file__).with_name("options.json").read_text())
 
 
 class CompletionError(Exception):
@@ -29,11 +32,11 @@ class CompletionError(Exception):
 
 @dataclass(frozen=True)
 class Options:
-    steps: int = 8
-    guidance: float = 1.5
-    seed: int = 0
-    sampler: str = "ddim"
-    commit: int = 45  # whole clips: the paper's 45-frame windows
+    steps: int = OPTIONS["steps"]["default"]
+    guidance: float = OPTIONS["guidance"]["default"]
+    seed: int = OPTIONS["seed"]["default"]
+    sampler: str = OPTIONS["sampler"]["default"]
+    commit: int = OPTIONS["commit"]["default"]  # whole clips: the paper's 45-frame windows
 
     def as_dict(self) -> dict:
         return {"steps": self.steps, "guidance": self.guidance, "seed": self.seed, "sampler": self.sampler,

@@ -13,6 +13,7 @@ import warnings
 def main() -> int:
     try:
         from handprior_runtime.engine.core import EngineConfig, load_engine
+        from handprior_runtime.engine.options import BATCH_COMMIT, OPTION_NAMES
         from handprior_runtime.engine.session import RigSpec, SessionError, SessionOptions
     except ImportError as exc:
         print(json.dumps({"error": "no_handprior", "message": f"this Python has no handprior package ({exc})"}))
@@ -24,9 +25,12 @@ def main() -> int:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             engine = load_engine(req.get("model"), EngineConfig(device=req.get("device", "auto")))
-        options = SessionOptions(commit=o.get("commit", 45), steps=o.get("steps", 8), sampler=o.get("sampler", "ddim"),
-                                 guidance=o.get("guidance", 1.5), seed=o.get("seed", 0), fps=req.get("fps", 30.0),
-                                 max_pending=max(900, len(frames) + 1))
+        # What the request leaves out takes handprior's defaults (whole clips: whole windows).
+        given = {k: v for k, v in o.items() if k in OPTION_NAMES and k not in ("fps", "max_pending")}
+        given.setdefault("commit", BATCH_COMMIT)
+        if "fps" in req:
+            given["fps"] = req["fps"]
+        options = SessionOptions(**given, max_pending=max(SessionOptions().max_pending, len(frames) + 1))
         chunks, done = [], threading.Event()
 
         def on_frames(f) -> None:

@@ -11,6 +11,7 @@ from bpy.props import EnumProperty, FloatProperty, IntProperty, PointerProperty,
 
 from . import keys
 from .completion import (
+    OPTIONS,
     CompletionError,
     Options,
     build_request,
@@ -46,13 +47,17 @@ class HandpriorSettings(bpy.types.PropertyGroup):
     rig: EnumProperty(name="Rig", items=RIGS, default="auto")
     rig_map: StringProperty(name="Rig map", subtype="FILE_PATH", default="",
                             description="JSON: template joint -> bone name, e.g. {\"left_wrist\": \"hand.L\", ...}")
-    steps: IntProperty(name="Steps", default=8, min=1, max=50, description="Sampler steps per window")
-    guidance: FloatProperty(name="Guidance", default=1.5, min=0.0, max=20.0,
-                            description="Classifier-free guidance scale")
-    seed: IntProperty(name="Seed", default=0, min=0, description="Same seed, same hands")
-    sampler: EnumProperty(name="Sampler", items=[("ddim", "DDIM", ""), ("ddpm", "DDPM", "")], default="ddim")
-    commit: IntProperty(name="Window", default=45, min=1, max=45,
-                        description="Frames kept per generated window (45: the paper's)")
+    steps: IntProperty(name="Steps", default=OPTIONS["steps"]["default"], min=OPTIONS["steps"]["lo"],
+                       max=OPTIONS["steps"]["hi"], description="Sampler steps per window")
+    guidance: FloatProperty(name="Guidance", default=OPTIONS["guidance"]["default"], min=OPTIONS["guidance"]["lo"],
+                            max=OPTIONS["guidance"]["hi"], description="Classifier-free guidance scale")
+    # Blender's IntProperty is 32-bit; handprior's seeds go to 63 bits.
+    seed: IntProperty(name="Seed", default=OPTIONS["seed"]["default"], min=OPTIONS["seed"]["lo"],
+                      max=min(OPTIONS["seed"]["hi"], 2**31 - 1), description="Same seed, same hands")
+    sampler: EnumProperty(name="Sampler", items=[(c, c.upper(), "") for c in OPTIONS["sampler"]["choices"]],
+                          default=OPTIONS["sampler"]["default"])
+    commit: IntProperty(name="Window", default=OPTIONS["commit"]["default"], min=OPTIONS["commit"]["lo"],
+                        max=OPTIONS["commit"]["hi"], description="Frames kept per generated window (45: the paper's)")
     progress: FloatProperty(name="Progress", default=0.0, min=0.0, max=1.0, subtype="FACTOR")
     status: StringProperty(name="Status", default="")
 
