@@ -39,14 +39,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
 
 from handprior_runtime.data import attributes as attr
 from handprior_runtime.data.dataset import HandWindowDataset, batch_indices
@@ -56,6 +54,7 @@ from handprior_runtime.model.checkpoint import load_checkpoint
 from handprior_runtime.model.diffusion import CosineSchedule
 from handprior_runtime.model.losses import prior_loss
 from handprior_runtime.model.network import hold_future, sample_condition_masks
+from handprior_runtime.model.train_state import load_train_state, save_train_state
 from handprior_runtime.model.training import plot_loss_curve
 
 ADAPTER_DIR = "adapter"
@@ -143,40 +142,15 @@ class _TextLabels:
 def _save_state(path: Path, adapter: ad.ControlAdapter, opt: torch.optim.Optimizer, info: dict,
                 prior: torch.nn.Module | None = None) -> None:
     """Resume state: adapter (and, end to end, prior) weights and the optimizer."""
-    path.mkdir(parents=True, exist_ok=True)
-    tensors = {f"adapter.{k}": v.detach().cpu().contiguous() for k, v in adapter.state_dict().items()}
-    if prior is not None:
-        tensors.update({f"prior.{k}": v.detach().cpu().contiguous() for k, v in prior.state_dict().items()})
-    osd = opt.state_dict()
-    scalars: dict = {}
-    for pid, st in osd["state"].items():
-        for k, v in st.items():
-            if isinstance(v, torch.Tensor):
-                tensors[f"optim.{pid}.{k}"] = v.detach().cpu().contiguous()
-            else:
-                scalars.setdefault(str(pid), {})[k] = v
-    doc = dict(info, optimizer={"param_groups": osd["param_groups"], "scalars": scalars})
-    save_file(tensors, str(path / ".state.safetensors.tmp"))
-    (path / ".state.json.tmp").write_text(json.dumps(doc))
-    os.replace(path / ".state.safetensors.tmp", path / "state.safetensors")
-    os.replace(path / ".state.json.tmp", path / "state.json")
+    save_train_state(path, "state", {"adapter": adapter, "prior": prior}, opt, info)
 
 
 def _load_state(path: Path, adapter: ad.ControlAdapter, opt: torch.optim.Optimizer,
                 prior: torch.nn.Module | None = None) -> dict:
-    doc = json.loads((path / "state.json").read_text())
-    tensors = load_file(str(path / "state.safetensors"))
-    adapter.load_state_dict({k[8:]: v for k, v in tensors.items() if k.startswith("adapter.")})
+    doc, modules = load_train_state(path, "state", opt)
+    adapter.load_state_dict(modules["adapter"])
     if prior is not None:
-        prior.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("prior.")})
-    state: dict = {}
-    for k, v in tensors.items():
-        if k.startswith("optim."):
-            _, pid, name = k.split(".", 2)
-            state.setdefault(int(pid), {})[name] = v
-    for pid, sc in doc["optimizer"]["scalars"].items():
-        state.setdefault(int(pid), {}).update(sc)
-    opt.load_state_dict({"state": state, "param_groups": doc["optimizer"]["param_groups"]})
+        prior.load_state_dict(modules["prior"])
     return doc
 
 

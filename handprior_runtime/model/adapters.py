@@ -27,11 +27,8 @@ other prior raises :class:`AdapterPriorMismatch`.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
-import os
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Mapping
@@ -40,10 +37,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 from torch import nn
 
 from handprior_runtime.data import attributes as attr
+from handprior_runtime.model.artifact_files import atomic_write_text, read_format_json, sha256_file, write_weights
 
 FORMAT = "handprior-control-adapter"
 FORMAT_VERSION = 1
@@ -345,30 +343,12 @@ class LoadedAdapter:
     meta: dict = field(default_factory=dict)
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def save_adapter(directory: str | Path, adapter: ControlAdapter, prior_sha256: str,
                  calibration: Mapping[str, attr.AttributeCalibration] | None = None, meta: dict | None = None) -> Path:
     """Write ``adapter.safetensors`` + ``adapter.json`` into ``directory`` (atomically replaced)."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.detach().cpu().contiguous() for k, v in adapter.state_dict().items()}
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{WEIGHTS_FILE}.")
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata={"format": FORMAT})
-        digest = _sha256(Path(tmp))
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a bundled adapter must be readable by every user
-        os.replace(tmp, directory / WEIGHTS_FILE)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    digest = write_weights(directory / WEIGHTS_FILE, adapter.state_dict(), FORMAT)
     doc = {
         "format": FORMAT, "format_version": FORMAT_VERSION, "config": adapter.config.to_dict(),
         "prior_sha256": prior_sha256, "sha256": digest,
@@ -376,27 +356,13 @@ def save_adapter(directory: str | Path, adapter: ControlAdapter, prior_sha256: s
         "gates": [float(torch.tanh(g)) for g in adapter.gamma.detach().cpu()],
         "meta": dict(meta or {}),
     }
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{CONFIG_FILE}.")
-    with os.fdopen(fd, "w") as f:
-        f.write(json.dumps(doc, indent=1) + "\n")
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, directory / CONFIG_FILE)
+    atomic_write_text(directory / CONFIG_FILE, json.dumps(doc, indent=1) + "\n")
     return directory
 
 
 def read_adapter_config(directory: str | Path) -> dict:
-    path = Path(directory) / CONFIG_FILE
-    if not path.is_file():
-        raise AdapterError(f"{path}: not found; is {directory} a control adapter directory?")
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise AdapterError(f"{path}: cannot be parsed as JSON ({e})") from None
-    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
-        raise AdapterError(f"{path}: not a {FORMAT} file")
-    if doc.get("format_version") != FORMAT_VERSION:
-        raise AdapterError(f"{path}: format version {doc.get('format_version')!r}, this code reads {FORMAT_VERSION}")
-    return doc
+    return read_format_json(Path(directory) / CONFIG_FILE, directory, FORMAT, FORMAT_VERSION, AdapterError,
+                            "control adapter")
 
 
 def load_adapter(directory: str | Path, prior_sha256: str, device: str | torch.device = "cpu") -> LoadedAdapter:
@@ -412,7 +378,7 @@ def load_adapter(directory: str | Path, prior_sha256: str, device: str | torch.d
     weights = directory / WEIGHTS_FILE
     if not weights.is_file():
         raise AdapterError(f"{weights}: not found")
-    if _sha256(weights) != doc.get("sha256"):
+    if sha256_file(weights) != doc.get("sha256"):
         raise AdapterError(f"{weights}: sha256 mismatch with {CONFIG_FILE}; the file is corrupted or was modified")
     try:
         config = AdapterConfig.from_dict(doc["config"])

@@ -13,11 +13,8 @@ match with a :class:`CheckpointError` naming it.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
-import os
-import tempfile
 import typing
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,10 +23,11 @@ import numpy as np
 
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 
 from handprior_runtime.core import skeleton as sk
 from handprior_runtime.data.dataset import stats_from_json, stats_to_json
+from handprior_runtime.model.artifact_files import atomic_write_text, read_format_json, sha256_file, write_weights
 from handprior_runtime.model.network import HandPrior, PriorConfig
 
 FORMAT = "handprior-prior-checkpoint"
@@ -51,25 +49,6 @@ class LoadedModel:
     meta: dict  # the caller's ``extra`` (training info, licence, ...), plus "skeleton"
 
 
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _unwrap(model: torch.nn.Module) -> HandPrior:
     model = getattr(model, "module", model)  # DistributedDataParallel
     model = getattr(model, "_orig_mod", model)  # torch.compile
@@ -88,16 +67,7 @@ def save_checkpoint(directory: str | Path, model: torch.nn.Module, stats: dict, 
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     prior = _unwrap(model)
-    tensors = {k: v.detach().to("cpu").contiguous() for k, v in prior.state_dict().items()}
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{WEIGHTS_FILE}.")
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata={"format": FORMAT})
-        digest = sha256_file(tmp)
-        os.replace(tmp, directory / WEIGHTS_FILE)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    digest = write_weights(directory / WEIGHTS_FILE, prior.state_dict(), FORMAT)
     doc = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -107,25 +77,15 @@ def save_checkpoint(directory: str | Path, model: torch.nn.Module, stats: dict, 
         "sha256": digest,
         "meta": dict(extra or {}),
     }
-    _atomic_write_text(directory / CONFIG_FILE, json.dumps(doc, indent=1) + "\n")
-    _atomic_write_text(directory / CHECKSUM_FILE, f"{digest}  {WEIGHTS_FILE}\n")
+    atomic_write_text(directory / CONFIG_FILE, json.dumps(doc, indent=1) + "\n")
+    atomic_write_text(directory / CHECKSUM_FILE, f"{digest}  {WEIGHTS_FILE}\n")
     return directory
 
 
 def read_checkpoint_config(directory: str | Path) -> dict:
     """The parsed config.json of a checkpoint (no weights read)."""
-    path = Path(directory) / CONFIG_FILE
-    if not path.is_file():
-        raise CheckpointError(f"{path}: not found; is {directory} a handprior checkpoint directory?")
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise CheckpointError(f"{path}: cannot be parsed as JSON ({e})") from None
-    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: not a {FORMAT} config")
-    if doc.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{path}: format version {doc.get('format_version')!r}, this code reads {FORMAT_VERSION}")
-    return doc
+    return read_format_json(Path(directory) / CONFIG_FILE, directory, FORMAT, FORMAT_VERSION, CheckpointError,
+                            "handprior checkpoint")
 
 
 def _json_fits(value, want: type) -> bool:

@@ -37,10 +37,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
 
 from handprior_runtime.model.checkpoint import save_checkpoint
 from handprior_runtime.data.dataset import HandWindowDataset, batch_indices
+from handprior_runtime.model.train_state import load_train_state, save_train_state
 from handprior_runtime.model.diffusion import CosineSchedule, ddpm_sample
 from handprior_runtime.model.losses import hand_joint_positions, prior_loss
 from handprior_runtime.model.network import (
@@ -259,43 +259,15 @@ def _window_batch(ds: HandWindowDataset, idx: np.ndarray, device: torch.device) 
 
 
 def _save_state(path: Path, model, ema, opt, scaler, info: dict) -> None:
-    path.mkdir(parents=True, exist_ok=True)
-    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    if ema is not None:
-        tensors.update({f"ema.{k}": v.detach().cpu().contiguous() for k, v in ema.state_dict().items()})
-    osd = opt.state_dict()
-    optim_scalars: dict = {}
-    for pid, st in osd["state"].items():
-        for k, v in st.items():
-            if isinstance(v, torch.Tensor):
-                tensors[f"optim.{pid}.{k}"] = v.detach().cpu().contiguous()
-            else:
-                optim_scalars.setdefault(str(pid), {})[k] = v
-    doc = dict(info)
-    doc["optimizer"] = {"param_groups": osd["param_groups"], "scalars": optim_scalars}
-    doc["scaler"] = scaler.state_dict() if scaler is not None and scaler.is_enabled() else None
-    tmp_t, tmp_j = path / ".trainer.safetensors.tmp", path / ".trainer.json.tmp"
-    save_file(tensors, str(tmp_t))
-    tmp_j.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp_t, path / "trainer.safetensors")
-    os.replace(tmp_j, path / "trainer.json")
+    scaler_state = scaler.state_dict() if scaler is not None and scaler.is_enabled() else None
+    save_train_state(path, "trainer", {"model": model, "ema": ema}, opt, dict(info, scaler=scaler_state))
 
 
 def _load_state(path: Path, model, ema, opt, scaler, device) -> dict:
-    doc = json.loads((path / "trainer.json").read_text())
-    tensors = load_file(str(path / "trainer.safetensors"), device=str(device))
-    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    doc, modules = load_train_state(path, "trainer", opt, device)
+    model.load_state_dict(modules["model"])
     if ema is not None:
-        ema_sd = {k[4:]: v for k, v in tensors.items() if k.startswith("ema.")}
-        ema.load_state_dict(ema_sd if ema_sd else model.state_dict())
-    state: dict = {}
-    for k, v in tensors.items():
-        if k.startswith("optim."):
-            _, pid, name = k.split(".", 2)
-            state.setdefault(int(pid), {})[name] = v
-    for pid, sc in doc["optimizer"]["scalars"].items():
-        state.setdefault(int(pid), {}).update(sc)
-    opt.load_state_dict({"state": state, "param_groups": doc["optimizer"]["param_groups"]})
+        ema.load_state_dict(modules.get("ema") or model.state_dict())
     if scaler is not None and doc.get("scaler"):
         scaler.load_state_dict(doc["scaler"])
     return doc

@@ -60,15 +60,21 @@ def test_build_with_synthetic_hands_writes_mappable_arrays(bandai_dir, tmp_path)
     assert np.isfinite(np.array(stats["body_std"])).all()
 
 
-def test_real_finger_rig_gives_its_own_finger_rotations(tmp_path):
+def _finger_rig_clip(seed: int, frames: int = 80):
+    """(template motion, the same motion as a clip on a Mixamo rig with fingers)."""
     rig = mixamo_rig(fingers=True)
-    template = smooth_template_motion(80, seed=11, amplitude=0.3)
+    template = smooth_template_motion(frames, seed=seed, amplitude=0.3)
     src = bvh_to_motion(rig)
-    rest = src.__class__(src.skeleton, np.broadcast_to(np.eye(3), (80, len(rig.joints), 3, 3)).copy(),
-                         np.broadcast_to(src.skeleton.offsets, (80, len(rig.joints), 3)).copy(), 30.0)
+    rest = src.__class__(src.skeleton, np.broadcast_to(np.eye(3), (frames, len(rig.joints), 3, 3)).copy(),
+                         np.broadcast_to(src.skeleton.offsets, (frames, len(rig.joints), 3)).copy(), 30.0)
     rt = build_retargeter(rest, detect_rig(rig.names))
     clip = motion_to_bvh(to_source(template, rest, rt, TEMPLATE.names), rig)
     clip.frame_time = 1 / 30
+    return template, clip
+
+
+def test_real_finger_rig_gives_its_own_finger_rotations(tmp_path):
+    template, clip = _finger_rig_clip(seed=11)
     d = tmp_path / "fingers"
     d.mkdir()
     (d / "studio_take_001.bvh").write_text(format_bvh(clip, precision=8))
@@ -131,14 +137,7 @@ def test_captured_wrists_survive_the_build(bandai_dir, tmp_path):
 
 
 def test_a_rig_with_fingers_keeps_them_even_when_others_need_synthetic_ones(bandai_dir, tmp_path):
-    rig = mixamo_rig(fingers=True)
-    template = smooth_template_motion(80, seed=5, amplitude=0.3)
-    src = bvh_to_motion(rig)
-    rest = src.__class__(src.skeleton, np.broadcast_to(np.eye(3), (80, len(rig.joints), 3, 3)).copy(),
-                         np.broadcast_to(src.skeleton.offsets, (80, len(rig.joints), 3)).copy(), 30.0)
-    rt = build_retargeter(rest, detect_rig(rig.names))
-    clip = motion_to_bvh(to_source(template, rest, rt, TEMPLATE.names), rig)
-    clip.frame_time = 1 / 30
+    template, clip = _finger_rig_clip(seed=5)
     (bandai_dir / "studio_take_002.bvh").write_text(format_bvh(clip, precision=8))
     out = tmp_path / "mixed"
     m = build_dataset([bandai_dir], out, synthetic_hands=True, mirror=False, progress=False, rig="auto")

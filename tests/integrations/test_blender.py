@@ -19,11 +19,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ..conftest import SHARED_DATA
+from .clips import body_clip
 from ..server.helpers import REPO, free_port, start_server, test_model_dir
 
 BLENDER_PYTHON = Path(os.environ.get("HANDPRIOR_BLENDER_PYTHON", REPO / "clients" / "blender" / ".venv" / "bin" / "python"))
-REAL_CLIP = SHARED_DATA / "dataset-1" / "data" / "dataset-1_bow_active_001.bvh"
 HERE = Path(__file__).resolve().parent
 
 
@@ -53,20 +52,7 @@ def addon_zip(tmp_path_factory) -> str:
 
 
 def _clip(tmp: Path) -> Path:
-    if REAL_CLIP.exists():
-        return REAL_CLIP
-    from handprior_runtime.core.bvh import BvhData, format_bvh
-    from handprior_runtime.core.example_rigs import mixamo_rig
-
-    rig = mixamo_rig(fingers=False)
-    frames = 60
-    t = np.linspace(0, 2 * np.pi, frames)[:, None]
-    motion = np.zeros((frames, rig.motion.shape[1]))
-    motion[:, 1] = 1.0
-    motion[:, 3:] = 20 * np.sin(t + np.arange(motion.shape[1] - 3)[None] * 0.7)
-    path = tmp / "generated.bvh"
-    path.write_text(format_bvh(BvhData(rig.joints, 1 / 30, motion)))
-    return path
+    return body_clip(tmp, frames=60, degrees=20)
 
 
 def test_addon_zip_holds_the_package(addon_zip):

@@ -17,13 +17,12 @@ import httpx
 import numpy as np
 import pytest
 
-from ..conftest import SHARED_DATA
+from .clips import body_clip
 from ..server.helpers import REPO, start_server, test_model_dir
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver")
 VIEWER = REPO / "server" / "viewer"
-REAL_CLIP = SHARED_DATA / "dataset-1" / "data" / "dataset-1_bow_active_001.bvh"
 # As the issue asks: no GPU, no network side channels, a fresh profile per run.
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                   "--disable-background-networking", "--disable-component-update", "--disable-sync",
@@ -89,21 +88,8 @@ def _wait(driver, js: str, until, timeout: float = 240.0):
     raise AssertionError(f"{js} never got there; last {value!r}; page error {driver.execute_script('return window.viewer.lastError')}")
 
 
-def _clip(tmp_path: Path) -> Path:
-    if REAL_CLIP.exists():
-        return REAL_CLIP
-    from handprior_runtime.core.bvh import format_bvh
-    from handprior_runtime.core.example_rigs import mixamo_rig
-
-    rig = mixamo_rig(fingers=False)
-    frames = 90
-    t = np.linspace(0, 2 * np.pi, frames)[:, None]
-    motion = np.zeros((frames, rig.motion.shape[1]))
-    motion[:, 1] = 1.0  # hips height, metres
-    motion[:, 3:] = 25 * np.sin(t + np.arange(motion.shape[1] - 3)[None] * 0.7)
-    path = tmp_path / "generated.bvh"
-    path.write_text(format_bvh(type(rig)(rig.joints, 1 / 30, motion)))
-    return path
+def _clip(tmp: Path) -> Path:
+    return body_clip(tmp, frames=90, degrees=25)
 
 
 def _open(driver, path: Path) -> str:

@@ -72,11 +72,25 @@ def _assert_generated_hands(track: np.ndarray, frames: int) -> None:
     assert np.abs(np.diff(late, axis=0)).max() > 1e-3
 
 
+def _stream_through(clip, source, receiver: Receiver, between=None, **config):
+    """Stream ``clip`` through a bridge from ``source`` to ``receiver``, then close
+    all of them; returns (what was sent, the bridge) once the receiver is quiet."""
+    bridge = Bridge(BridgeConfig(listen=("127.0.0.1", 0), send=receiver.address, fps=30.0, **config), source).start()
+    sender = Sender(bridge.address, bundled=True)
+    try:
+        sent = sender.stream(clip, between=between)
+        receiver.wait_quiet()
+    finally:
+        sender.close()
+        bridge.close()
+        source.close()
+        receiver.close()
+    return sent, bridge
+
+
 def test_body_passes_unchanged_and_fingers_are_generated(clip, model):
     source = LocalHands(_engine(model), SessionOptions(commit=10, steps=4))
     receiver = Receiver()
-    bridge = Bridge(BridgeConfig(listen=("127.0.0.1", 0), send=receiver.address, fps=30.0), source).start()
-    sender = Sender(bridge.address, bundled=True)
 
     def bad_input(s: Sender, k: int) -> None:
         if k == 40:
@@ -85,14 +99,7 @@ def test_body_passes_unchanged_and_fingers_are_generated(clip, model):
             ints = message(BONE, ("LeftHand", "s"), *[(v, "i") for v in (0, 0, 0, 0, 0, 0, 1)])
             s.send_raw(ints.dgram)  # wrong argument types: dropped as the spec asks
 
-    try:
-        sent = sender.stream(clip, between=bad_input)
-        receiver.wait_quiet()
-    finally:
-        sender.close()
-        bridge.close()
-        source.close()
-        receiver.close()
+    sent, bridge = _stream_through(clip, source, receiver, between=bad_input)
     frames = len(clip.positions)
     got = receiver.messages()
     body_sent = [m.dgram for m in sent.messages if not _is_generated(m)]
@@ -110,18 +117,8 @@ def test_body_passes_unchanged_and_fingers_are_generated(clip, model):
 def test_wrists_are_replaced_when_asked(clip, model):
     source = LocalHands(_engine(model), SessionOptions(commit=10, steps=2))
     receiver = Receiver()
-    bridge = Bridge(BridgeConfig(listen=("127.0.0.1", 0), send=receiver.address, fps=30.0, wrists=True),
-                    source).start()
-    sender = Sender(bridge.address, bundled=True)
     short = type(clip)(clip.bones, clip.positions[:60], clip.rotations[:60], clip.fps)
-    try:
-        sent = sender.stream(short)
-        receiver.wait_quiet()
-    finally:
-        sender.close()
-        bridge.close()
-        source.close()
-        receiver.close()
+    sent, _ = _stream_through(short, source, receiver, wrists=True)
     sent_wrist = {tuple(m.params[4:8]) for m in sent.messages if _is_generated(m, WRIST_BONES)}
     got = [m for m in receiver.messages() if _is_generated(m, WRIST_BONES)]
     assert len(got) == 2 * 60
