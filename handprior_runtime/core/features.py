@@ -22,7 +22,6 @@ import numpy as np
 import torch
 
 from handprior_runtime.core import rotations as rot
-from handprior_runtime.core.constants import HAND_DIM  # noqa: F401  (re-exported for older imports)
 from handprior_runtime.core.kinematics import Motion
 from handprior_runtime.core.skeleton import (
     BODY_JOINTS,

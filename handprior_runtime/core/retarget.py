@@ -63,6 +63,7 @@ import numpy as np
 
 from handprior_runtime.core import rotations as rot
 from handprior_runtime.core.bvh import BvhData, add_joint, read_bvh
+from handprior_runtime.core.constants import MODEL_FPS
 from handprior_runtime.core.kinematics import Motion, forward_kinematics, global_to_local
 from handprior_runtime.core.skeleton import (
     FINGERS,
@@ -73,7 +74,6 @@ from handprior_runtime.core.skeleton import (
     template_skeleton,
 )
 
-TARGET_FPS = 30.0  # the prior runs at 30 FPS; every clip is resampled to it
 
 
 class RetargetError(ValueError):
@@ -767,7 +767,7 @@ def to_source(template: Motion, source: Motion, rt: Retargeter, joints: list[str
 # --- resampling -------------------------------------------------------------------
 
 
-def resample(motion: Motion, fps: float = TARGET_FPS) -> Motion:
+def resample(motion: Motion, fps: float = MODEL_FPS) -> Motion:
     """Resample to ``fps``: slerp for rotations, linear for translations."""
     # BVH frame times are written with ~7 digits (0.0333333): treat 1e-4
     # relative as the same rate rather than dropping a frame to rounding.

@@ -42,7 +42,7 @@ ControlRows = dict[str, tuple[np.ndarray, np.ndarray]]
 def control_rows(controls: Sequence[SessionControls | None], body_rows: Sequence[int],
                  dims: dict[str, int]) -> ControlRows:
     """The per-kind states and vectors of the layout above (``dims``: kind -> control_dim)."""
-    B, C = len(controls), len(body_rows)
+    B = len(controls)
     out: ControlRows = {}
     for kind, dim in dims.items():
         has = np.array([c is not None and kind in c.vectors for c in controls], dtype=bool)

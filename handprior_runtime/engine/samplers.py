@@ -93,10 +93,12 @@ def guided(denoise: DenoiseFn, guidance: torch.Tensor | float) -> DenoiseFn:
 
 
 @torch.no_grad()
-def sample(denoise: DenoiseFn, x_T: torch.Tensor, opts: SessionOptions, generator: torch.Generator | None = None) -> torch.Tensor:
+def sample(denoise: DenoiseFn, x_T: torch.Tensor, opts: SessionOptions, generator: torch.Generator | None = None,
+           schedule: CosineSchedule | None = None) -> torch.Tensor:
     """Run a whole sampler from ``x_T`` (B, ...); ``denoise`` already guided if wanted
-    (:func:`guided`). ``denoise`` is called with the *model* step (B,) long."""
-    sched = schedule_for(opts.steps)
+    (:func:`guided`). ``denoise`` is called with the *model* step (B,) long.
+    ``schedule``: the one to run (default: the trained one respaced to ``opts.steps``)."""
+    sched = schedule if schedule is not None else schedule_for(opts.steps)
     x = x_T
     B = x.shape[0]
     for k in reversed(range(sched.num_steps)):

@@ -43,7 +43,7 @@ from handprior_runtime.eval import metrics as M
 from handprior_runtime.core import rotations as rot
 from handprior_runtime.model.checkpoint import sha256_file
 from handprior_runtime.core.features import normalize_body
-from handprior_runtime.core.features import HAND_DIM
+from handprior_runtime.core.constants import HAND_DIM
 from handprior_runtime.eval.motion_embedding import data_fingerprint
 
 BODY_IN = 22 * 12

@@ -45,9 +45,9 @@ from pathlib import Path
 import numpy as np
 
 from handprior_runtime.core import rotations as rot
-from handprior_runtime.core.bvh import BvhData, format_bvh, parse_bvh, read_bvh
+from handprior_runtime.core.bvh import BvhData, parse_bvh, read_bvh
 from handprior_runtime.core.kinematics import Motion
-from handprior_runtime.core.skeleton import FINGERS, HAND_JOINTS, TEMPLATE, hand_rot_joints, hand_subtree
+from handprior_runtime.core.skeleton import HAND_JOINTS, TEMPLATE, hand_rot_joints, hand_subtree
 
 MOVING_STD_DEG = 10.0  # a hand whose captured total flexion varies less is held still (as bvhcheck)
 PICTURE_FRAMES = 6

@@ -44,7 +44,7 @@ from scipy.ndimage import gaussian_filter1d
 
 from handprior_runtime.core import rotations as rot
 from handprior_runtime.core.kinematics import Motion
-from handprior_runtime.core.skeleton import FINGERS, TEMPLATE, hand_rot_joints
+from handprior_runtime.core.skeleton import TEMPLATE, hand_rot_joints
 from handprior_runtime.data import anatomy as ha
 
 HELD_STD_DEG = 10.0  # total-flexion std under which a hand is held still (as bvhcheck treats it)

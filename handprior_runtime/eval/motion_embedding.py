@@ -40,15 +40,14 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from handprior_runtime.model.checkpoint import sha256_file
-from handprior_runtime.core.features import HAND_DIM
-from handprior_runtime.model.network import L, P
+from handprior_runtime.core.constants import HAND_DIM, HISTORY_FRAMES, WINDOW_FRAMES
 
 FORMAT = "handprior-motion-ae"
 FORMAT_VERSION = 1
 WEIGHTS_FILE = "motion_ae.safetensors"
 CONFIG_FILE = "motion_ae.json"
-HISTORY = P  # a training window starting at s covers frames s+P .. s+P+L-1
-WINDOW = L  # 45 frames per embedded window
+HISTORY = HISTORY_FRAMES  # a training window starting at s covers frames s+P .. s+P+L-1
+WINDOW = WINDOW_FRAMES  # 45 frames per embedded window
 
 
 class MotionAEError(RuntimeError):

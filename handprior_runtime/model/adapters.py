@@ -36,12 +36,16 @@ from typing import Callable, Mapping
 import numpy as np
 import torch
 import torch.nn.functional as F
-from safetensors import SafetensorError
-from safetensors.torch import load_file
 from torch import nn
 
 from handprior_runtime.data import attributes as attr
-from handprior_runtime.model.artifact_files import atomic_write_text, read_format_json, sha256_file, write_weights
+from handprior_runtime.model.artifact_files import (
+    atomic_write_text,
+    load_weights,
+    read_format_json,
+    sha256_file,
+    write_weights,
+)
 
 FORMAT = "handprior-control-adapter"
 FORMAT_VERSION = 1
@@ -385,14 +389,5 @@ def load_adapter(directory: str | Path, prior_sha256: str, device: str | torch.d
         calibration = {k: attr.AttributeCalibration.from_dict(v) for k, v in doc.get("calibration", {}).items()}
     except (KeyError, TypeError, ValueError) as e:
         raise AdapterError(f"{directory / CONFIG_FILE}: invalid config ({e})") from None
-    try:
-        state = load_file(str(weights), device=str(device))
-    except (SafetensorError, OSError) as e:
-        raise AdapterError(f"{weights}: cannot be read as safetensors ({e})") from None
-    adapter = ControlAdapter(config)
-    try:
-        adapter.load_state_dict(state, strict=True)
-    except RuntimeError as e:
-        raise AdapterError(f"{weights}: weights do not fit the config ({e})") from None
-    adapter.to(device).eval()
+    adapter = load_weights(ControlAdapter(config), weights, AdapterError, CONFIG_FILE, device)
     return LoadedAdapter(adapter, config, prior_sha256, calibration, dict(doc.get("meta", {})))

@@ -12,7 +12,8 @@ import tempfile
 from pathlib import Path
 
 import torch
-from safetensors.torch import save_file
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
 
 
 def sha256_file(path: str | Path) -> str:
@@ -65,3 +66,24 @@ def read_format_json(path: Path, directory: str | Path, fmt: str, version: int, 
     if doc.get("format_version") != version:
         raise error(f"{path}: format version {doc.get('format_version')!r}, this code reads {version}")
     return doc
+
+
+def load_weights(module: torch.nn.Module, path: Path, error: type[Exception], config_name: str,
+                 device: str | torch.device = "cpu") -> torch.nn.Module:
+    """Load ``path`` (safetensors) into ``module`` strictly and put it on ``device``
+    in eval mode; unreadable, non-finite or ill-fitting weights raise ``error``."""
+    try:
+        state = load_file(str(path), device=str(device))
+    except (SafetensorError, OSError) as e:
+        raise error(f"{path}: cannot be read as safetensors ({e})") from None
+    # The checksum proves the file is the one saved, not that training produced
+    # a usable model: NaN weights would surface much later as NaN hands.
+    bad = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise error(f"{path}: {len(bad)} weight tensors hold NaN or infinite values (first: {bad[0]}); "
+                    "the model is broken (a diverged training run?)")
+    try:
+        module.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise error(f"{path}: weights do not fit the config in {config_name} ({e})") from None
+    return module.to(device).eval()

@@ -22,12 +22,16 @@ from pathlib import Path
 import numpy as np
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file
 
 from handprior_runtime.core import skeleton as sk
 from handprior_runtime.data.dataset import stats_from_json, stats_to_json
-from handprior_runtime.model.artifact_files import atomic_write_text, read_format_json, sha256_file, write_weights
+from handprior_runtime.model.artifact_files import (
+    atomic_write_text,
+    load_weights,
+    read_format_json,
+    sha256_file,
+    write_weights,
+)
 from handprior_runtime.model.network import HandPrior, PriorConfig
 
 FORMAT = "handprior-prior-checkpoint"
@@ -148,22 +152,7 @@ def load_checkpoint(directory: str | Path, device: str | torch.device = "cpu") -
         if not np.isfinite(stats[k]).all() or (k == "body_std" and (stats[k] <= 0).any()):
             raise CheckpointError(f"{config_path}: stats {k} holds non-finite{' or non-positive' if k == 'body_std' else ''} "
                                   "values; the model is broken")
-    try:
-        state = load_file(str(weights), device=str(device))
-    except (SafetensorError, OSError) as e:
-        raise CheckpointError(f"{weights}: cannot be read as safetensors ({e})") from None
-    # The checksum proves the file is the one saved, not that training produced
-    # a usable model: NaN weights would surface much later as NaN hands.
-    bad = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
-    if bad:
-        raise CheckpointError(f"{weights}: {len(bad)} weight tensors hold NaN or infinite values (first: {bad[0]}); "
-                              "the model is broken (a diverged training run?)")
-    model = HandPrior(config)
-    try:
-        model.load_state_dict(state, strict=True)
-    except RuntimeError as e:
-        raise CheckpointError(f"{weights}: weights do not fit the config in {CONFIG_FILE} ({e})") from None
-    model.to(device).eval()
+    model = load_weights(HandPrior(config), weights, CheckpointError, CONFIG_FILE, device)
     meta = dict(doc.get("meta", {}))
     meta.setdefault("skeleton", doc.get("skeleton"))
     meta["checksum"] = actual  # verified above; keys caches (ONNX graphs) to these exact weights

@@ -5,7 +5,7 @@ Indexing: step ``t`` in ``[0, T)``; ``alpha_bar[t]`` is the signal level of x_t,
 predicts ``x0`` directly (paper 3.2). Everything here is pure: tensors in,
 tensors out; the schedule tensors are float32 on the device they are moved to.
 
-The few-step samplers (DDIM etc.) live in ``samplers.py``; what they need from
+Every sampler (DDPM, DDIM, guidance) lives in ``engine/samplers.py``; what they need from
 here is :meth:`CosineSchedule.respace` (a schedule over a subset of the steps,
 with betas recomputed from ``alpha_bar`` so DDPM works on it too) and
 :meth:`CosineSchedule.ddim_timesteps`.
@@ -14,7 +14,7 @@ with betas recomputed from ``alpha_bar`` so DDPM works on it too) and
 from __future__ import annotations
 
 import math
-from typing import Callable, Sequence
+from typing import Sequence
 
 import torch
 
@@ -144,44 +144,3 @@ class CosineSchedule:
                 setattr(self, k, v.to(device))
         return self
 
-
-DenoiseFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
-
-
-def cfg_combine(x0_batched: torch.Tensor, cfg_scale: float) -> torch.Tensor:
-    """(2B, ...) [conditional ; unconditional] -> x_uncond + s (x_cond - x_uncond)."""
-    cond, uncond = x0_batched.chunk(2, dim=0)
-    return uncond + cfg_scale * (cond - uncond)
-
-
-@torch.no_grad()
-def ddpm_sample(
-    denoise_fn: DenoiseFn,
-    shape: Sequence[int],
-    schedule: CosineSchedule,
-    generator: torch.Generator | None = None,
-    cfg_scale: float = 1.0,
-    device=None,
-) -> torch.Tensor:
-    """Ancestral DDPM sampling over every entry of ``schedule``, x0 parameterised.
-
-    ``denoise_fn(x_t, t) -> x0_hat`` with t the model step (B,) long. With
-    ``cfg_scale == 1`` it is called with batch B = shape[0]. Otherwise it is
-    called once per step with batch 2B, rows [:B] meant to be conditional and
-    rows [B:] unconditional (build it on ``Condition.cat([cond, null])``), and
-    ``x0 = x_uncond + s (x_cond - x_uncond)``. Noise is drawn on the CPU from
-    ``generator`` (reproducible across devices) and moved to ``device``.
-    """
-    B = shape[0]
-    x = torch.randn(*shape, generator=generator).to(device)
-    guided = cfg_scale != 1.0
-    for i in reversed(range(schedule.num_steps)):
-        idx = torch.full((B,), i, dtype=torch.long, device=x.device)
-        t_model = schedule.timesteps.to(x.device)[idx]
-        if guided:
-            x0 = cfg_combine(denoise_fn(torch.cat([x, x]), torch.cat([t_model, t_model])), cfg_scale)
-        else:
-            x0 = denoise_fn(x, t_model)
-        noise = torch.randn(*shape, generator=generator).to(x.device) if i > 0 else torch.zeros_like(x)
-        x = schedule.ddpm_step(x, idx, x0, noise)
-    return x

@@ -38,10 +38,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from handprior_runtime.engine import samplers
+from handprior_runtime.engine.options import SessionOptions
 from handprior_runtime.model.checkpoint import save_checkpoint
 from handprior_runtime.data.dataset import HandWindowDataset, batch_indices
 from handprior_runtime.model.train_state import load_train_state, save_train_state
-from handprior_runtime.model.diffusion import CosineSchedule, ddpm_sample
+from handprior_runtime.model.diffusion import CosineSchedule
 from handprior_runtime.model.losses import hand_joint_positions, prior_loss
 from handprior_runtime.model.network import (
     CONFIGS,
@@ -358,13 +360,22 @@ def evaluate(
         if cfg_scale != 1.0:
             cond = Condition.cat([cond, model.null_condition(B, device)])
         g = torch.Generator().manual_seed(_derived_seed(seed, 11))
-        x0 = ddpm_sample(lambda x, t: model.denoise(x, t, cond), tuple(b["hands"].shape), schedule, g, cfg_scale, device)
+        x0 = _ddpm_samples(lambda x, t: model.denoise(x, t, cond), b["hands"].shape, schedule, g, cfg_scale, device)
         out["sample_l1"] = float((x0 - b["hands"]).abs().mean())
         pos_hat = hand_joint_positions(x0, b["wrist"])
         pos = hand_joint_positions(b["hands"], b["wrist"])
         out["sample_mpjpe_cm"] = float((pos_hat - pos).norm(dim=-1).mean())
     model.train(was_training)
     return out
+
+
+def _ddpm_samples(denoise, shape, schedule: CosineSchedule, g: torch.Generator, cfg_scale: float, device) -> torch.Tensor:
+    """Full ancestral DDPM over the training schedule with the engine's sampler
+    functions (``denoise`` returns 2B rows [cond ; uncond] when cfg_scale != 1)."""
+    opts = SessionOptions(sampler="ddpm", steps=schedule.num_steps, guidance=cfg_scale)
+    fn = samplers.guided(denoise, cfg_scale) if cfg_scale != 1.0 else denoise
+    x_T = torch.randn(*shape, generator=g).to(device)
+    return samplers.sample(fn, x_T, opts, g, schedule=schedule)
 
 
 # --------------------------------------------------------------------------- main entry

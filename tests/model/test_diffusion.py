@@ -7,7 +7,14 @@ import math
 import pytest
 import torch
 
-from handprior_runtime.model.diffusion import CosineSchedule, cfg_combine, ddpm_sample
+from handprior_runtime.engine import samplers
+from handprior_runtime.model.diffusion import CosineSchedule
+from handprior_runtime.model.training import _ddpm_samples
+
+
+def ddpm_sample(denoise, shape, schedule, generator, cfg_scale=1.0):
+    """Training validation's full DDPM (built on the engine's sampler functions)."""
+    return _ddpm_samples(denoise, shape, schedule, generator, cfg_scale, "cpu")
 
 
 def test_cosine_schedule_values():
@@ -90,7 +97,7 @@ def test_ddpm_sample_with_oracle_and_cfg():
     out = ddpm_sample(guided, (2, 4), s, torch.Generator().manual_seed(0), cfg_scale=2.5)
     assert set(sizes) == {4} and len(sizes) == 50
     assert torch.allclose(out, torch.full((2, 4), -1.0 + 2.5 * 2.0), atol=1e-4)
-    assert torch.equal(cfg_combine(torch.cat([cond_x0, uncond_x0]), 1.0), cond_x0)
+    assert torch.equal(samplers.combine_guidance(torch.cat([cond_x0, uncond_x0]), 1.0), cond_x0)
 
 
 def test_ddim_and_respaced_ddpm_with_oracle():
