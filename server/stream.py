@@ -715,7 +715,7 @@ class Connection:
                         f"session {st.sid!r}: the model's hands for frames {first}..{first + count - 1} were not "
                         "finite; those frames hold the last good hands and the session's history was reset (it "
                         "goes on with the next frames)", session=st.sid, request="frames", first_frame=first,
-                        count=count)
+                        count=count, notice=True)
         if not np.isfinite(hf.rotations).all():  # the session guards this; never send one anyway
             log.error("session %s: non-finite hands reached the server; not sent", st.sid)
             self._error(st.binary, "internal", f"session {st.sid!r}: the hands of frames {hf.first_frame}.."

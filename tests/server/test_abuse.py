@@ -209,7 +209,40 @@ def test_non_finite_output_is_held_reported_and_the_session_recovers(poison_mode
                            and m["first_frame"] <= e["first_frame"] < m["first_frame"] + m["count"])
         assert msgs.index(e) < first_hands
     assert msgs[-1]["frames_sent"] == msgs[-1]["frames_received"] == 40
+    assert held[0].get("notice") is True
     assert replaced >= 4
+
+
+def test_the_python_client_reads_on_through_a_held_window(poison_model, tmp_path, rig, hierarchy):
+    """A notice (non_finite_output) is kept in Session.errors; hands() goes on to the end."""
+    from handprior_client import Client
+
+    srv = start_server(tmp_path, poison_model)
+
+    async def main():
+        async with Client.connect(srv.ws) as client:
+            s = await client.open({"hierarchy": hierarchy}, commit=5)
+            rows = []
+            for i in range(40):
+                row = _row(rig)
+                row[0] = 0.05 * min(i, 19)
+                rows.append(row)
+            await s.send_channels(np.array(rows))
+            await s.flush()
+            got = 0
+            async for h in s.hands():
+                got += len(h.rotations)
+                if got >= 40:
+                    break
+            await s.close()
+            return got, [e.code for e in s.errors]
+
+    try:
+        got, codes = run(main())
+    finally:
+        srv.stop()
+    assert got == 40
+    assert codes and set(codes) == {"non_finite_output"}
 
 
 # --- 2. a huge rig ---------------------------------------------------------------------------

@@ -175,13 +175,15 @@ class Session:
 
     async def hands(self, raise_errors: bool = True) -> AsyncIterator[HandFrames]:
         """Hand frames in order until the session is closed. Error events raise
-        :class:`HandpriorError` unless ``raise_errors`` is False (a refused ``set_controls``
-        is :meth:`set_controls`' to report: the stream goes on)."""
+        :class:`HandpriorError` unless ``raise_errors`` is False. Two kinds never raise
+        here, as the stream goes on after them: a refused ``set_controls`` (it is
+        :meth:`set_controls`' to report) and a notice (``"notice": true``, e.g.
+        ``non_finite_output``: some frames were held); both are kept in :attr:`errors`."""
         async for msg in self.events():
             kind = msg.get("type")
             if kind == "hands":
                 yield HandFrames(int(msg["first_frame"]), msg["_array"])
-            elif kind == "error" and raise_errors and msg.get("request") != "set_controls":
+            elif kind == "error" and raise_errors and msg.get("request") != "set_controls" and not msg.get("notice"):
                 raise HandpriorError(msg)
 
     def _deliver(self, msg: dict) -> None:
