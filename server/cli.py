@@ -24,6 +24,11 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--model", default=None, metavar="DIR", help="model directory (default: the bundled model)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None)
     p.add_argument("--backend", choices=("auto", "torch", "onnx"), default=None)
+    ctl = p.add_mutually_exclusive_group()
+    ctl.add_argument("--adapters", nargs="+", default=None, metavar="DIR",
+                     help="control adapter directories trained on the model (handprior train adapter), at most one "
+                          "per kind (default: the bundled adapters that fit the model)")
+    ctl.add_argument("--no-adapters", action="store_true", help="serve no attribute or text control")
     p.add_argument("--max-sessions", type=int, default=None)
     p.add_argument("--insecure-bind", action="store_true", default=None,
                    help="allow a non-loopback host without an API key (HANDPRIOR_ALLOW_PUBLIC=1)")
@@ -38,6 +43,7 @@ def settings_from_args(args: argparse.Namespace):
     given = {
         "host": args.host, "port": args.port, "model": args.model, "device": args.device, "backend": args.backend,
         "max_sessions": args.max_sessions, "allow_public": args.insecure_bind, "log_level": args.log_level,
+        "adapters": () if args.no_adapters else tuple(args.adapters) if args.adapters else None,
     }
     return Settings(**{k: v for k, v in given.items() if v is not None})
 

@@ -44,6 +44,9 @@ class Settings(BaseSettings):
 
     # --- model and engine -------------------------------------------------------------
     model: str | None = Field(None, description="model directory; unset: the bundled model")
+    adapters: tuple[str, ...] | None = Field(
+        None, description="control adapter directories (one per kind, each trained on this model); unset: the "
+                          "bundled adapters that fit the model; []: no controls. Env: a JSON list")
     device: Literal["auto", "cpu", "cuda"] = "auto"
     backend: Literal["auto", "torch", "onnx"] = "auto"
     max_batch: int = Field(64, ge=1, le=4096, description="windows per batched denoiser call")

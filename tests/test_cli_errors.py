@@ -123,6 +123,8 @@ CASES = [
     ("serve-corrupted-weights", "serve", ["--model", "{corrupted}", "--port", "0"],
      ["corrupted/model.safetensors", "sha256 mismatch"]),
     ("serve-bad-option", "serve", ["--port", "70000"], ["port: Input should be less than or equal to 65535"]),
+    ("serve-missing-adapter", "serve", ["--port", "0", "--adapters", "{dir}/no_adapter"],
+     ["no_adapter/adapter.json", "not found"]),
     ("stream-bad-bvh", "stream", ["{bad_bvh}", "-o", "{dir}/s.bvh", "--url", "ws://127.0.0.1:9/v1/stream"],
      ["bad.bvh line 3"]),
 ]

@@ -87,6 +87,23 @@ def test_hello_and_models_report_the_controls(server):
     assert run(hello())["controls"] == info
 
 
+@pytest.mark.parametrize("args, attribute, text", [(["--no-adapters"], False, False),
+                                                     (["--adapters", "{attribute}"], True, False)])
+def test_serve_loads_the_adapters_it_is_given(server, model_dir, tmp_path, args, attribute, text):
+    """`handprior serve --adapters DIR...` serves those adapters (here the bundled attribute
+    adapter alone), `--no-adapters` none; /v1/models says which."""
+    from handprior_runtime.engine.control_adapters import bundled_adapter_dirs
+
+    dirs = {d.name: str(d) for d in bundled_adapter_dirs()}
+    srv = start_server(tmp_path, model_dir, args=[a.format(**dirs) for a in args])
+    try:
+        info = httpx.get(srv.http + "/v1/models").json()["models"][0]["controls"]
+    finally:
+        srv.stop()
+    assert info["attribute"]["available"] is attribute and info["text"]["available"] is text
+    assert "no text adapter is loaded" in info["text"]["reason"]
+
+
 def test_set_controls_moves_the_next_windows_fist_tightness(server, clip, header, rig):
     """Three sessions, same body and seed: A asks for tight fists after two windows, B for open
     hands, C for nothing. Windows before the switch are the same for all three; from the acked
