@@ -59,9 +59,14 @@ class Settings(BaseSettings):
     max_pending_frames: int = Field(900, ge=1, description="frames accepted but not yet sent back, per session")
     idle_timeout_s: float = Field(60.0, gt=0, description="a session without messages for this long is closed")
     shutdown_timeout_s: float = Field(10.0, ge=0, description="how long shutdown waits to flush sessions")
+    # 4 MiB is minutes of hands for one connection's characters (a 45-frame JSON
+    # hands message is about 60 kB); the total bounds what many idle readers hold.
     max_outgoing_bytes: int = Field(
-        16 << 20, ge=1 << 16, description="replies (hands, pongs, errors, ...) queued for one connection and not yet "
-                                          "written; a client that lets more pile up is disconnected (code 1008)")
+        4 << 20, ge=1 << 16, description="replies (hands, pongs, errors, ...) queued for one connection and not yet "
+                                         "written; a client that lets more pile up is disconnected (code 1008)")
+    max_outgoing_bytes_total: int = Field(
+        64 << 20, ge=1 << 16, description="replies queued over all connections; past it the connection with the most "
+                                          "unread is disconnected (code 1008), so many slow readers cannot add up")
 
     # --- HTTP ---------------------------------------------------------------------------
     header_timeout_s: float = Field(10.0, gt=0, description="a connection must send a request's headers within "

@@ -70,6 +70,9 @@ router = APIRouter()
 
 _SENTINEL_CLOSE = object()
 _OFF_LOOP_BYTES = 64 << 10  # messages larger than this are decoded and validated on a thread
+# What one queued reply costs beyond its bytes (the queue entry, the bytes object):
+# counted so that a flood of tiny replies is bounded by memory, not by count.
+_ENTRY_BYTES = 128
 _CLOSE_GRACE_S = 5.0  # how long a dropped connection's close frame may wait for the client to read
 
 
@@ -112,6 +115,7 @@ class Hub:
         self.metrics = metrics
         self.engine: Any = None
         self.connections: set[Connection] = set()
+        self.out_bytes = 0  # replies queued over all connections (max_outgoing_bytes_total)
         self.sessions = 0
         self.draining = False
         self.worker: ThreadPoolExecutor | None = None
@@ -266,7 +270,7 @@ class Connection:
         self.metrics = hub.metrics
         self.loop = asyncio.get_running_loop()
         self.out: asyncio.Queue = asyncio.Queue()
-        self.out_bytes = 0  # queued replies not yet written (max_outgoing_bytes)
+        self._out_bytes = 0  # queued replies not yet written (max_outgoing_bytes); see out_bytes
         self.group = hub.new_group()
         self.sessions: dict[str, _Session] = {}
         self.closed_ids: dict[str, None] = {}  # recently closed ids (insertion-ordered, bounded)
@@ -276,6 +280,15 @@ class Connection:
         self._sessions_gone = asyncio.Event()
         self._sessions_gone.set()
         self._sender: asyncio.Task | None = None
+
+    @property
+    def out_bytes(self) -> int:
+        return self._out_bytes
+
+    @out_bytes.setter
+    def out_bytes(self, value: int) -> None:
+        self.hub.out_bytes += value - self._out_bytes  # the hub's total follows every change
+        self._out_bytes = value
 
     # --- lifecycle ------------------------------------------------------------------
 
@@ -306,6 +319,7 @@ class Connection:
                 pass
             if self._closer is not None:
                 await self._closer  # bounded by _CLOSE_GRACE_S
+            self.out_bytes = 0  # what is still queued goes with the connection
 
     async def drain(self, reason: str, timeout: float) -> None:
         for st in list(self.sessions.values()):
@@ -423,11 +437,13 @@ class Connection:
                 if count:
                     st.dropped += count
                 return
-            size = len(payload)
+            size = len(payload) + _ENTRY_BYTES
         self.out.put_nowait((payload, st, count, size))
         self.out_bytes += size
         if self.out_bytes > self.settings.max_outgoing_bytes:
             self._drop_slow_reader()
+        elif self.hub.out_bytes > self.settings.max_outgoing_bytes_total:
+            max(self.hub.connections, key=lambda c: c.out_bytes, default=self)._drop_slow_reader()
 
     def _drop_slow_reader(self) -> None:
         """The client lets its replies pile up: free them, close its sessions, close

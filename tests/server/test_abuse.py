@@ -302,6 +302,37 @@ def test_a_client_that_stops_reading_is_dropped_and_memory_stays_bounded(server,
         never_reads.close()
 
 
+def test_many_slow_readers_are_bounded_by_the_total(model_dir, tmp_path, hierarchy):
+    """Three clients that never read, each under the per-connection bound, together over
+    max_outgoing_bytes_total: the one with the most unread is dropped each time, and the
+    server goes on (a new client still streams)."""
+    srv = start_server(tmp_path, model_dir, env={"HANDPRIOR_MAX_OUTGOING_BYTES": str(64 << 20),
+                                                 "HANDPRIOR_MAX_OUTGOING_BYTES_TOTAL": str(MAX_OUTGOING)})
+    flooders = [RawWebsocket(srv.ws) for _ in range(3)]
+    try:
+        sent = [flood_pings(ws, hierarchy, limit=400) for ws in flooders]
+        deadline = time.monotonic() + 20
+        while metric(srv, "handprior_connections_dropped_total", reason="slow_reader") < 2 \
+                and time.monotonic() < deadline:
+            time.sleep(0.2)
+        # 3 x 400 pings of 100 kB would be 120 MB queued: at most the total is, and the
+        # connections holding it are dropped, though none reached its own bound.
+        assert metric(srv, "handprior_connections_dropped_total", reason="slow_reader") >= 2, sent
+
+        async def steady():
+            async with websockets.connect(srv.ws) as ws:
+                await ws.send(json.dumps(open_msg("after", hierarchy, commit=5)))
+                assert (await recv(ws))["type"] == "opened"
+                await ws.send(json.dumps({"type": "ping", "id": 1}))
+                return await until(ws, lambda m: m["type"] == "pong")
+
+        assert run(steady())["id"] == 1
+    finally:
+        for ws in flooders:
+            ws.close()
+        srv.stop()
+
+
 # --- 4. REST clients that give up --------------------------------------------------------------
 
 
