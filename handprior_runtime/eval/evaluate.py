@@ -229,9 +229,8 @@ def _eval_command(args) -> int:
                      options=replace(st.session_options(), seed=st.seed),
                      device=st.device, threads=st.threads, plots=st.plots)
         print((Path(args.out) / "captured.md").read_text())
-        if args.data is None:
-            return 0
-    elif args.data is None:
+        return 0  # --data gave the mean-pose baseline; the split's evaluation is a run of its own
+    if args.data is None:
         raise ValueError("handprior eval needs --data DIR (a built data directory) or --captured DIR")
     doc = run_eval(args.model, args.data, args.out, settings)
     print((Path(args.out) / "results.md").read_text())
