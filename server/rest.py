@@ -19,6 +19,7 @@ from handprior_runtime.core.bvh import BvhError, format_bvh, parse_bvh
 from handprior_runtime.core.retarget import RetargetError
 from handprior_runtime.engine.complete import write_hands
 from handprior_runtime.engine.controls import ControlRequest, parse_attribute_flags
+from handprior_runtime.engine import options as O
 from handprior_runtime.engine.options import BATCH_COMMIT, DEFAULTS, SessionOptions
 from handprior_runtime.engine.session import RigSpec, SessionError
 
@@ -125,12 +126,20 @@ _BVH_TYPES = ("text/plain", "application/octet-stream", "application/x-bvh", "ch
 _FRAMES_RE = re.compile(r"^\s*Frames\s*:\s*(\d+)", re.IGNORECASE | re.MULTILINE)
 
 router = APIRouter()
-public = APIRouter()  # no API key: liveness and readiness probes
+public = APIRouter()  # no API key: liveness and readiness probes, the options' defaults
 
 
 @public.get("/healthz", response_model=Health, summary="Liveness: the process is up")
 async def healthz() -> dict:
     return {"status": "ok"}
+
+
+@public.get("/v1/options", summary="Each session option's default, range and meaning",
+            description="From engine/options.py, the one source of the defaults (streams and whole clips "
+                        "share them, except commit: whole clips default to `clip_commit`). Public: the "
+                        "viewer fills its form from it before any key is typed.")
+async def options(settings: SettingsDep) -> dict:
+    return {"options": O.option_schema(P.STREAM_OPTIONS, max_steps=settings.max_steps), "clip_commit": BATCH_COMMIT}
 
 
 @public.get("/readyz", response_model=Readiness, summary="Readiness: model loaded and scheduler running",

@@ -126,6 +126,21 @@ def type_of(name: str) -> Any:
     return _TYPES[name]
 
 
+def option_schema(names: tuple[str, ...] = OPTION_NAMES, max_steps: int | None = None,
+                  commit: int | None = None) -> dict[str, dict]:
+    """name -> {"default", "lo", "hi", "doc"} (the sampler also its "choices"), for
+    clients that cannot import this module: the viewer (``GET /v1/options``) and the
+    Blender add-on. ``commit``: another default for it (whole clips: BATCH_COMMIT)."""
+    out: dict[str, dict] = {}
+    for name in names:
+        lo, hi = bounds(name, max_steps)
+        value = commit if name == "commit" and commit is not None else default(name)
+        out[name] = {"default": value, "lo": lo, "hi": hi, "doc": _FIELDS[name].metadata["doc"]}
+    if "sampler" in out:
+        out["sampler"]["choices"] = list(SAMPLERS)
+    return out
+
+
 # The options the Blender add-on offers. The add-on runs in Blender's own Python,
 # which has no handprior, so it reads them from a JSON file generated from the
 # fields above (``python -m handprior_runtime.engine.options``); a test checks
@@ -133,16 +148,9 @@ def type_of(name: str) -> Any:
 ADDON_OPTIONS: tuple[str, ...] = ("steps", "guidance", "seed", "sampler", "commit")
 
 
-def addon_schema(max_steps: int | None = None) -> dict[str, dict]:
-    """name -> {"default", "lo", "hi", "doc"} of the add-on's options; whole clips,
-    so commit defaults to BATCH_COMMIT."""
-    out: dict[str, dict] = {}
-    for name in ADDON_OPTIONS:
-        lo, hi = bounds(name, max_steps)
-        value = BATCH_COMMIT if name == "commit" else default(name)
-        out[name] = {"default": value, "lo": lo, "hi": hi, "doc": _FIELDS[name].metadata["doc"]}
-    out["sampler"]["choices"] = list(SAMPLERS)
-    return out
+def addon_schema() -> dict[str, dict]:
+    """The add-on's options: whole clips, so commit defaults to BATCH_COMMIT."""
+    return option_schema(ADDON_OPTIONS, commit=BATCH_COMMIT)
 
 
 if __name__ == "__main__":

@@ -17,8 +17,10 @@ import httpx
 import numpy as np
 import pytest
 
-from .clips import body_clip
+from handprior_runtime.engine.options import DEFAULTS
+
 from ..server.helpers import REPO, start_server, test_model_dir
+from .clips import body_clip
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver")
@@ -43,6 +45,8 @@ def test_vendored_three_is_the_locked_version():
 
 
 def test_viewer_is_served(server):
+    options = httpx.get(server.http + "/v1/options").json()["options"]
+    assert {k: v["default"] for k, v in options.items()} == {k: getattr(DEFAULTS, k) for k in options}
     r = httpx.get(server.http + "/viewer", follow_redirects=True)
     assert r.status_code == 200 and "handprior viewer" in r.text
     js = httpx.get(server.http + "/viewer/vendor/three/BVHLoader.js")
@@ -109,6 +113,10 @@ def test_drop_complete_scrub_and_stream_live(tmp_path, server, browser):
     clip = _clip(tmp_path)
     browser.get(server.http + "/viewer/")
     assert _wait(browser, "window.viewer && window.viewer.state", lambda s: s == "empty") == "empty"
+    # The form shows the server's defaults (GET /v1/options, from engine/options.py).
+    _wait(browser, "window.viewer.options", lambda o: o is not None)
+    form = browser.execute_script("return ['steps', 'guidance', 'seed', 'commit'].map((id) => Number(document.getElementById(id).value))")
+    assert form == [DEFAULTS.steps, DEFAULTS.guidance, DEFAULTS.seed, DEFAULTS.commit]
     # A body-only clip: completed through REST and shown alone.
     assert _open(browser, clip) == "ready"
     figures = browser.execute_script("return window.viewer.figures")

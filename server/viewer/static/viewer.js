@@ -392,11 +392,33 @@ function poseHands(state, frame) {
 
 $('live').addEventListener('click', () => input.text && live());
 
+async function loadOptions() {
+	// The server's defaults and ranges (engine/options.py), so the form never disagrees with them.
+	try {
+		const res = await fetch('../v1/options');
+		if (!res.ok) throw new Error(`HTTP ${res.status}`);
+		const { options } = await res.json();
+		for (const id of ['steps', 'guidance', 'seed', 'commit']) {
+			const o = options[id];
+			const el = $(id);
+			el.value = o.default;
+			if (o.lo !== null) el.min = o.lo;
+			if (o.hi !== null) el.max = o.hi;
+			el.title = o.doc;
+		}
+		window.viewer.options = options;
+	} catch (err) {
+		status(`could not read the server's options (${err.message})`, true);
+	}
+}
+loadOptions();
+
 // --- what tests (and the console) can ask ---------------------------------------------------
 
 window.viewer = {
 	state: 'empty',
 	lastError: null,
+	options: window.viewer?.options ?? null, // GET /v1/options (loadOptions)
 	get frames() { return view.frames; },
 	get figures() { return view.figures.map((f) => ({ kind: f.kind, label: f.label, bones: f.bones.length, hand: f.hand.length })); },
 	get live() { return view.live ? { sent: view.live.sent, received: view.live.received } : null; },
