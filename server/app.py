@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import itertools
 import logging
 from typing import Any, Callable
 
@@ -152,12 +151,11 @@ def _slug(status: int) -> str:
             415: "unsupported_media_type", 422: "invalid_request", 503: "not_ready"}.get(status, f"http_{status}")
 
 
-async def _poll_metrics(app: FastAPI, period: float = 1.0, release_every: int = 1) -> None:
-    for n in itertools.count(1):
+async def _poll_metrics(app: FastAPI, period: float = 1.0) -> None:
+    while True:
         await asyncio.sleep(period)
         try:
             app.state.metrics.poll(app.state.engine)
         except Exception:  # metrics must never take the server down
             log.exception("polling engine stats")
-        if n % release_every == 0:
-            memory.release()  # what bursts of work freed goes back to the system
+        memory.release()  # what bursts of work freed goes back to the system

@@ -365,8 +365,7 @@ def save_adapter(directory: str | Path, adapter: ControlAdapter, prior_sha256: s
 
 
 def read_adapter_config(directory: str | Path) -> dict:
-    return read_format_json(Path(directory) / CONFIG_FILE, directory, FORMAT, FORMAT_VERSION, AdapterError,
-                            "control adapter")
+    return read_format_json(directory, CONFIG_FILE, FORMAT, FORMAT_VERSION, AdapterError, "control adapter")
 
 
 def load_adapter(directory: str | Path, prior_sha256: str, device: str | torch.device = "cpu") -> LoadedAdapter:

@@ -51,10 +51,11 @@ def write_weights(path: Path, tensors: dict[str, torch.Tensor], fmt: str) -> str
     return digest
 
 
-def read_format_json(path: Path, directory: str | Path, fmt: str, version: int, error: type[Exception],
+def read_format_json(directory: str | Path, name: str, fmt: str, version: int, error: type[Exception],
                      what: str) -> dict:
-    """The JSON document at ``path`` if it is format ``fmt`` version ``version``;
+    """The JSON document ``directory/name`` if it is format ``fmt`` version ``version``;
     otherwise ``error`` naming the problem (``what``: the kind of directory)."""
+    path = Path(directory) / name
     if not path.is_file():
         raise error(f"{path}: not found; is {directory} a {what} directory?")
     try:

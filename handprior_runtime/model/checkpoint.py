@@ -88,8 +88,7 @@ def save_checkpoint(directory: str | Path, model: torch.nn.Module, stats: dict, 
 
 def read_checkpoint_config(directory: str | Path) -> dict:
     """The parsed config.json of a checkpoint (no weights read)."""
-    return read_format_json(Path(directory) / CONFIG_FILE, directory, FORMAT, FORMAT_VERSION, CheckpointError,
-                            "handprior checkpoint")
+    return read_format_json(directory, CONFIG_FILE, FORMAT, FORMAT_VERSION, CheckpointError, "handprior checkpoint")
 
 
 def _json_fits(value, want: type) -> bool:

@@ -418,7 +418,7 @@ loadOptions();
 window.viewer = {
 	state: 'empty',
 	lastError: null,
-	options: window.viewer?.options ?? null, // GET /v1/options (loadOptions)
+	options: null, // set by loadOptions once GET /v1/options answers (always after this object exists)
 	get frames() { return view.frames; },
 	get figures() { return view.figures.map((f) => ({ kind: f.kind, label: f.label, bones: f.bones.length, hand: f.hand.length })); },
 	get live() { return view.live ? { sent: view.live.sent, received: view.live.received } : null; },
