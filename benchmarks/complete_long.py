@@ -45,6 +45,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=9000)
     ap.add_argument("--backend", default="auto")
     ap.add_argument("--steps", type=int, default=DEFAULTS.steps)
+    ap.add_argument("--sampler", default=DEFAULTS.sampler)
     ap.add_argument("--model", default=None)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -55,14 +56,16 @@ def main(argv=None) -> int:
         warm = Path(tmp) / "warm.bvh"
         write_bvh(warm, BvhData(clip.joints, clip.frame_time, clip.motion[:200]))
         engine = load_engine(args.model, EngineConfig(backend=args.backend, device="cpu"))
-        opts = SessionOptions(commit=BATCH_COMMIT, steps=args.steps)
+        opts = SessionOptions(commit=BATCH_COMMIT, steps=args.steps, sampler=args.sampler)
         complete_file(engine, warm, dst, "bandai", opts, progress=False)  # warm-up (first-call allocations)
         t0 = time.perf_counter()
         n = complete_file(engine, src, dst, "bandai", opts, progress=False)
         wall = time.perf_counter() - t0
+    ran = "distilled" if (args.sampler in ("auto", "distilled") and engine.student is not None) else "ddim"
     result = {"frames": n, "seconds": round(wall, 2), "fps": round(n / wall, 1), "backend": engine.backend.name,
-              "steps": args.steps}
-    print(f"{n} frames completed in {wall:.2f} s ({n / wall:.0f} frames/s, {engine.backend.name}, {args.steps} steps)")
+              "sampler": args.sampler, "ran": ran, "steps": engine.student.steps if ran == "distilled" else args.steps}
+    print(f"{n} frames completed in {wall:.2f} s ({n / wall:.0f} frames/s, {engine.backend.name}, sampler "
+          f"{args.sampler}: {ran}, {result['steps']} steps)")
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2))
     return 0

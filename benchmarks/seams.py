@@ -1,6 +1,7 @@
 """Do autoregressive windows join without visible seams?
 
-    python benchmarks/seams.py --data DIR [--model DIR] [--clips 20] [--commits 45,15] [--json FILE]
+    python benchmarks/seams.py --data DIR [--model DIR] [--clips 20] [--commits 45,15,5,1] [--sampler auto]
+                               [--ae report/motion_ae] [--json FILE]
 
 Streams held-out clips through engine sessions and compares the jerk of the
 generated hand joints (world positions, cm/frame^3) at window boundaries
@@ -8,6 +9,12 @@ generated hand joints (world positions, cm/frame^3) at window boundaries
 the join) against the jerk inside windows, next to the same split of the
 ground truth. A seam shows as a boundary/inside ratio well above the ground
 truth's.
+
+Beside the seams, each commit's quality as the evaluation measures it (FID,
+MPJPE, Root Error, jerk: ``eval/scoring.py``), so small commits can be compared
+with whole windows (commit 45). The motion autoencoder of the FID is the one in
+``--ae`` (an evaluation report's ``motion_ae``), trained and cached there if it
+is missing.
 """
 
 from __future__ import annotations
@@ -27,7 +34,8 @@ from handprior_runtime.engine.options import SessionOptions  # noqa: E402
 from handprior_runtime.eval import baselines as BL  # noqa: E402
 from handprior_runtime.eval.clips import select_clips  # noqa: E402
 from handprior_runtime.eval.generate import generate, make_engine  # noqa: E402
-from handprior_runtime.eval.scoring import world_hand_positions  # noqa: E402
+from handprior_runtime.eval.motion_embedding import clip_windows, embed_windows, load_or_train  # noqa: E402
+from handprior_runtime.eval.scoring import score, world_hand_positions  # noqa: E402
 from handprior_runtime.eval.settings import EvalSettings  # noqa: E402
 from handprior_runtime.model.checkpoint import load_checkpoint  # noqa: E402
 
@@ -51,17 +59,22 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default=str(BUNDLED_MODEL))
     ap.add_argument("--clips", type=int, default=20)
     ap.add_argument("--max-frames", type=int, default=300)
-    ap.add_argument("--commits", default="45,15")
+    ap.add_argument("--commits", default="45,15,5,1")
     ap.add_argument("--steps", type=int, default=SessionOptions().steps)
+    ap.add_argument("--sampler", default=SessionOptions().sampler)
+    ap.add_argument("--ae", default="report/motion_ae", help="motion autoencoder cache (an eval report's motion_ae)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     loaded = load_checkpoint(args.model)
     clips = select_clips(BL.load_clips(args.data, "test"), args.clips, args.max_frames)
     engine = make_engine(loaded, EvalSettings(threads=2))
-    gt_b, gt_i = [], []
+    ae, _ = load_or_train(args.data, args.ae, log=print)
+    gt_windows = np.concatenate([clip_windows(c.hands) for c in clips])
+    gt_emb = embed_windows(ae, gt_windows)
     results = []
     for commit in (int(c) for c in args.commits.split(",")):
-        preds, _ = generate(engine, clips, [0], SessionOptions(commit=commit, steps=args.steps))
+        preds, _ = generate(engine, clips, [0], SessionOptions(commit=commit, steps=args.steps, sampler=args.sampler))
+        quality = score(preds, clips, ae, gt_emb)
         b_all, i_all, gb, gi = [], [], [], []
         for c, hands in zip(clips, preds[0]):
             b, i = boundary_split(world_hand_positions(hands, c), commit)
@@ -75,12 +88,16 @@ def main(argv=None) -> int:
             "commit": commit, "boundary_jerk": float(b.mean()), "inside_jerk": float(i.mean()),
             "ratio": float(b.mean() / i.mean()), "gt_boundary_jerk": float(gb.mean()), "gt_inside_jerk": float(gi.mean()),
             "gt_ratio": float(gb.mean() / gi.mean()),
+            **{k: quality[k] for k in ("fid", "mpjpe_cm", "root_err_deg", "jerk")},
         })
-    print(f"{len(clips)} test clips, DDIM {args.steps}; jerk in cm/frame^3 of world hand-joint positions")
-    print(f"{'commit':>6} {'boundary':>9} {'inside':>8} {'ratio':>6} | {'GT bound':>8} {'GT in':>7} {'GT ratio':>8}")
+    print(f"{len(clips)} test clips, sampler {args.sampler} (prior steps {args.steps}); jerk in cm/frame^3 of world "
+          "hand-joint positions")
+    print(f"{'commit':>6} {'boundary':>9} {'inside':>8} {'ratio':>6} | {'GT bound':>8} {'GT in':>7} {'GT ratio':>8} | "
+          f"{'FID':>6} {'MPJPE':>6} {'Root':>6} {'jerk':>6}")
     for r in results:
         print(f"{r['commit']:>6} {r['boundary_jerk']:>9.3f} {r['inside_jerk']:>8.3f} {r['ratio']:>6.2f} | "
-              f"{r['gt_boundary_jerk']:>8.3f} {r['gt_inside_jerk']:>7.3f} {r['gt_ratio']:>8.2f}")
+              f"{r['gt_boundary_jerk']:>8.3f} {r['gt_inside_jerk']:>7.3f} {r['gt_ratio']:>8.2f} | "
+              f"{r['fid']:>6.3f} {r['mpjpe_cm']:>6.2f} {r['root_err_deg']:>6.1f} {r['jerk']:>6.3f}")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
     return 0

@@ -1,13 +1,15 @@
 """Throughput of the inference engine, measured in one run on one machine.
 
-    python benchmarks/throughput.py [--quick] [--json FILE] [--model DIR] [--steps 8]
+    python benchmarks/throughput.py [--quick] [--json FILE] [--model DIR] [--steps 8] [--samplers distilled,ddim]
     python benchmarks/throughput.py --controls [--quick] [--json FILE]
 
 Reports generated hand frames per second for one stream and in aggregate for
-1, 4, 16 and 64 concurrent sessions (commit 45 and 15), per-window latency
-p50/p99, the denoiser's FLOPs per generated frame and the fraction of this
-machine's matrix-multiply peak it reaches (the peak measured in the same run),
-for the torch and ONNX Runtime backends. Real model, real BVH bodies.
+1, 4, 16 (and 64) concurrent sessions at commits 45, 15, 5, 2 and 1 (the prior's
+own sampler: 45, 15 and 5), per-window latency p50/p99, the denoiser's FLOPs per
+generated frame and the fraction of this machine's matrix-multiply peak it
+reaches (the peak measured in the same run), for each sampler (the distilled
+student: one pass per step; the prior's 'ddim': two) and backend (torch; ONNX
+Runtime runs the prior only). Real model, real BVH bodies.
 
 ``--controls``: the cost of the control adapters instead (torch backend, the
 bundled adapters): aggregate frames per second with every session controlled
@@ -64,7 +66,7 @@ def _clip():
 
 
 def run_case(engine: Engine, body, hierarchy: str, sessions: int, commit: int, steps: int, frames: int,
-             controls=None) -> dict:
+             controls=None, sampler: str = "ddim") -> dict:
     """``sessions`` streams each pushing ``frames`` frames in chunks of ``commit``
     (as a live source would), all served by one engine, each with ``controls``
     (None: none); wall time until every frame is answered."""
@@ -75,7 +77,8 @@ def run_case(engine: Engine, body, hierarchy: str, sessions: int, commit: int, s
             got[k] += len(f.rotations)
 
         opened.append(engine.open_session(RigSpec(preset="bandai", hierarchy=hierarchy),
-                                          SessionOptions(commit=commit, steps=steps, seed=k, max_pending=10**6), cb,
+                                          SessionOptions(commit=commit, steps=steps, seed=k, max_pending=10**6,
+                                                         sampler=sampler), cb,
                                           controls=controls))
     engine.stats()  # reset counters
     motion = body.motion
@@ -95,7 +98,7 @@ def run_case(engine: Engine, body, hierarchy: str, sessions: int, commit: int, s
     assert got == [frames] * sessions, f"lost frames: {got}"
     lat = np.array(st["window_latency_s"]) * 1000
     return {
-        "sessions": sessions, "commit": commit, "steps": steps, "frames_per_session": frames,
+        "sampler": sampler, "sessions": sessions, "commit": commit, "steps": steps, "frames_per_session": frames,
         "wall_s": round(wall, 3), "fps_aggregate": round(sessions * frames / wall, 1),
         "fps_per_session": round(frames / wall, 1),
         "window_ms_p50": round(float(np.percentile(lat, 50)), 2), "window_ms_p99": round(float(np.percentile(lat, 99)), 2),
@@ -103,11 +106,12 @@ def run_case(engine: Engine, body, hierarchy: str, sessions: int, commit: int, s
     }
 
 
-def one_stream(engine: Engine, body, hierarchy: str, steps: int, frames: int) -> dict:
+def one_stream(engine: Engine, body, hierarchy: str, steps: int, frames: int, sampler: str = "ddim") -> dict:
     """A whole clip through one session, windows back to back (commit 45)."""
     got = []
     s = engine.open_session(RigSpec(preset="bandai", hierarchy=hierarchy),
-                            SessionOptions(commit=BATCH_COMMIT, steps=steps, max_pending=10**6), got.append)
+                            SessionOptions(commit=BATCH_COMMIT, steps=steps, max_pending=10**6, sampler=sampler),
+                            got.append)
     motion = np.concatenate([body.motion] * (frames // len(body.motion) + 1))[:frames]
     engine.stats()
     t0 = time.perf_counter()
@@ -123,20 +127,27 @@ def one_stream(engine: Engine, body, hierarchy: str, steps: int, frames: int) ->
             "window_ms_p50": round(float(np.percentile(lat, 50)), 2), "window_ms_p99": round(float(np.percentile(lat, 99)), 2)}
 
 
-def denoiser_rate(engine: Engine, batch: int, seconds: float = 1.0) -> float:
-    """Denoiser calls per second at ``batch`` windows (2x rows with CFG)."""
+def denoiser_rate(engine: Engine, batch: int, seconds: float = 1.0, student: bool = False) -> float:
+    """Denoiser calls per second at ``batch`` windows: the prior's call has 2x rows
+    (both guidance branches), the student's one row per window."""
     cfg = engine.loaded.config
     body = np.zeros((batch, cfg.window_frames, cfg.num_body_joints, cfg.body_feat_dim), np.float32)
     hist = np.zeros((batch, cfg.history_frames, 32, 6), np.float32)
     c = engine.backend.encode(body, hist, np.ones(batch, bool))
-    cond = engine.backend.batch([(c, k) for k in range(batch)], nulls=batch)
-    x = torch.randn(2 * batch, cfg.window_frames, cfg.hand_dim)
-    t = torch.full((2 * batch,), 10, dtype=torch.long)
+    rows = batch if student else 2 * batch
+    cond = engine.backend.batch([(c, k) for k in range(batch)], nulls=0 if student else batch)
+    x = torch.randn(rows, cfg.window_frames, cfg.hand_dim)
+    t = torch.full((rows,), 10, dtype=torch.long)
+    if student:
+        backend, g = engine.runner.student_backend, torch.full((rows,), DEFAULTS.guidance)
+        call = lambda: backend.denoise(x, t, cond, guidance=g)  # noqa: E731
+    else:
+        call = lambda: engine.backend.denoise(x, t, cond)  # noqa: E731
     for _ in range(3):
-        engine.backend.denoise(x, t, cond)
+        call()
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        engine.backend.denoise(x, t, cond)
+        call()
         n += 1
     return n / (time.perf_counter() - t0)
 
@@ -217,15 +228,49 @@ def controls_cost(model: str, steps: int, quick: bool) -> dict:
     return {"controls": served, "rounds": rounds, "cases": cases, "denoiser_step": denoiser}
 
 
+# Commits measured per sampler: the student is what small commits are for.
+COMMITS = {"distilled": (45, 15, 5, 2, 1), "ddim": (45, 15, 5)}
+
+
+def sampler_cases(engine: Engine, body, hierarchy: str, sampler: str, steps: int, counts: list[int], frames: int,
+                  quick: bool) -> dict:
+    """One sampler on one engine: one stream, the session/commit grid, the denoiser's rate."""
+    one_stream(engine, body, hierarchy, steps, 90, sampler)  # warm up
+    r = {"one_stream": one_stream(engine, body, hierarchy, steps, 900 if quick else 2700, sampler), "cases": []}
+    for commit in COMMITS[sampler]:
+        for n in counts:
+            r["cases"].append(run_case(engine, body, hierarchy, n, commit, steps, frames, sampler=sampler))
+    student = sampler == "distilled"
+    passes = engine.student.steps if student else 2 * steps  # denoiser passes (rows per window) per window
+    flops_call = denoiser_flops(engine.loaded.config, batch=1, guidance_input=student)
+    for b in (1, 16, 64, 128):
+        rate = denoiser_rate(engine, b, student=student)
+        rows = b if student else 2 * b
+        r.setdefault("denoiser", []).append({
+            "windows": b, "rows": rows, "calls_per_s": round(rate, 1),
+            "gflops": round(rate * rows * flops_call / 1e9, 2),
+            "fraction_of_peak": round(rate * rows * flops_call / 1e9 / PEAK[0], 3),
+        })
+    r["passes_per_window"] = passes
+    r["flops_per_generated_frame"] = {c: int(passes * flops_call / c) for c in COMMITS[sampler]}
+    return r
+
+
+PEAK = [0.0]  # the matmul peak of this run (GFLOP/s), measured once in main
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", default=str(BUNDLED_MODEL))
-    ap.add_argument("--steps", type=int, default=DEFAULTS.steps)
-    ap.add_argument("--quick", action="store_true", help="fewer frames and session counts (about a minute)")
+    ap.add_argument("--student", default=None, help="student directory (default: the bundled one where it fits)")
+    ap.add_argument("--steps", type=int, default=DEFAULTS.steps, help="steps of the prior's sampler")
+    ap.add_argument("--samplers", default="distilled,ddim")
+    ap.add_argument("--quick", action="store_true", help="fewer frames and session counts (a few minutes)")
     ap.add_argument("--backends", default="torch,onnx")
     ap.add_argument("--json", default=None, help="write the results here")
     ap.add_argument("--controls", action="store_true", help="measure the control adapters' cost instead")
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (default: cores)")
+    ap.add_argument("--compile", action="store_true", help="torch.compile the denoisers (EngineConfig.compile)")
     args = ap.parse_args(argv)
 
     threads = set_cpu_threads(args.threads)
@@ -241,40 +286,38 @@ def main(argv=None) -> int:
     cfg = loaded.config
     counts = [1, 4, 16] if args.quick else [1, 4, 16, 64]
     frames = 180 if args.quick else 450
-    peak = matmul_peak_gflops()
-    flops_call = denoiser_flops(cfg, batch=1)  # one window, one branch
+    PEAK[0] = peak = matmul_peak_gflops()
     results = {"machine": {"cpu": platform.processor() or platform.machine(), "threads": threads,
-                           "torch": torch.__version__, "matmul_peak_gflops": round(peak, 1)},
-               "model": {"config": cfg.to_dict(), "flops_per_denoise_per_window": flops_call}, "backends": {}}
+                           "torch": torch.__version__, "matmul_peak_gflops": round(peak, 1)}, "compile": args.compile,
+               "model": {"config": cfg.to_dict(), "flops_per_denoise_per_window": denoiser_flops(cfg, batch=1)},
+               "backends": {}}
     for name in args.backends.split(","):
-        engine = Engine(loaded, EngineConfig(backend=name, device="cpu", max_wait_ms=0.0))
-        one_stream(engine, body, hierarchy, args.steps, 90)  # warm up
-        r = {"one_stream": one_stream(engine, body, hierarchy, args.steps, 900 if args.quick else 2700), "cases": []}
-        for commit in (45, 15):
-            for n in counts:
-                r["cases"].append(run_case(engine, body, hierarchy, n, commit, args.steps, frames))
-        # Efficiency of the batched denoiser alone: FLOPs per second over the peak.
-        for b in (1, 16, 64):
-            rate = denoiser_rate(engine, b)
-            r.setdefault("denoiser", []).append({
-                "windows": b, "calls_per_s": round(rate, 1),
-                "gflops": round(rate * 2 * b * flops_call / 1e9, 2),
-                "fraction_of_peak": round(rate * 2 * b * flops_call / 1e9 / peak, 3),
-            })
-        r["flops_per_generated_frame"] = {c: int(2 * flops_call * args.steps / c) for c in (45, 15)}
-        results["backends"][name] = r
+        engine = Engine(loaded, EngineConfig(backend=name, device="cpu", max_wait_ms=0.0, student=args.student,
+                                             compile=args.compile and name == "torch"))
+        out = {}
+        for sampler in args.samplers.split(","):
+            if sampler == "distilled" and engine.student is None:
+                print(f"[{name}] no student served: sampler 'distilled' skipped")
+                continue
+            out[sampler] = sampler_cases(engine, body, hierarchy, sampler, args.steps, counts, frames, args.quick)
+        if engine.student is not None:
+            results["student"] = engine.model_info["student"]
+        results["backends"][name] = out
 
-    print(f"\nmatmul peak {peak:.1f} GFLOP/s ({threads} threads); denoiser {flops_call / 1e6:.1f} MFLOP per window-step "
-          f"(x2 with CFG); {args.steps} steps")
-    for name, r in results["backends"].items():
-        o = r["one_stream"]
-        print(f"\n[{name}] one stream (commit 45): {o['fps']} frames/s, window p50 {o['window_ms_p50']} ms, p99 {o['window_ms_p99']} ms")
-        print(f"{'commit':>6} {'sessions':>8} {'agg fps':>9} {'per-sess':>9} {'p50 ms':>8} {'p99 ms':>8} {'batch':>6}")
-        for c in r["cases"]:
-            print(f"{c['commit']:>6} {c['sessions']:>8} {c['fps_aggregate']:>9} {c['fps_per_session']:>9} "
-                  f"{c['window_ms_p50']:>8} {c['window_ms_p99']:>8} {c['mean_batch']:>6}")
-        for d in r["denoiser"]:
-            print(f"  denoiser, {d['windows']:>2} windows/call: {d['gflops']} GFLOP/s = {100 * d['fraction_of_peak']:.0f}% of peak")
+    print(f"\nmatmul peak {peak:.1f} GFLOP/s ({threads} threads); prior denoiser "
+          f"{denoiser_flops(cfg, batch=1) / 1e6:.1f} MFLOP per window-pass; prior sampler {args.steps} steps x 2 passes")
+    for name, samplers in results["backends"].items():
+        for sampler, r in samplers.items():
+            o = r["one_stream"]
+            print(f"\n[{name}, {sampler}: {r['passes_per_window']} passes/window] one stream (commit 45): {o['fps']} "
+                  f"frames/s, window p50 {o['window_ms_p50']} ms, p99 {o['window_ms_p99']} ms")
+            print(f"{'commit':>6} {'sessions':>8} {'agg fps':>9} {'per-sess':>9} {'p50 ms':>8} {'p99 ms':>8} {'batch':>6}")
+            for c in r["cases"]:
+                print(f"{c['commit']:>6} {c['sessions']:>8} {c['fps_aggregate']:>9} {c['fps_per_session']:>9} "
+                      f"{c['window_ms_p50']:>8} {c['window_ms_p99']:>8} {c['mean_batch']:>6}")
+            for d in r["denoiser"]:
+                print(f"  denoiser, {d['windows']:>3} windows ({d['rows']:>3} rows)/call: {d['gflops']} GFLOP/s = "
+                      f"{100 * d['fraction_of_peak']:.0f}% of peak")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
         print(f"\nwrote {args.json}")

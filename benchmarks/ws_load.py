@@ -1,6 +1,6 @@
 """Websocket load benchmark: N characters streamed at 30 FPS, each on its own connection.
 
-    python benchmarks/ws_load.py --clients 16 --seconds 20 --json out.json [--url ws://HOST:PORT/v1/stream]
+    python benchmarks/ws_load.py --clients 16 --commit 5 --seconds 20 --json out.json [--url ws://HOST:PORT/v1/stream]
 
 Without ``--url`` it starts its own ``handprior serve`` on a free loopback port
 (``--model``, ``--device`` passed through). Every client sends one body frame per
@@ -17,6 +17,9 @@ sender never fell behind its clock by more than one frame period, and its
 added latency p99 stays under ``--realtime-budget`` seconds (default: one
 window, commit/fps) so hands do not pile up. It reports p50/p99 of both
 latencies per client and overall, and checks that no frame was lost or duplicated.
+Meanwhile it polls ``/healthz`` and ``/metrics`` every quarter second and reports
+how long they took to answer (p50, p99, max): the engine must not starve the
+server's event loop.
 """
 
 from __future__ import annotations
@@ -53,7 +56,7 @@ def _bvh(path: Path) -> tuple[str, np.ndarray, float]:
 
 async def run_client(url: str, index: int, header: str, motion: np.ndarray, seconds: float, fps: float = 30.0,
                      commit: int = DEFAULTS.commit, steps: int = DEFAULTS.steps, api_key: str | None = None,
-                     seed: int = 0) -> dict:
+                     seed: int = 0, sampler: str = DEFAULTS.sampler) -> dict:
     """Stream ``seconds`` of frames at ``fps``; return this client's statistics."""
     headers = {"Authorization": f"Bearer {api_key}"} if api_key else None
     total = max(1, int(round(seconds * fps)))
@@ -67,7 +70,8 @@ async def run_client(url: str, index: int, header: str, motion: np.ndarray, seco
     async with websockets.connect(url, additional_headers=headers, max_size=64 << 20) as ws:
         sid = f"load{index}"
         await ws.send(msgpack.packb({"type": "open", "session": sid, "rig": {"hierarchy": header}, "fps": fps,
-                                     "commit": commit, "steps": steps, "seed": seed + index, "arrays": "f32"}))
+                                     "commit": commit, "steps": steps, "seed": seed + index, "arrays": "f32",
+                                     "sampler": sampler}))
         opened = msgpack.unpackb(await ws.recv())
         if opened.get("type") != "opened":
             raise RuntimeError(f"client {index}: open refused: {opened}")
@@ -160,15 +164,42 @@ def summarize(results: list[dict], fps: float, commit: int, budget: float | None
     }
 
 
+async def poll_health(url: str, stop: asyncio.Event, api_key: str | None, period: float = 0.25) -> dict:
+    """Response times (s) of /healthz and /metrics, polled until ``stop``."""
+    import httpx
+
+    base = url.replace("ws://", "http://").replace("wss://", "https://").split("/v1/")[0]
+    headers = {"Authorization": f"Bearer {api_key}"} if api_key else None
+    times: dict[str, list[float]] = {"healthz": [], "metrics": []}
+    async with httpx.AsyncClient(base_url=base, headers=headers, timeout=10) as client:
+        while not stop.is_set():
+            for name in times:
+                t0 = time.perf_counter()
+                r = await client.get(f"/{name}")
+                times[name].append(time.perf_counter() - t0 if r.status_code == 200 else float("inf"))
+            try:
+                await asyncio.wait_for(stop.wait(), period)
+            except asyncio.TimeoutError:
+                pass
+    return {name: {"polls": len(v), "p50_s": float(np.percentile(v, 50)), "p99_s": float(np.percentile(v, 99)),
+                   "max_s": float(np.max(v))} for name, v in times.items() if v}
+
+
 async def run_load(url: str, clients: int, seconds: float, fps: float = 30.0, commit: int = DEFAULTS.commit,
                    steps: int = DEFAULTS.steps,
-                   clip: Path = DEFAULT_CLIP, api_key: str | None = None, budget: float | None = None) -> dict:
+                   clip: Path = DEFAULT_CLIP, api_key: str | None = None, budget: float | None = None,
+                   sampler: str = DEFAULTS.sampler) -> dict:
     header, motion, _ = _bvh(clip)
     t0 = time.perf_counter()
-    results = await asyncio.gather(*(run_client(url, i, header, motion, seconds, fps, commit, steps, api_key)
+    stop = asyncio.Event()
+    health = asyncio.create_task(poll_health(url, stop, api_key))
+    results = await asyncio.gather(*(run_client(url, i, header, motion, seconds, fps, commit, steps, api_key,
+                                                sampler=sampler)
                                      for i in range(clients)))
+    stop.set()
     out = summarize(list(results), fps, commit, budget)
-    out.update({"seconds": seconds, "steps": steps, "wall_s": time.perf_counter() - t0, "url": url})
+    out.update({"seconds": seconds, "steps": steps, "sampler": sampler, "wall_s": time.perf_counter() - t0, "url": url,
+                "health": await health})
     return out
 
 
@@ -208,6 +239,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--commit", type=int, default=DEFAULTS.commit)
     p.add_argument("--steps", type=int, default=DEFAULTS.steps)
+    p.add_argument("--sampler", default=DEFAULTS.sampler)
     p.add_argument("--url", default=None, help="an existing server's websocket (default: start one)")
     p.add_argument("--model", default=None, help="model directory for the started server")
     p.add_argument("--device", default="auto")
@@ -222,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
         proc, url = start_server(args.model, args.device, max(64, args.clients))
     try:
         report = asyncio.run(run_load(url, args.clients, args.seconds, args.fps, args.commit, args.steps,
-                                      args.clip, args.api_key, args.realtime_budget))
+                                      args.clip, args.api_key, args.realtime_budget, args.sampler))
     finally:
         if proc is not None:
             proc.send_signal(signal.SIGINT)
@@ -231,10 +263,13 @@ def main(argv: list[str] | None = None) -> int:
             except subprocess.TimeoutExpired:
                 proc.kill()
     print(f"{report['clients']} clients x {args.seconds:g} s at {args.fps:g} FPS, commit {args.commit}, "
-          f"steps {args.steps}: {report['real_time_clients']}/{report['clients']} keep real time; "
+          f"sampler {args.sampler}, steps {args.steps}: {report['real_time_clients']}/{report['clients']} keep real time; "
           f"lost {report['lost']}, duplicated {report['duplicated']}")
     print(f"latency p50 {report['latency_p50_s']:.3f} s, p99 {report['latency_p99_s']:.3f} s; "
           f"added p50 {report['added_p50_s']:.3f} s, p99 {report['added_p99_s']:.3f} s")
+    for name, h in report["health"].items():
+        print(f"/{name}: answered in p50 {1000 * h['p50_s']:.1f} ms, p99 {1000 * h['p99_s']:.1f} ms, "
+              f"max {1000 * h['max_s']:.1f} ms ({h['polls']} polls)")
     for r in report["per_client"]:
         print(f"  client {r['client']:2d}: {'real time' if r['keeps_real_time'] else 'BEHIND   '} "
               f"added p50 {r['added_p50_s']:.3f} p99 {r['added_p99_s']:.3f} s, behind {r['sender_behind_s']:.3f} s, "

@@ -107,10 +107,22 @@ def _train_adapter(args: argparse.Namespace) -> int:
     return run_adapter_command(args)
 
 
+def _student_flags(parser: argparse.ArgumentParser) -> None:
+    from handprior_runtime.model.distillation import add_student_arguments
+
+    add_student_arguments(parser)
+
+
+def _train_student(args: argparse.Namespace) -> int:
+    from handprior_runtime.model.distillation import run_student_command
+
+    return run_student_command(args)
+
+
 def _engine_config(args: argparse.Namespace):
     from handprior_runtime.engine.core import EngineConfig
 
-    return EngineConfig(device=args.device, backend=args.backend)
+    return EngineConfig(device=args.device, backend=args.backend, student="none" if args.no_student else args.student)
 
 
 def _complete(args: argparse.Namespace) -> int:
@@ -252,11 +264,19 @@ def build_parser() -> argparse.ArgumentParser:
     ta = train.add_parser("adapter", help="train a control adapter (attribute or text) on a frozen prior")
     ta.defer(_adapter_flags)
     ta.set_defaults(func=_train_adapter)
+    ts = train.add_parser("student", help="distil a prior into a few-step student (the guidance scale as an input)")
+    ts.defer(_student_flags)
+    ts.set_defaults(func=_train_student)
 
     def engine_args(q):
         q.add_argument("--model", default=None, help="checkpoint directory (default: the bundled model)")
         q.add_argument("--device", default="auto", help="auto, cpu, cuda")
         q.add_argument("--backend", default="auto", help="auto, torch, onnx")
+        st = q.add_mutually_exclusive_group()
+        st.add_argument("--student", default=None, metavar="DIR",
+                        help="distilled student of the model for sampler 'distilled' / 'auto' "
+                             "(default: the bundled one where it fits the model)")
+        st.add_argument("--no-student", action="store_true", help="no distilled student ('auto' runs the model's own sampler)")
 
     c = sub.add_parser("complete", help="complete the hands of a whole BVH clip")
     c.add_argument("input", help="input BVH")

@@ -29,6 +29,11 @@ def register(subparsers) -> argparse.ArgumentParser:
                      help="control adapter directories trained on the model (handprior train adapter), at most one "
                           "per kind (default: the bundled adapters that fit the model)")
     ctl.add_argument("--no-adapters", action="store_true", help="serve no attribute or text control")
+    st = p.add_mutually_exclusive_group()
+    st.add_argument("--student", default=None, metavar="DIR",
+                    help="distilled student of the model (handprior train student) for sampler 'distilled' / "
+                         "'auto' (default: the bundled student where it fits the model)")
+    st.add_argument("--no-student", action="store_true", help="no distilled student: 'auto' runs the model's own sampler")
     p.add_argument("--max-sessions", type=int, default=None)
     p.add_argument("--insecure-bind", action="store_true", default=None,
                    help="allow a non-loopback host without an API key (HANDPRIOR_ALLOW_PUBLIC=1)")
@@ -44,6 +49,7 @@ def settings_from_args(args: argparse.Namespace):
         "host": args.host, "port": args.port, "model": args.model, "device": args.device, "backend": args.backend,
         "max_sessions": args.max_sessions, "allow_public": args.insecure_bind, "log_level": args.log_level,
         "adapters": () if args.no_adapters else tuple(args.adapters) if args.adapters else None,
+        "student": "none" if args.no_student else args.student,
     }
     return Settings(**{k: v for k, v in given.items() if v is not None})
 

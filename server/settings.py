@@ -47,6 +47,9 @@ class Settings(BaseSettings):
     adapters: tuple[str, ...] | None = Field(
         None, description="control adapter directories (one per kind, each trained on this model); unset: the "
                           "bundled adapters that fit the model; []: no controls. Env: a JSON list")
+    student: str | None = Field(
+        None, description="distilled student directory (handprior train student), distilled from this model; "
+                          "unset: the bundled student where it fits the model; 'none': no student")
     device: Literal["auto", "cpu", "cuda"] = "auto"
     backend: Literal["auto", "torch", "onnx"] = "auto"
     max_batch: int = Field(64, ge=1, le=4096, description="windows per batched denoiser call")

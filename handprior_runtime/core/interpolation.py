@@ -43,8 +43,14 @@ def interpolate(t: np.ndarray, count: int, rotations: np.ndarray | None = None, 
     a, b = i0 - first, i1 - first
     R = P = None
     if rotations is not None:
-        q0, q1 = rot.matrix_to_quat(rotations[a]), rot.matrix_to_quat(rotations[b])
-        R = rot.quat_to_matrix(rot.quat_slerp(q0, q1, w.reshape(-1, *([1] * (q0.ndim - 2)))))
+        # Positions on a frame (all of them when the rates match) take its rotations
+        # as they are; only those between two frames are slerped (the quaternion
+        # round trip was most of a stream's per-frame conversion time).
+        R = rotations[a]
+        between = (w > 0) & (a != b)
+        if between.any():
+            q0, q1 = rot.matrix_to_quat(rotations[a[between]]), rot.matrix_to_quat(rotations[b[between]])
+            R[between] = rot.quat_to_matrix(rot.quat_slerp(q0, q1, w[between].reshape(-1, *([1] * (q0.ndim - 2)))))
     if positions is not None:
         wp = w.reshape(-1, *([1] * (positions.ndim - 1)))
         P = positions[a] * (1 - wp) + positions[b] * wp

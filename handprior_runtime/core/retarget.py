@@ -271,14 +271,45 @@ def bvh_skeleton(data: BvhData) -> Skeleton:
     return Skeleton(tuple(data.names), tuple(int(p) for p in data.parents), data.offsets.astype(np.float64))
 
 
+class ChannelDecoder:
+    """BVH channel rows -> local rotation matrices and translations, for one hierarchy.
+
+    Everything that depends only on the hierarchy (which column is which joint's
+    angle or position, the joints of each rotation order, the offsets) is worked
+    out once: a stream decodes one frame per message, and redoing that per call
+    cost more than the conversion itself (benchmarks/frame_profile.py)."""
+
+    def __init__(self, data: BvhData) -> None:
+        self.skeleton = bvh_skeleton(data)
+        self.fps = data.fps
+        probe = BvhData(data.joints, data.frame_time, np.zeros((0, data.motion.shape[1])))
+        self._rot_cols, self._rot_joints, self._rot_slots, self._pos_cols, self._pos_joints, self._pos_axes = \
+            probe._layout()
+        self._offsets = data.offsets
+        # One conversion per rotation order (rigs use one or two), not per joint.
+        self._groups = [(order, np.asarray(joints)) for order, joints in _joints_by_order(data).items()]
+
+    def decode(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(T, C) channel values -> (T, J, 3, 3) local rotations, (T, J, 3) local translations."""
+        values = np.asarray(values, dtype=np.float64)
+        T, J = values.shape[0], len(self._offsets)
+        deg = np.zeros((T, J, 3))
+        deg[:, self._rot_joints, self._rot_slots] = values[:, self._rot_cols]
+        rots = np.empty((T, J, 3, 3))
+        for order, joints in self._groups:
+            rots[:, joints] = rot.euler_to_matrix(np.radians(deg[:, joints]), order) if order else np.eye(3)
+        pos = np.repeat(self._offsets[None], T, axis=0)
+        pos[:, self._pos_joints, self._pos_axes] = values[:, self._pos_cols]
+        return rots, pos
+
+    def motion(self, values: np.ndarray) -> Motion:
+        rots, pos = self.decode(values)
+        return Motion(self.skeleton, rots, pos, self.fps)
+
+
 def bvh_to_motion(data: BvhData) -> Motion:
     """Local rotation matrices and translations of a BVH clip (its own skeleton)."""
-    deg = data.rotations_deg()
-    rots = np.empty(deg.shape[:2] + (3, 3))
-    # One conversion per rotation order (rigs use one or two), not per joint.
-    for order, joints in _joints_by_order(data).items():
-        rots[:, joints] = rot.euler_to_matrix(np.radians(deg[:, joints]), order) if order else np.eye(3)
-    return Motion(bvh_skeleton(data), rots, data.positions().astype(np.float64), data.fps)
+    return ChannelDecoder(data).motion(data.motion)
 
 
 def _joints_by_order(data: BvhData) -> dict[str, list[int]]:

@@ -92,13 +92,15 @@ class TorchBackend:
     name = "torch"
     supports_controls = True
 
-    def __init__(self, model: HandPrior, device: torch.device, half: bool = False) -> None:
+    def __init__(self, model: HandPrior, device: torch.device, half: bool = False, compile: bool = False) -> None:
         self.device = device
         self.model = model.to(device).eval()
         # Half precision only on CUDA: CPU float16 matmuls are slower, not faster.
         self.dtype = torch.float16 if (half and device.type == "cuda") else torch.float32
         if self.dtype != torch.float32:
             self.model = self.model.to(self.dtype)
+        # Calls with control hooks stay eager (a hook is a Python callable per batch).
+        self._denoise = torch.compile(self.model.denoise, dynamic=True) if compile else self.model.denoise
         self._null: Condition | None = None
         self.adapters: dict = {}  # adapter kind -> ControlAdapter on this device (attach_adapters)
 
@@ -146,9 +148,12 @@ class TorchBackend:
         return Condition.cat(parts + [self._null_rows(nulls)])
 
     @torch.inference_mode()
-    def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition, controls=None) -> torch.Tensor:
-        return self.model.denoise(x_t.to(self.device, self.dtype), t.to(self.device), cond,
-                                  adapter=controls).float().cpu()
+    def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition, controls=None,
+                guidance: torch.Tensor | None = None) -> torch.Tensor:
+        """``guidance`` (N,): the scales of a distilled student's rows (its input; None for a prior)."""
+        g = None if guidance is None else guidance.to(self.device, torch.float32)
+        fn = self.model.denoise if controls is not None else self._denoise
+        return fn(x_t.to(self.device, self.dtype), t.to(self.device), cond, adapter=controls, guidance=g).float().cpu()
 
 
 # --- ONNX -------------------------------------------------------------------------------

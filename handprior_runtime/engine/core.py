@@ -15,7 +15,7 @@ from __future__ import annotations
 import hashlib
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -29,6 +29,7 @@ from handprior_runtime.engine.controls import ControlRequest, ControlsAck, Sessi
 from handprior_runtime.engine.backends import Backend, OnnxBackend, TorchBackend, pick_device, set_cpu_threads
 from handprior_runtime.engine.options import SessionOptions
 from handprior_runtime.engine.scheduler import Plan, Scheduler, SchedulerConfig
+from handprior_runtime.engine.student import Student, load_student
 from handprior_runtime.engine.session import (
     HandFrames,
     RigSpec,
@@ -38,6 +39,7 @@ from handprior_runtime.engine.session import (
     build_rig,
 )
 from handprior_runtime.model.checkpoint import LoadedModel, load_checkpoint
+from handprior_runtime.model.diffusion import CosineSchedule
 
 BUNDLED_MODEL = Path(__file__).parents[1] / "assets" / "default_model"
 
@@ -50,11 +52,17 @@ class EngineConfig:
     max_wait_ms: float = 2.0  # how long a new window may wait for others to join
     threads: int | None = None  # CPU intra-op threads (default: cores)
     half: bool = False  # float16 on CUDA
+    # torch.compile the denoiser (inductor; needs a C++ compiler on the CPU): the
+    # first calls take tens of seconds to compile (benchmarks/throughput.py --compile).
+    compile: bool = False
     onnx_dir: str | None = None  # where ONNX graphs are cached (default: a temp dir per model hash)
     max_sessions: int = 256
     # Control adapter directories (engine/control_adapters.py): None, the bundled
     # defaults where they fit the prior; (): none.
     adapters: tuple[str, ...] | None = None
+    # The distilled student (engine/student.py): None, the bundled one where it was
+    # distilled from the prior; "none": none; or its checkpoint directory.
+    student: str | None = None
 
 
 @dataclass
@@ -62,7 +70,9 @@ class _Window:
     """Tensor state of one window being denoised."""
 
     request: WindowRequest
-    schedule: object
+    distilled: bool  # run by the student (one pass per entry) rather than the prior (two)
+    run: SessionOptions  # what the sampling arithmetic runs (the student's: deterministic DDIM on its entries)
+    schedule: CosineSchedule
     generator: torch.Generator
     x: torch.Tensor  # (1, L, HAND_DIM)
     index: int  # current schedule entry
@@ -81,25 +91,53 @@ def _window_seed(seed: int, window: int) -> int:
     return int.from_bytes(h, "little") & 0x7FFF_FFFF_FFFF_FFFF
 
 
+def runs_distilled(options: SessionOptions, controls: SessionControls | None, student: Student | None) -> bool:
+    """Whether a window with these options and controls runs on the student (``auto`` and
+    ``distilled``: where there is one, the window has no controls (the adapters are
+    trained on the prior) and its guidance is within the student's trained range)."""
+    return (options.sampler in ("auto", "distilled") and student is not None and controls is None
+            and student.fits(options.guidance))
+
+
+class _Batch:
+    """The condition rows of one denoiser call, gathered again only when its windows change."""
+
+    def __init__(self) -> None:
+        self.key: tuple[int, ...] = ()
+        self.cond = None
+        self.controls: control_batch.ControlledBatch | None = None  # None: no window is controlled
+
+
 class Runner:
-    """Executes plans on a backend: encodes new windows, runs one guided
-    denoiser call over all stepping windows, advances each window's sampler.
-    The sampling arithmetic is ``samplers``' (the functions the reference
-    sampler is tested with); the array format is the backend's."""
+    """Executes plans on a backend: encodes new windows, runs one denoiser call over
+    all stepping windows of the prior (both guidance branches) and one over those of
+    the student (if any), advances each window's sampler. The sampling arithmetic
+    is ``samplers``' (the functions the reference sampler is tested with); the array
+    format is the backend's. The student's backend takes the prior's conditions
+    (they share the condition encoder: engine/student.py)."""
 
-    def __init__(self, backend: Backend) -> None:
+    def __init__(self, backend: Backend, student: Student | None = None, student_backend: Backend | None = None) -> None:
         self.backend = backend
+        self.student = student
+        self.student_backend = student_backend
         self.windows: dict[int, _Window] = {}
-        self._batch_key: tuple[int, ...] = ()
-        self._batch_cond = None
-        self._batch_controls: control_batch.ControlledBatch | None = None  # None: no window is controlled
+        self._prior_batch = _Batch()
+        self._student_batch = _Batch()
 
-    def add(self, wid: int, request: WindowRequest) -> None:
+    def add(self, wid: int, request: WindowRequest) -> int:
+        """Take a new window; returns its number of denoiser calls."""
         o = request.options
         gen = torch.Generator().manual_seed(_window_seed(o.seed, request.index))
         x = torch.randn((1, WINDOW_FRAMES, HAND_DIM), generator=gen)
-        sched = samplers.schedule_for(o.steps)
-        self.windows[wid] = _Window(request, sched, gen, x, sched.num_steps - 1)
+        distilled = runs_distilled(o, request.controls, self.student)
+        if distilled:
+            sched = self.student.schedule
+            run = replace(o, sampler="ddim", steps=sched.num_steps, eta=0.0)
+        else:
+            run = o if o.sampler in ("ddim", "ddpm") else replace(o, sampler="ddim")
+            sched = samplers.schedule_for(run.steps)
+        self.windows[wid] = _Window(request, distilled, run, sched, gen, x, sched.num_steps - 1)
+        return sched.num_steps
 
     def _encode(self, wids: list[int]) -> None:
         reqs = [self.windows[w].request for w in wids]
@@ -110,35 +148,52 @@ class Runner:
         for k, w in enumerate(wids):
             self.windows[w].cond = (cond, k)
 
+    def _prior_x0(self, wids: list[int], ws: list[_Window], x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        b = self._prior_batch
+        key = tuple(wids)
+        if key != b.key:  # the batch changed: gather its condition (and control) rows once
+            b.controls = control_batch.plan(self.backend, [w.request.controls for w in ws], [w.opts.guidance for w in ws])
+            body_rows = [] if b.controls is None else [ws[k].cond for k in b.controls.body_rows]
+            b.cond = self.backend.batch([w.cond for w in ws] + body_rows, nulls=len(ws))
+            b.key = key
+        guidance = torch.tensor([w.opts.guidance for w in ws])
+        if b.controls is None:
+            return samplers.combine_guidance(self.backend.denoise(torch.cat([x, x]), torch.cat([t, t]), b.cond), guidance)
+        return b.controls.denoise(self.backend, x, t, b.cond, guidance)
+
+    def _student_x0(self, wids: list[int], ws: list[_Window], x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        b = self._student_batch
+        key = tuple(wids)
+        if key != b.key:
+            b.cond = self.backend.batch([w.cond for w in ws], nulls=0)
+            b.key = key
+        return self.student_backend.denoise(x, t, b.cond, guidance=torch.tensor([w.opts.guidance for w in ws]))
+
     def execute(self, plan: Plan) -> dict[int, np.ndarray]:
-        """One denoiser call for every window of ``plan``; returns the finished
-        windows' hand states, (L, 32, 6) each."""
+        """One denoiser call for the prior's windows of ``plan`` and one for the student's;
+        returns the finished windows' hand states, (L, 32, 6) each."""
         if plan.start:
             self._encode(plan.start)
-        key = tuple(plan.step)
-        ws = [self.windows[w] for w in plan.step]
-        if key != self._batch_key:  # the batch changed: gather its condition (and control) rows once
-            ctl = control_batch.plan(self.backend, [w.request.controls for w in ws], [w.opts.guidance for w in ws])
-            body_rows = [] if ctl is None else [ws[k].cond for k in ctl.body_rows]
-            self._batch_cond = self.backend.batch([w.cond for w in ws] + body_rows, nulls=len(plan.step))
-            self._batch_controls = ctl
-            self._batch_key = key
+        finished: dict[int, np.ndarray] = {}
+        for distilled in (False, True):
+            wids = [w for w in plan.step if self.windows[w].distilled == distilled]
+            if wids:
+                finished.update(self._step(wids, distilled))
+        return finished
+
+    def _step(self, wids: list[int], distilled: bool) -> dict[int, np.ndarray]:
+        ws = [self.windows[w] for w in wids]
         x = torch.cat([w.x for w in ws])
         t = torch.stack([w.schedule.timesteps[w.index] for w in ws])
-        guidance = torch.tensor([w.opts.guidance for w in ws])
-        if self._batch_controls is None:
-            both = self.backend.denoise(torch.cat([x, x]), torch.cat([t, t]), self._batch_cond)
-            x0 = samplers.combine_guidance(both, guidance)
-        else:
-            x0 = self._batch_controls.denoise(self.backend, x, t, self._batch_cond, guidance)
+        x0 = (self._student_x0 if distilled else self._prior_x0)(wids, ws, x, t)
         finished: dict[int, np.ndarray] = {}
         # One vectorised sampler update per group of windows sharing a sampler;
         # noise still comes from each window's own generator.
         groups: dict[tuple, list[int]] = {}
         for k, w in enumerate(ws):
-            groups.setdefault((w.opts.sampler, w.opts.steps, w.opts.eta), []).append(k)
+            groups.setdefault((w.run.sampler, w.run.steps, w.run.eta), []).append(k)
         for rows in groups.values():
-            opts, sched = ws[rows[0]].opts, ws[rows[0]].schedule
+            opts, sched = ws[rows[0]].run, ws[rows[0]].schedule
             idx = torch.tensor([ws[k].index for k in rows])
             noise = torch.cat([samplers.noise_for(opts, ws[k].index, tuple(ws[k].x.shape), ws[k].generator) for k in rows])
             sel = torch.tensor(rows)
@@ -148,7 +203,7 @@ class Runner:
                 w.x = new_x[n : n + 1]
                 w.index -= 1
                 if w.index < 0:
-                    finished[plan.step[k]] = w.x[0].reshape(WINDOW_FRAMES, HAND_STATE_JOINTS, ROT6D).numpy()
+                    finished[wids[k]] = w.x[0].reshape(WINDOW_FRAMES, HAND_STATE_JOINTS, ROT6D).numpy()
         return finished
 
     def remove(self, wid: int) -> None:
@@ -172,7 +227,7 @@ def make_backend(loaded: LoadedModel, config: EngineConfig, name: str = "model")
         onnx_dir = config.onnx_dir or str(Path.home() / ".cache" / "handprior" / "onnx" / loaded.meta.get("checksum", name)[:16])
         return OnnxBackend(loaded.model, onnx_dir, threads=config.threads)
     if backend == "torch":
-        return TorchBackend(loaded.model, device, half=config.half)
+        return TorchBackend(loaded.model, device, half=config.half, compile=config.compile)
     raise ValueError(f"backend must be auto, torch or onnx, got {backend!r}")
 
 
@@ -182,13 +237,16 @@ class BatchEngine:
     window's ``on_done``. Sessions need the model's body statistics."""
 
     def __init__(self, backend: Backend, config: EngineConfig = EngineConfig(), body_stats: dict | None = None,
-                 model_info: dict | None = None) -> None:
+                 model_info: dict | None = None, student: Student | None = None,
+                 student_backend: Backend | None = None) -> None:
         self.config = config
         self.backend = backend
+        self.student = student
         self.scheduler = Scheduler(SchedulerConfig(config.max_batch, config.max_wait_ms))
-        self.runner = Runner(backend)
+        self.runner = Runner(backend, student, student_backend)
         self.body_stats = body_stats
-        self.model_info = dict(model_info or {}, backend=backend.name, device=str(backend.device))
+        self.model_info = dict(model_info or {}, backend=backend.name, device=str(backend.device),
+                               student=None if student is None else student.describe())
         self.set_adapters(EngineControls())
         self.sessions: dict[str, StreamSession] = {}
         self._cv = threading.Condition(threading.RLock())
@@ -238,7 +296,7 @@ class BatchEngine:
         controls from window 0 (refused like :meth:`set_controls`, before anything opens)."""
         if self.body_stats is None:
             raise RuntimeError("this engine has no body statistics (no model): it runs windows, not sessions")
-        options.validate()
+        self.check_options(options)
         resolved = self.resolve_controls(controls)
         with self._cv:
             if len(self.sessions) >= self.config.max_sessions:
@@ -249,6 +307,20 @@ class BatchEngine:
         with self._cv:
             self.sessions[s.id] = s
         return s
+
+    def check_options(self, options: SessionOptions) -> None:
+        """``options.validate()``, and what only this engine knows: whether it has a
+        student for sampler ``distilled``, and the guidance range that one was trained for."""
+        options.validate()
+        if options.sampler != "distilled":
+            return
+        if self.student is None:
+            raise SessionError("bad_options", "sampler 'distilled' needs a distilled student of this model, and "
+                                              "it has none; use 'auto' or 'ddim'")
+        if not self.student.fits(options.guidance):
+            lo, hi = self.student.guidance_range
+            raise SessionError("bad_options", f"sampler 'distilled' was trained for guidance in [{lo:g}, {hi:g}], "
+                                              f"got {options.guidance!r}; use 'ddim' for others ('auto' does)")
 
     def close_session(self, session_id: str) -> None:
         with self._cv:
@@ -279,8 +351,7 @@ class BatchEngine:
             wid = self._next_wid
             self._next_wid += 1
             self._requests[wid] = req
-            self.runner.add(wid, req)
-            self.scheduler.submit(wid, req.options.steps, group=req.group)
+            self.scheduler.submit(wid, self.runner.add(wid, req), group=req.group)
         self._incoming.clear()
 
     def _drop_cancelled(self) -> None:
@@ -415,7 +486,14 @@ class Engine(BatchEngine):
             "attribution": loaded.meta.get("attribution"),
             "checksum": loaded.meta.get("checksum"),
         }
-        super().__init__(make_backend(loaded, config, name), config, body_stats, info)
+        backend = make_backend(loaded, config, name)
+        student, student_backend = None, None
+        if backend.name == "torch":  # the exported ONNX graphs hold the prior alone
+            student = load_student(loaded, config.student, backend.device)
+            if student is not None:
+                student_backend = TorchBackend(student.loaded.model, backend.device, half=config.half,
+                                               compile=config.compile)
+        super().__init__(backend, config, body_stats, info, student, student_backend)
         self.set_adapters(load_controls(loaded.meta["checksum"], config.adapters,
                                         getattr(self.backend, "supports_controls", False), self.backend.name))
 

@@ -20,7 +20,7 @@ from typing import Any, Literal, get_args, get_type_hints
 from handprior_runtime.core.constants import DIFFUSION_STEPS, MODEL_FPS, WINDOW_FRAMES
 from handprior_runtime.engine.errors import SessionError
 
-Sampler = Literal["ddim", "ddpm"]
+Sampler = Literal["auto", "distilled", "ddim", "ddpm"]
 SAMPLERS: tuple[str, ...] = get_args(Sampler)
 
 # Whole clips (``handprior complete``, REST /v1/complete) commit whole windows:
@@ -40,13 +40,18 @@ class SessionOptions:
 
     commit: int = _option(15, "frames emitted per window; lower: less latency, "
                               f"{WINDOW_FRAMES}: the paper's whole windows", 1, WINDOW_FRAMES)
-    steps: int = _option(8, "sampler steps (denoiser calls) per window; 8 is chosen by measurement "
-                            "(README, quality against speed)", 1, DIFFUSION_STEPS)
-    sampler: Sampler = _option("ddim", "'ddim' (respaced, few steps) or 'ddpm' (ancestral, the paper's)")
+    steps: int = _option(8, "steps of the prior's sampler ('ddim', 'ddpm'; each two denoiser passes); "
+                            "8 is chosen by measurement (README, quality against speed); the distilled "
+                            "student has its own", 1, DIFFUSION_STEPS)
+    sampler: Sampler = _option("auto", "'distilled' (the few-step student of the prior: one pass per step, "
+                                       "guidance an input), 'ddim' (the prior, respaced), 'ddpm' (the prior, "
+                                       "ancestral: the paper's), or 'auto': 'distilled' where the model has a "
+                                       "student and the window has no controls and a guidance it was trained "
+                                       "for, else 'ddim'")
     guidance: float = _option(1.5, "classifier-free guidance scale s (paper eq. 9); 1: the conditional "
                                    "branch alone, 0: the unconditional one", 0.0, 20.0)
     eta: float = _option(0.0, "DDIM stochasticity; 0: deterministic given the seed's initial noise, "
-                              "1: as random as DDPM (unused by 'ddpm')", 0.0, 1.0)
+                              "1: as random as DDPM (unused by 'ddpm' and 'distilled')", 0.0, 1.0)
     seed: int = _option(0, "seeds the session's noise: same seed and input, same hands", 0, SEED_LIMIT - 1)
     fps: float = _option(MODEL_FPS, f"the input's frame rate; other rates than {MODEL_FPS:g} are resampled "
                                     "in and out", 1.0, 240.0)

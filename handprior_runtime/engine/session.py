@@ -44,6 +44,7 @@ from handprior_runtime.core.retarget import (
     RigMap,
     add_template_hands,
     build_retargeter,
+    ChannelDecoder,
     bvh_to_motion,
     detect_rig,
     to_source,
@@ -274,6 +275,7 @@ class StreamSession:
         self._on_close = on_close
         self.group = group
         self.frame_bounds = FrameBounds.for_rig(self.channel_layout, rig.retargeter.scale)
+        self._decoder = ChannelDecoder(rig.source)  # channel rows -> local rotations, laid out once
         self._lock = threading.RLock()
         self.state = SessionState.OPEN
         self.timeline = Timeline(options.fps)
@@ -339,9 +341,8 @@ class StreamSession:
         values = frame_array(values, "channels")
         check_frames("channels", (values,), len(self.rig.source.joints), self.num_channels, first_index=self.next_frame,
                      bounds=self.frame_bounds)
-        src = self.rig.source
-        m = bvh_to_motion(BvhData(src.joints, src.frame_time, values))
-        self._accept(m.rotations, m.positions, first_frame)
+        R, pos = self._decoder.decode(values)
+        self._accept(R, pos, first_frame)
 
     def _accept(self, R: np.ndarray, pos: np.ndarray, first_frame: int | None) -> None:
         with self._lock:

@@ -39,6 +39,7 @@ import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
+from handprior_runtime.engine.options import SessionOptions
 from handprior_runtime.eval.settings import METHODS, EvalSettings
 
 
@@ -139,12 +140,26 @@ def _run_eval(model_dir, data_dir, out_dir, settings: EvalSettings, log) -> dict
     model.metrics["fps_single_stream"] = clips[0].num_frames / wall1
     log(f"model: {frames} frames in {wall:.1f} s ({frames / wall:.0f} FPS batched)")
 
+    # --- the same model under its other sampler: the distilled student beside the
+    # prior's own (or the prior beside the student), same clips and seeds
+    other = _other_sampler(engine, opts)
+    extra: dict[str, Scored] = {}
+    if other is not None:
+        key, label, other_opts = other
+        log(f"generating with the {label}")
+        other_preds, other_wall = generate(engine, clips, seeds, other_opts)
+        extra[key] = Scored(f"{report.MODEL_LABEL} ({label})", {**score(other_preds, clips, ae, gt_emb),
+                                                                "fps": frames / other_wall,
+                                                                "generation_seconds": other_wall}, other_preds)
+        _, wall1 = generate(engine, clips[:1], [seeds[0]], other_opts)
+        extra[key].metrics["fps_single_stream"] = clips[0].num_frames / wall1
+
     # --- what it is compared with, and the ground truth reference
     compared = {**run_baselines(st, data_dir, out, clips, ae, gt_emb, log),
                 **run_ablations(st, loaded, data_dir, out, clips, seeds, opts, ae, gt_emb, log)}
     train_w = train_window_sample(data_dir, len(gt_windows), st.seed)
     truth = Scored("Ground truth (reference)", score_ground_truth(clips, ae, gt_emb, train_w), [])
-    methods = {**{k: compared[k] for k in METHODS if k in compared}, "model": model, "ground_truth": truth}
+    methods = {**{k: compared[k] for k in METHODS if k in compared}, "model": model, **extra, "ground_truth": truth}
     rows = [(m.label, m.metrics) for m in methods.values()]
 
     doc = {
@@ -194,6 +209,21 @@ def _run_eval(model_dir, data_dir, out_dir, settings: EvalSettings, log) -> dict
     report.write_json(out / "metrics.json", doc)
     log(f"wrote {out / 'metrics.json'} and {out / 'results.md'} ({doc['seconds']} s)")
     return doc
+
+
+def _other_sampler(engine, opts: SessionOptions) -> tuple[str, str, SessionOptions] | None:
+    """(methods key, label, options) of the model's other sampler, where the engine serves
+    a student: the prior's default sampler when ``opts`` runs the student, else the student."""
+    from handprior_runtime.engine.core import runs_distilled
+
+    student = getattr(engine, "student", None)
+    if student is None:
+        return None
+    if runs_distilled(opts, None, student):
+        o = replace(opts, sampler="ddim")
+        return "model_prior_sampler", f"the prior's sampler, ddim {o.steps} steps", o
+    o = replace(opts, sampler="distilled")
+    return "model_distilled", f"distilled student, {student.steps} steps", o
 
 
 # --------------------------------------------------------------------------- command line

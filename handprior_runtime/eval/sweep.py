@@ -29,8 +29,11 @@ SWEEP_CONFIGS: tuple[tuple[str, int, float, int], ...] = (
     _vary(),
     _vary(sampler="ddpm", steps=DIFFUSION_STEPS),
     _vary(sampler="ddpm", steps=DIFFUSION_STEPS, commit=WINDOW_FRAMES),  # the paper's configuration
-    _vary(steps=4),
-    _vary(steps=16),
+    # The prior's own sampler at three step counts (the default runs the distilled
+    # student, which has its own steps, where the model has one).
+    _vary(sampler="ddim"),
+    _vary(sampler="ddim", steps=4),
+    _vary(sampler="ddim", steps=16),
     _vary(guidance=1.0),
     _vary(guidance=2.5),
     _vary(guidance=4.0),

@@ -98,6 +98,10 @@ class PriorConfig:
     # diffusion, the losses and everything outside the network are unchanged.
     body_rotations: str = "local"
     wrist_frame: str = "facing"
+    # A distilled student (model/distillation.py): the classifier-free guidance
+    # scale is an input of the denoiser, so one pass gives the guided x0 that the
+    # teacher needs a conditional and an unconditional pass for.
+    guidance_input: bool = False
 
     def __post_init__(self) -> None:
         if self.latent_dim % self.num_heads:
@@ -285,6 +289,12 @@ class Condition(NamedTuple):
 
 
 # Batch axis of each condition tensor (the per-layer ones stack layers first).
+# The top-level modules of HandPrior.encode_condition (with the blocks' cross.kv
+# and cross.gate_root): HandPrior.encoder_parameter_names.
+_ENCODER_MODULES = ("body_full", "body_chain", "hist_enc", "cond_norm", "null_body", "null_history")
+# Guidance scales of about 1-3 embedded like diffusion steps of about 100-300.
+GUIDANCE_EMBED_SCALE = 100.0
+
 CONDITION_BATCH_AXIS = {"hand_cond": 0, "history_tokens": 0, "cross_k": 1, "cross_v": 1, "gate_root": 1, "wrist_basis": 0}
 
 
@@ -376,7 +386,8 @@ class KCCA(nn.Module):
         """chain (B, 5, L, d) normalised chain tokens -> k, v (B, H, 5, L, dh), gate_root (B, L, gh)."""
         B, G, M, d = chain.shape
         k, v = self.kv(chain).view(B, G, M, 2, self.h, self.dh).permute(3, 0, 4, 1, 2, 5).unbind(0)
-        return k, v, self.gate_root(chain[:, 0])
+        # Contiguous once per window, so that forward's (B, H, 5L, dh) views cost no copy per step.
+        return k.contiguous(), v.contiguous(), self.gate_root(chain[:, 0])
 
     def gate_weights(self, x: torch.Tensor, gate_root: torch.Tensor) -> torch.Tensor:
         """x (B, L, d) normalised hand tokens (the query source), gate_root (B, L, gh) -> alpha (B, L, 5)."""
@@ -385,11 +396,16 @@ class KCCA(nn.Module):
     def forward(self, x, k, v, gate_root):
         """x (B, L, d); k, v (B, H, 5, L, dh); gate_root (B, L, gh) -> (out (B, L, d), alpha (B, L, 5))."""
         B, Lq, d = x.shape
+        G, M = k.shape[2], k.shape[3]
         alpha = self.gate_weights(x, gate_root)
         q = self.q(x).view(B, Lq, self.h, self.dh).transpose(1, 2)  # (B, H, L, dh)
-        scores = torch.matmul(q.unsqueeze(2), k.transpose(-1, -2)) * (self.dh**-0.5)  # (B, H, 5, L, L)
-        o = torch.matmul(torch.softmax(scores, dim=-1), v)  # (B, H, 5, L, dh): Attention(Q, c_k) per level
-        o = (o * alpha.transpose(1, 2)[:, None, :, :, None]).sum(2)  # sum_k alpha_k * ... -> (B, H, L, dh)
+        # The 5 attentions as one: scores over all 5L keys in one matmul, a softmax
+        # per level, each level's weights scaled by its alpha, then one matmul over
+        # all 5L values gives sum_k alpha_k Attention(Q, c_k) directly (measured
+        # faster than 5 small attentions and their weighted sum; same arithmetic).
+        scores = torch.matmul(q, k.reshape(B, self.h, G * M, self.dh).transpose(-1, -2)) * (self.dh**-0.5)
+        w = torch.softmax(scores.view(B, self.h, Lq, G, M), dim=-1) * alpha[:, None, :, :, None]
+        o = torch.matmul(w.view(B, self.h, Lq, G * M), v.reshape(B, self.h, G * M, self.dh))  # (B, H, L, dh)
         return self.out(o.transpose(1, 2).reshape(B, Lq, d)), alpha
 
 
@@ -490,6 +506,12 @@ class HandPrior(nn.Module):
             "t_freqs", torch.exp(-math.log(10000.0) * torch.arange(d // 2, dtype=torch.float32) / (d // 2)), persistent=False
         )
         self.t_mlp = MLP(d, d, d)
+        if cfg.guidance_input:
+            # Added to the step embedding before its SiLU; zero-initialised so a
+            # student starts as its teacher's conditional branch.
+            self.g_mlp = MLP(d, d, d)
+            nn.init.zeros_(self.g_mlp.fc2.weight)
+            nn.init.zeros_(self.g_mlp.fc2.bias)
         # AdaLN modulation for all blocks and the final norm in one matmul.
         self.modulation = nn.Linear(d, (cfg.num_layers * Block.NUM_MOD + 2) * d)
         nn.init.zeros_(self.modulation.weight)
@@ -572,8 +594,19 @@ class HandPrior(nn.Module):
 
     # ------------------------------------------------------------------ denoiser
 
+    def encoder_parameter_names(self) -> list[str]:
+        """The parameters :meth:`encode_condition` uses (and :meth:`denoise` does not):
+        a student distilled with them frozen shares its teacher's conditions."""
+        names = []
+        for name, _ in self.named_parameters():
+            top = name.split(".")[0]
+            if top in _ENCODER_MODULES or (top == "blocks" and name.split(".")[2:4] in (["cross", "kv"], ["cross", "gate_root"])):
+                names.append(name)
+        return names
+
     def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition, return_gates: bool = False,
-                adapter: "Callable[[int, torch.Tensor], torch.Tensor] | None" = None):
+                adapter: "Callable[[int, torch.Tensor], torch.Tensor] | None" = None,
+                guidance: torch.Tensor | None = None):
         """One denoiser call.
 
         x_t: (B, L, 192) noisy hands; t: (B,) long diffusion step in [0, T);
@@ -581,6 +614,7 @@ class HandPrior(nn.Module):
         adapter: optional control hook (paper 3.5), ``adapter(i, h) -> h`` called on
             the tokens after block i (the hand tokens are the last L); see
             :mod:`handprior_runtime.model.adapters`. None: the prior alone.
+        guidance: (B,) float guidance scales, for a ``guidance_input`` model only (required there).
         Returns x0_hat (B, L, 192), and with ``return_gates`` also the list of the
         per-layer KCCA gate weights alpha (B, L, 5) (None entries without KCCA).
         """
@@ -588,7 +622,15 @@ class HandPrior(nn.Module):
         B = x_t.shape[0]
         args = t.to(torch.float32)[:, None] * self.t_freqs.float()  # float32 even in a half-precision model
         temb = torch.cat([torch.sin(args), torch.cos(args)], -1).to(self.in_proj.weight.dtype)
-        temb = F.silu(self.t_mlp(temb))
+        temb = self.t_mlp(temb)
+        if cfg.guidance_input:
+            if guidance is None:
+                raise ValueError("this model takes the guidance scale as an input (a distilled student): pass guidance")
+            gargs = guidance.to(torch.float32)[:, None] * GUIDANCE_EMBED_SCALE * self.t_freqs.float()
+            temb = temb + self.g_mlp(torch.cat([torch.sin(gargs), torch.cos(gargs)], -1).to(temb.dtype))
+        elif guidance is not None:
+            raise ValueError("this model does not take a guidance input (it is guided with two branches)")
+        temb = F.silu(temb)
         mod = self.modulation(temb).view(B, cfg.num_layers * Block.NUM_MOD + 2, cfg.latent_dim)
 
         forearm = cfg.wrist_frame == "forearm"
@@ -669,12 +711,15 @@ def count_parameters(model: nn.Module, trainable_only: bool = False) -> int:
     return sum(p.numel() for p in model.parameters() if p.requires_grad or not trainable_only)
 
 
-def denoiser_flops(config: PriorConfig | str, batch: int = 1) -> int:
+def denoiser_flops(config: PriorConfig | str, batch: int = 1, guidance_input: bool | None = None) -> int:
     """Analytic FLOPs (2 x multiply-adds of every matmul) of one :meth:`HandPrior.denoise`
-    call; elementwise ops, softmax and norms are not counted (as FlopCounterMode)."""
+    call; elementwise ops, softmax and norms are not counted (as FlopCounterMode).
+    ``guidance_input``: count a student's guidance embedding (default: the config's)."""
     c = get_config(config)
     d, N, Ln, S, D = c.latent_dim, c.num_layers, c.window_frames, c.seq_len, c.hand_dim
     macs = 2 * d * d  # step-embedding MLP
+    if c.guidance_input if guidance_input is None else guidance_input:
+        macs += 2 * d * d  # guidance-embedding MLP
     macs += d * (N * Block.NUM_MOD + 2) * d  # AdaLN modulation
     macs += Ln * D * d  # input projection
     for i in range(N):

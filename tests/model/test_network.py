@@ -145,6 +145,21 @@ def test_kcca_attends_over_window_per_level():
     assert not torch.allclose(out[:, 0], out2[:, 0], atol=1e-6)  # frame 0 sees frame 30 of that level
 
 
+def test_kcca_is_the_papers_sum_of_gated_level_attentions():
+    """The fused form (one softmax per level over one 5L-key matmul) is exactly
+    h = sum_k alpha_k Attention(Q, c_k) with five separate attentions."""
+    torch.manual_seed(0)
+    kcca = KCCA(TINY).double()
+    B, L, d = 3, 45, TINY.latent_dim
+    x = torch.randn(B, L, d, dtype=torch.float64)
+    k, v, g = kcca.project_memory(torch.randn(B, 5, L, d, dtype=torch.float64))
+    out, alpha = kcca(x, k, v, g)
+    q = kcca.q(x).view(B, L, kcca.h, kcca.dh).transpose(1, 2)
+    levels = [torch.softmax(q @ k[:, :, i].transpose(-1, -2) * kcca.dh**-0.5, -1) @ v[:, :, i] for i in range(5)]
+    h = sum(alpha[:, None, :, i, None] * levels[i] for i in range(5))
+    torch.testing.assert_close(out, kcca.out(h.transpose(1, 2).reshape(B, L, d)), rtol=0, atol=1e-12)
+
+
 def test_null_condition_ignores_body_and_history():
     m = _model()
     body, hist, x_t, t = _inputs()

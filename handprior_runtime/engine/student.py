@@ -1,0 +1,114 @@
+"""The distilled student an engine serves beside its prior (sampler ``distilled``).
+
+:func:`load_student` mirrors the control adapters' loading:
+
+- ``student=None`` (the default): the bundled student
+  (``handprior_runtime/assets/default_student``) when it was distilled from this
+  prior. On the bundled prior, a stale bundled student (distilled from an earlier
+  prior) is refused with the command that re-distils it; on any other prior it
+  simply does not apply, and ``auto`` runs the prior's own sampler.
+- ``student="DIR"``: exactly that one; it must name this prior as its teacher.
+- ``student="none"``: none.
+
+A student shares its teacher's condition encoder (frozen in distillation,
+model/distillation.py), which is checked here bit for bit: the engine encodes a
+window once, with the prior, and either runs it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from handprior_runtime.model.checkpoint import CheckpointError, LoadedModel, load_checkpoint, read_checkpoint_config
+from handprior_runtime.model.diffusion import CosineSchedule
+from handprior_runtime.model.distillation import META_KEY, encoders_match, schedule_over
+
+BUNDLED_STUDENT = Path(__file__).parents[1] / "assets" / "default_student"
+BUNDLED_PRIOR = Path(__file__).parents[1] / "assets" / "default_model"
+NO_STUDENT = "none"
+# The recipe of the bundled student: two progressive stages, 8 guided DDIM
+# steps -> 4 single passes -> 2 (README "Distilled sampler").
+REDISTIL_COMMAND = (
+    "handprior train student --teacher handprior_runtime/assets/default_model --data DATA --steps 4 "
+    "--out runs/student-4 --overwrite && handprior train student --teacher runs/student-4/student --data DATA "
+    "--steps 2 --out runs/student-2 --overwrite && cp runs/student-2/student/* handprior_runtime/assets/default_student/"
+)
+
+
+class StudentMismatch(CheckpointError):
+    """A student distilled from another prior than the one it is served with."""
+
+
+@dataclass
+class Student:
+    """A loaded student: its model, its sampler's entries and the guidance it was trained for."""
+
+    loaded: LoadedModel
+    timesteps: list[int]
+    guidance_range: tuple[float, float]
+    source: str
+
+    @property
+    def steps(self) -> int:
+        return len(self.timesteps)
+
+    @property
+    def schedule(self) -> CosineSchedule:
+        return schedule_over(self.timesteps)
+
+    def fits(self, guidance: float) -> bool:
+        lo, hi = self.guidance_range
+        return lo <= guidance <= hi
+
+    def describe(self) -> dict:
+        d = self.loaded.meta[META_KEY]
+        return {"steps": self.steps, "timesteps": self.timesteps, "guidance_range": list(self.guidance_range),
+                "teacher": d["teacher"], "checksum": self.loaded.meta["checksum"], "source": self.source,
+                "validation": d.get("validation")}
+
+
+def _read(directory: Path, teacher: LoadedModel, device) -> Student:
+    loaded = load_checkpoint(directory, device)
+    d = loaded.meta.get(META_KEY)
+    if not loaded.config.guidance_input or not isinstance(d, dict):
+        raise CheckpointError(f"{directory}: not a distilled student (no guidance input or no distillation record)")
+    try:
+        timesteps = [int(t) for t in d["timesteps"]]
+        lo, hi = (float(x) for x in d["guidance_range"])
+        teacher_sha = str(d["teacher"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{directory}: malformed distillation record ({e})") from None
+    if teacher_sha != teacher.meta["checksum"]:
+        raise StudentMismatch(f"{directory}: distilled from the prior {teacher_sha[:12]}, not from the served "
+                              f"prior {teacher.meta['checksum'][:12]}")
+    if loaded.config.replace(guidance_input=False) != teacher.config:
+        raise StudentMismatch(f"{directory}: its architecture differs from the served prior's")
+    if not encoders_match(loaded.model, teacher.model):
+        raise StudentMismatch(f"{directory}: its condition encoder differs from the served prior's")
+    return Student(loaded, timesteps, (lo, hi), str(directory))
+
+
+def _bundled_prior_sha() -> str | None:
+    try:
+        return read_checkpoint_config(BUNDLED_PRIOR).get("sha256")
+    except CheckpointError:
+        return None
+
+
+def load_student(teacher: LoadedModel, student: str | None = None, device: str | torch.device = "cpu") -> Student | None:
+    """The student to serve beside ``teacher`` (module docstring), or None."""
+    if student == NO_STUDENT:
+        return None
+    if student is not None:
+        return _read(Path(student), teacher, device)
+    if not (BUNDLED_STUDENT / "config.json").is_file():
+        return None
+    try:
+        return _read(BUNDLED_STUDENT, teacher, device)
+    except StudentMismatch as e:
+        if teacher.meta["checksum"] == _bundled_prior_sha():
+            raise StudentMismatch(f"the bundled student is stale ({e}); re-distil it: {REDISTIL_COMMAND}") from None
+        return None

@@ -1,0 +1,129 @@
+"""Distillation: the student starts as its teacher, its targets are the teacher's
+steps, the condition encoder stays frozen, a run resumes on the same path, and a
+second stage distils a student."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from handprior_runtime.data.dataset import make_synthetic_dataset
+from handprior_runtime.model import distillation as ds
+from handprior_runtime.model.checkpoint import load_checkpoint
+from handprior_runtime.model.network import Condition
+
+CFG = ds.DistillConfig(steps=2, teacher_steps=4, train_steps=6, batch_size=4, log_every=2, ckpt_every=3, val_every=3,
+                       val_windows=4, threads=1, lr=1e-3)
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    return make_synthetic_dataset(tmp_path_factory.mktemp("data") / "d", num_frames=300, seed=0)
+
+
+def _cond(model, B: int, seed: int = 0) -> tuple[Condition, Condition]:
+    g = torch.Generator().manual_seed(seed)
+    body = torch.randn(B, model.L, 22, 12, generator=g)
+    hist = torch.randn(B, model.P, 192, generator=g) * 0.3
+    return model.encode_condition(body, hist), model.null_condition(B)
+
+
+def test_a_new_student_is_its_teachers_conditional_branch(tiny_checkpoint):
+    teacher = load_checkpoint(tiny_checkpoint).model
+    student = ds.make_student(teacher).eval()
+    cond, _ = _cond(teacher, 3)
+    x = torch.randn(3, teacher.L, 192)
+    t = torch.tensor([3, 20, 49])
+    with torch.no_grad():
+        want = teacher.denoise(x, t, cond)
+        got = student.denoise(x, t, cond, guidance=torch.tensor([1.0, 2.0, 3.0]))
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="guidance"):
+        student.denoise(x, t, cond)
+    with pytest.raises(ValueError, match="guidance"):
+        teacher.denoise(x, t, cond, guidance=torch.ones(3))
+
+
+def test_the_target_makes_one_student_step_land_where_the_teachers_steps_do(tiny_checkpoint):
+    """A student predicting exactly the target reproduces the teacher's r steps in one."""
+    loaded = load_checkpoint(tiny_checkpoint)
+    teacher = ds.Teacher(loaded.model, [0, 7, 14, 21, 28, 35, 42, 49], "sha", "sha")
+    steps = 2
+    cond, null = _cond(loaded.model, 2)
+    w = torch.tensor([1.5, 2.5])
+    student_sched = ds.schedule_over(ds.student_timesteps(teacher.timesteps, steps))
+    assert student_sched.timesteps.tolist() == [21, 49]
+    tsched = teacher.schedule
+    for entry in (1, 0):
+        j = (entry + 1) * 4 - 1
+        x_t = torch.randn(2, loaded.model.L, 192)
+        e = torch.full((2,), entry)
+        with torch.no_grad():
+            target = ds.teacher_targets(teacher, cond, null, x_t, e, w, steps)
+            z = x_t
+            for n in range(4):  # the teacher's own four guided DDIM steps
+                k = torch.full((2,), j - n)
+                x0 = teacher.x0(z, tsched.timesteps[k], cond, null, w)
+                z = x0 if j - n == 0 else tsched.ddim_step(z, k, x0)
+        landed = target if entry == 0 else student_sched.ddim_step(x_t, e, target)
+        torch.testing.assert_close(landed, z, rtol=1e-4, atol=1e-4)
+
+
+def test_distillation_freezes_the_encoder_records_its_teacher_and_resumes(tiny_checkpoint, data_dir, tmp_path, one_thread):
+    teacher = load_checkpoint(tiny_checkpoint)
+    full = ds.train_student(tiny_checkpoint, data_dir, tmp_path / "full", CFG, progress=False)
+    student = load_checkpoint(full.student_dir)
+    assert student.config.guidance_input and student.config.replace(guidance_input=False) == teacher.config
+    assert ds.encoders_match(student.model, teacher.model)
+    rec = student.meta[ds.META_KEY]
+    assert rec["teacher"] == teacher.meta["checksum"] == rec["distilled_from"]
+    assert rec["timesteps"] == ds.student_timesteps(rec["teacher_timesteps"], 2) and len(rec["timesteps"]) == 2
+    assert rec["validation"]["student_teacher_l1"] >= 0 and student.meta["licence"] == "test only"
+    # The denoiser did learn (the guidance embedding left zero).
+    assert student.model.g_mlp.fc2.weight.abs().sum() > 0
+    log = [json.loads(line) for line in (tmp_path / "full" / ds.LOG_FILE).read_text().splitlines()]
+    assert [r["step"] for r in log if r["kind"] == "train"] == [2, 4, 6]
+    assert (tmp_path / "full" / ds.CURVE_FILE).stat().st_size > 1000
+
+    part = ds.train_student(tiny_checkpoint, data_dir, tmp_path / "part", CFG, stop_at=3, progress=False)
+    assert part.step == 3
+    with pytest.raises(FileExistsError, match="already holds"):
+        ds.train_student(tiny_checkpoint, data_dir, tmp_path / "part", CFG, progress=False)
+    resumed = ds.train_student(tiny_checkpoint, data_dir, tmp_path / "part", None, resume=True, progress=False)
+    assert resumed.step == 6
+    a = load_file(str(full.student_dir / "model.safetensors"))
+    b = load_file(str(resumed.student_dir / "model.safetensors"))
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-5)
+
+
+def test_a_second_stage_distils_the_student_and_names_the_prior(tiny_checkpoint, data_dir, tmp_path, one_thread):
+    first = ds.train_student(tiny_checkpoint, data_dir, tmp_path / "s2", ds.DistillConfig(
+        **{**CFG.__dict__, "steps": 2, "train_steps": 2}), progress=False)
+    second = ds.train_student(first.student_dir, data_dir, tmp_path / "s1", ds.DistillConfig(
+        **{**CFG.__dict__, "steps": 1, "train_steps": 2}), progress=False)
+    rec = load_checkpoint(second.student_dir).meta[ds.META_KEY]
+    assert rec["teacher"] == load_checkpoint(tiny_checkpoint).meta["checksum"]
+    assert rec["distilled_from"] == load_checkpoint(first.student_dir).meta["checksum"]
+    assert rec["teacher_timesteps"] == load_checkpoint(first.student_dir).meta[ds.META_KEY]["timesteps"]
+    assert rec["timesteps"] == [49]
+    with pytest.raises(ValueError, match="guidance"):  # a student teacher only knows its own range
+        ds.train_student(first.student_dir, data_dir, tmp_path / "bad", ds.DistillConfig(
+            **{**CFG.__dict__, "steps": 1, "guidance_hi": 9.0}), progress=False)
+    with pytest.raises(ValueError, match="divide"):
+        ds.train_student(tiny_checkpoint, data_dir, tmp_path / "bad2", ds.DistillConfig(
+            **{**CFG.__dict__, "steps": 3}), progress=False)
+
+
+def test_cli_errors_are_one_line(tiny_checkpoint, tmp_path, capsys):
+    p = argparse.ArgumentParser()
+    ds.add_student_arguments(p)
+    args = p.parse_args(["--teacher", str(tiny_checkpoint), "--data", str(tmp_path / "missing"), "--out",
+                         str(tmp_path / "o"), "--steps", "2", "--teacher-steps", "4", "--quiet"])
+    assert ds.run_student_command(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("handprior train student: error:")
