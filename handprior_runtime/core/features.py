@@ -38,6 +38,7 @@ _WRISTS = np.array([HAND_JOINTS.index("left_wrist"), HAND_JOINTS.index("right_wr
 _WRIST_PARENTS = np.array(TEMPLATE.indices(["left_elbow", "right_elbow"]))
 _WRIST_BODY = np.array([BODY_JOINTS.index("left_wrist"), BODY_JOINTS.index("right_wrist")])
 PELVIS = 0
+_BASIS = np.array([PELVIS, *_WRIST_PARENTS])  # pelvis, left and right elbow: the hands' frames
 
 
 def facing_rotation(pelvis_global: np.ndarray) -> np.ndarray:
@@ -64,6 +65,13 @@ def backward_velocity(pos: np.ndarray, fps: float, previous: np.ndarray | None =
 def body_features(motion: Motion, previous: np.ndarray | None = None) -> np.ndarray:
     """(T, 22, 12) raw body state (see module docstring). ``previous``: world
     positions (22, 3) of the body joints one frame before the clip, for streams."""
+    return body_features_and_positions(motion, previous)[0]
+
+
+def body_features_and_positions(motion: Motion, previous: np.ndarray | None = None
+                                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`body_features`, :func:`body_world_positions` and the :func:`hand_basis`
+    from one forward kinematics (a stream needs all three for every window)."""
     g_rot, g_pos = motion.fk()
     face = facing_rotation(g_rot[:, PELVIS])
     face_t = rot.transpose(face)
@@ -73,7 +81,8 @@ def body_features(motion: Motion, previous: np.ndarray | None = None) -> np.ndar
     local = motion.rotations[:, _BODY_IDX].copy()
     local[:, PELVIS] = face_t @ g_rot[:, PELVIS]
     local[:, _WRIST_BODY] = np.eye(3)
-    return np.concatenate([pos, vel, rot.matrix_to_r6d(local)], axis=-1).astype(np.float32)
+    feats = np.concatenate([pos, vel, rot.matrix_to_r6d(local)], axis=-1).astype(np.float32)
+    return feats, g_pos[:, _BODY_IDX], g_rot[:, _BASIS]
 
 
 def body_world_positions(motion: Motion) -> np.ndarray:
@@ -90,14 +99,24 @@ def hand_state(motion: Motion) -> np.ndarray:
     return rot.matrix_to_r6d(R).astype(np.float32)
 
 
+def hand_basis(motion: Motion) -> np.ndarray:
+    """(T, 3, 3, 3) what :func:`hands_to_local` needs of the body: the global
+    orientations of the pelvis and of the two elbows (the wrists' parents)."""
+    return motion.fk()[0][:, _BASIS]
+
+
 def hands_to_local(hands: np.ndarray, motion: Motion) -> np.ndarray:
     """(T, 32, 6) hand state -> (T, 32, 3, 3) template local rotations, the wrist
     re-expressed in its forearm's frame (paper eq. 1)."""
+    return hands_to_local_in(hands, hand_basis(motion))
+
+
+def hands_to_local_in(hands: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """:func:`hands_to_local` given the body's :func:`hand_basis` (T, 3, 3, 3)."""
     R = rot.r6d_to_matrix(hands.astype(np.float64))
-    g_rot, _ = motion.fk()
-    face = facing_rotation(g_rot[:, PELVIS])
+    face = facing_rotation(basis[:, 0])
     wrist_global = face[:, None] @ R[:, _WRISTS]
-    R[:, _WRISTS] = rot.transpose(g_rot[:, _WRIST_PARENTS]) @ wrist_global
+    R[:, _WRISTS] = rot.transpose(basis[:, 1:]) @ wrist_global
     return R
 
 

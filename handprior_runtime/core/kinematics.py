@@ -18,7 +18,7 @@ from handprior_runtime.core import rotations as rot
 from handprior_runtime.core.skeleton import Skeleton
 
 
-def _depth_levels(parents) -> list[tuple[np.ndarray, np.ndarray]]:
+def depth_levels(parents) -> list[tuple[np.ndarray, np.ndarray]]:
     """Joints grouped by depth, each level with its joints' parents: FK then
     takes one batched matmul per level instead of one per joint."""
     parents = tuple(int(p) for p in parents)
@@ -47,7 +47,7 @@ def forward_kinematics(parents, local_rot, local_pos):
     if isinstance(local_rot, torch.Tensor):
         # Out-of-place per level keeps autograd happy.
         g_rot, g_pos = local_rot.clone(), local_pos.clone()
-        for joints, pars in _depth_levels(parents):
+        for joints, pars in depth_levels(parents):
             j = torch.as_tensor(joints, device=local_rot.device)
             pr = torch.as_tensor(pars, device=local_rot.device)
             pg = g_rot.index_select(-3, pr)
@@ -57,7 +57,7 @@ def forward_kinematics(parents, local_rot, local_pos):
             g_pos = g_pos.index_copy(-2, j, new_pos)
         return g_rot, g_pos
     g_rot, g_pos = np.array(local_rot, copy=True), np.array(local_pos, copy=True)
-    for joints, pars in _depth_levels(parents):
+    for joints, pars in depth_levels(parents):
         pg = g_rot[..., pars, :, :]
         g_rot[..., joints, :, :] = pg @ local_rot[..., joints, :, :]
         g_pos[..., joints, :] = g_pos[..., pars, :] + (pg @ local_pos[..., joints, :, None])[..., 0]

@@ -64,7 +64,7 @@ import numpy as np
 from handprior_runtime.core import rotations as rot
 from handprior_runtime.core.bvh import BvhData, add_joint, read_bvh
 from handprior_runtime.core.constants import MODEL_FPS
-from handprior_runtime.core.kinematics import Motion, forward_kinematics, global_to_local
+from handprior_runtime.core.kinematics import Motion, depth_levels, forward_kinematics, global_to_local
 from handprior_runtime.core.skeleton import (
     FINGERS,
     TEMPLATE,
@@ -699,11 +699,13 @@ def to_template(source: Motion, rt: Retargeter) -> Motion:
     g_src, p_src = source.fk()
     T = source.num_frames
     g_t = np.zeros((T, len(TEMPLATE), 3, 3))
-    for j, p in enumerate(TEMPLATE.parents):
-        s = rt.mapping.get(TEMPLATE.names[j])
-        if s is not None:
-            g_t[:, j] = rt.world @ g_src[:, s] @ rt.align[s].T
-        else:
+    # Mapped joints in one batched product (a stream converts a few frames per
+    # window, where a loop over the template's joints cost more than the math).
+    mapped = [j for j, n in enumerate(TEMPLATE.names) if n in rt.mapping]
+    src = [rt.mapping[TEMPLATE.names[j]] for j in mapped]
+    g_t[:, mapped] = rt.world @ g_src[:, src] @ np.asarray(rt.align)[src].transpose(0, 2, 1)
+    for j, p in enumerate(TEMPLATE.parents):  # parents first: an unmapped joint follows its parent
+        if TEMPLATE.names[j] not in rt.mapping:
             g_t[:, j] = g_t[:, p] if p >= 0 else np.eye(3)
     local = forearm_twist_to_wrist(global_to_local(TEMPLATE.parents, g_t))
     pos = np.broadcast_to(TEMPLATE.offsets, (T, len(TEMPLATE), 3)).copy()
@@ -778,16 +780,25 @@ def to_source(template: Motion, source: Motion, rt: Retargeter, joints: list[str
     rots = source.rotations.copy()
     pos = source.positions.copy()
     targets = {rt.mapping[t]: TEMPLATE.index(t) for t in joints if t in rt.mapping}
-    first = min(targets, default=len(rt.source))
-    # Joints in order, parents first: a target takes its new global, every later
-    # joint's global is recomputed from its (possibly new) parent.
-    for s in range(first, len(rt.source)):
-        p = rt.source.parents[s]
-        if s in targets:
-            g_s[:, s] = rt.world.T @ g_t[:, targets[s]] @ rt.align[s]
-            rots[:, s] = rot.transpose(g_s[:, p]) @ g_s[:, s] if p >= 0 else g_s[:, s]
-        elif p >= 0:
-            g_s[:, s] = g_s[:, p] @ rots[:, s]
+    is_target = np.zeros(len(rt.source), bool)
+    is_target[list(targets)] = True
+    tmpl = np.zeros(len(rt.source), int)
+    tmpl[list(targets)] = list(targets.values())
+    align = np.asarray(rt.align)
+    # Depth by depth, parents first (one batched product per level, not one per
+    # joint): a target takes its new global, every other joint's global is
+    # recomputed from its (possibly new) parent; roots that are targets keep theirs.
+    roots = [s for s in targets if rt.source.parents[s] < 0]
+    for s in roots:
+        g_s[:, s] = rots[:, s] = rt.world.T @ g_t[:, targets[s]] @ align[s]
+    for level, parents in depth_levels(rt.source.parents):
+        tg = is_target[level]
+        if tg.any():
+            js, ps = level[tg], parents[tg]
+            g_s[:, js] = rt.world.T @ g_t[:, tmpl[js]] @ align[js]
+            rots[:, js] = rot.transpose(g_s[:, ps]) @ g_s[:, js]
+        if (~tg).any():
+            g_s[:, level[~tg]] = g_s[:, parents[~tg]] @ rots[:, level[~tg]]
     if "pelvis" in joints:
         s, p = rt.mapping["pelvis"], rt.source.parents[rt.mapping["pelvis"]]
         world_pos = (p_t[:, 0] / rt.scale) @ rt.world

@@ -31,10 +31,9 @@ import numpy as np
 from handprior_runtime.core import rotations as rot
 from handprior_runtime.core.bvh import BvhData, BvhError, BvhJoint, parse_bvh
 from handprior_runtime.core.features import (
-    apply_hands,
-    body_features,
-    body_world_positions,
+    body_features_and_positions,
     hand_state,
+    hands_to_local_in,
     normalize_body,
 )
 from handprior_runtime.core.kinematics import Motion
@@ -285,6 +284,7 @@ class StreamSession:
         # Model (30 FPS) frames: template pose, body features, and hands (local) once generated.
         self._model = FrameRows(rot=np.zeros((0, len(TEMPLATE), 3, 3)), pos=np.zeros((0, len(TEMPLATE), 3)),
                                 feat=np.zeros((0, NUM_BODY_JOINTS, BODY_FEAT_DIM), dtype=np.float32),
+                                basis=np.zeros((0, 3, 3, 3)),  # features.hand_basis: the hands' body frames
                                 hands=np.zeros((0, len(HAND_JOINTS), 3, 3)))
         self._history: np.ndarray | None = None  # (<=P, 32, 6) hand state last emitted
         self._prev_world: np.ndarray | None = None  # body joint positions of the last model frame (velocities)
@@ -412,9 +412,9 @@ class StreamSession:
         R, P = interpolate(tl.input_time(ks), tl.received, self._input["rot"], self._input["pos"],
                            first=self._input.base)
         tm = to_template(Motion(self.rig.retargeter.source, R, P, MODEL_FPS), self.rig.retargeter)
-        feats = body_features(tm, previous=self._prev_world)
-        self._prev_world = body_world_positions(tm)[-1]
-        self._model.append(rot=tm.rotations, pos=tm.positions, feat=feats)
+        feats, world, basis = body_features_and_positions(tm, previous=self._prev_world)
+        self._prev_world = world[-1]
+        self._model.append(rot=tm.rotations, pos=tm.positions, feat=feats, basis=basis)
         tl.made = int(ks[-1]) + 1
 
     # --- windows ----------------------------------------------------------------
@@ -470,7 +470,7 @@ class StreamSession:
                 self._history = None
                 self._hold_frames(tl.done, tl.done + emit)
                 self._stats["windows_replaced"] = self._stats.get("windows_replaced", 0) + 1
-            m.append(hands=apply_hands(tm, x).rotations[:, _HAND_IDX])
+            m.append(hands=hands_to_local_in(x, m.span("basis", tl.done, tl.done + emit)))
             tl.done += emit
             self._emit_output()
             if self._flush and self.pending == 0:

@@ -146,7 +146,7 @@ def _run_eval(model_dir, data_dir, out_dir, settings: EvalSettings, log) -> dict
     extra: dict[str, Scored] = {}
     if other is not None:
         key, label, other_opts = other
-        log(f"generating with the {label}")
+        log(f"generating with {label}")
         other_preds, other_wall = generate(engine, clips, seeds, other_opts)
         extra[key] = Scored(f"{report.MODEL_LABEL} ({label})", {**score(other_preds, clips, ae, gt_emb),
                                                                 "fps": frames / other_wall,

@@ -82,6 +82,11 @@ class DistillConfig:
     lr: float = 2e-4
     weight_decay: float = 0.0
     ema_decay: float = 0.995
+    # Weight of the temporal-derivative terms (1st to 3rd frame differences of x0
+    # against the target's): a plain MSE leaves a few-step student's error white,
+    # which the third differences (jerk) amplify 20x; measured in README.
+    derivative_weight: float = 0.0
+    init: str = ""  # start from this student checkpoint (same teacher and architecture) instead of the teacher
     seed: int = 0
     log_every: int = 25
     ckpt_every: int = 100
@@ -97,6 +102,8 @@ class DistillConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0 <= self.guidance_lo <= self.guidance_hi:
             raise ValueError(f"need 0 <= guidance_lo <= guidance_hi, got {self.guidance_lo}, {self.guidance_hi}")
+        if self.derivative_weight < 0:
+            raise ValueError(f"derivative_weight must be >= 0, got {self.derivative_weight}")
         if not self.lr > 0 or not 0 <= self.ema_decay < 1:
             raise ValueError(f"need lr > 0 and ema_decay in [0, 1), got {self.lr}, {self.ema_decay}")
 
@@ -141,9 +148,16 @@ def load_teacher(directory: str | Path, teacher_steps: int, device: torch.device
     return Teacher(model, timesteps, loaded.meta["checksum"], loaded.meta["checksum"]), loaded
 
 
+_SCHEDULES: dict[tuple[int, ...], CosineSchedule] = {}
+
+
 def schedule_over(timesteps: list[int]) -> CosineSchedule:
-    """The trained schedule respaced onto ``timesteps`` (ascending model steps)."""
-    return CosineSchedule(DIFFUSION_STEPS).respace(timesteps)
+    """The trained schedule respaced onto ``timesteps`` (ascending model steps; cached,
+    read-only: the engine asks for it with every window)."""
+    key = tuple(int(t) for t in timesteps)
+    if key not in _SCHEDULES:
+        _SCHEDULES[key] = CosineSchedule(DIFFUSION_STEPS).respace(list(key))
+    return _SCHEDULES[key]
 
 
 def student_timesteps(teacher_timesteps: list[int], steps: int) -> list[int]:
@@ -187,6 +201,18 @@ def sample_with(teacher: Teacher, cond: Condition, null: Condition, x_T: torch.T
     """A teacher's (or student's) deterministic sampler from x_T."""
     opts = SessionOptions(sampler="ddim", steps=len(teacher.timesteps), eta=0.0)
     return samplers.sample(lambda x, t: teacher.x0(x, t, cond, null, guidance), x_T, opts, schedule=teacher.schedule)
+
+
+def distillation_loss(x0: torch.Tensor, target: torch.Tensor, derivative_weight: float = 0.0) -> torch.Tensor:
+    """MSE to the target, plus ``derivative_weight`` times the MSE of the 1st, 2nd and
+    3rd differences over the window's frames (axis 1)."""
+    loss = torch.nn.functional.mse_loss(x0, target)
+    if derivative_weight > 0:
+        a, b = x0, target
+        for _ in range(3):
+            a, b = a.diff(dim=1), b.diff(dim=1)
+            loss = loss + derivative_weight * torch.nn.functional.mse_loss(a, b)
+    return loss
 
 
 # --------------------------------------------------------------------------- the student
@@ -320,7 +346,16 @@ def train_student(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | 
         if len(train_ds) == 0 or len(test_ds) == 0:
             raise ValueError(f"{data_dir}: need windows in both the train and the test split")
 
-        student = make_student(teacher.model, c.seed).to(dev)
+        if c.init:
+            start = load_checkpoint(c.init, dev).model
+            if not start.config.guidance_input or start.config.replace(guidance_input=False) != \
+                    teacher.model.config.replace(guidance_input=False):
+                raise ValueError(f"{c.init}: not a student of the teacher's architecture")
+            if not encoders_match(start, teacher.model):
+                raise ValueError(f"{c.init}: its condition encoder is not the teacher's")
+            student = start.train(False).requires_grad_(True)
+        else:
+            student = make_student(teacher.model, c.seed).to(dev)
         trainable = freeze_encoder(student)
         ema = copy.deepcopy(student).eval().requires_grad_(False)
         opt = torch.optim.AdamW(trainable, lr=c.lr, weight_decay=c.weight_decay)
@@ -380,7 +415,7 @@ def train_student(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | 
                 x_t = sched.q_sample(b["hands"], teacher_entry, noise)
                 target = teacher_targets(teacher, cond, null, x_t, entry, w, c.steps)
             x0 = student.denoise(x_t, sched.timesteps[teacher_entry], cond, guidance=w)
-            loss = torch.nn.functional.mse_loss(x0, target)
+            loss = distillation_loss(x0, target, c.derivative_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(trainable, 1.0)

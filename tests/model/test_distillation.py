@@ -127,3 +127,23 @@ def test_cli_errors_are_one_line(tiny_checkpoint, tmp_path, capsys):
     assert ds.run_student_command(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("handprior train student: error:")
+
+
+def test_the_derivative_terms_penalise_jitter_more_than_an_offset():
+    target = torch.zeros(2, 45, 192)
+    offset = target + 0.1  # the same mean squared error, smooth over frames
+    jitter = target + 0.1 * torch.where(torch.arange(45) % 2 == 0, 1.0, -1.0)[None, :, None]
+    assert ds.distillation_loss(offset, target) == pytest.approx(float(ds.distillation_loss(jitter, target)))
+    assert ds.distillation_loss(offset, target, 1.0) == pytest.approx(0.01)
+    assert ds.distillation_loss(jitter, target, 1.0) > 50 * ds.distillation_loss(offset, target, 1.0)
+
+
+def test_a_run_can_start_from_an_earlier_student(tiny_checkpoint, data_dir, tmp_path, one_thread):
+    first = ds.train_student(tiny_checkpoint, data_dir, tmp_path / "a", ds.DistillConfig(
+        **{**CFG.__dict__, "train_steps": 2}), progress=False)
+    again = ds.train_student(tiny_checkpoint, data_dir, tmp_path / "b", ds.DistillConfig(
+        **{**CFG.__dict__, "train_steps": 2, "init": str(first.student_dir), "derivative_weight": 1.0}), progress=False)
+    assert load_checkpoint(again.student_dir).meta[ds.META_KEY]["train"]["init"] == str(first.student_dir)
+    with pytest.raises(ValueError, match="not a student"):
+        ds.train_student(tiny_checkpoint, data_dir, tmp_path / "c", ds.DistillConfig(
+            **{**CFG.__dict__, "init": str(tiny_checkpoint)}), progress=False)
