@@ -234,7 +234,14 @@ def ease_in(x: np.ndarray, history: np.ndarray | None, frames: int) -> np.ndarra
         return x
     expected = 2 * history[-1] - history[-2]
     n = min(frames, len(x))
-    w = 0.5 * (1 + np.cos(np.pi * np.arange(n) / frames))  # 1 at the join -> 0
+    if len(x) == 1:
+        # A one-frame window (commit 1) is all join: with the easing's weight 1 there
+        # the stream would only ever continue the past, never the model (measured:
+        # MPJPE 10-12 cm against 5 at commit 2). Half of each: the model leads within
+        # a few frames, and the motion stays continuous.
+        w = np.array([0.5])
+    else:
+        w = 0.5 * (1 + np.cos(np.pi * np.arange(n) / frames))  # 1 at the join -> 0
     out = x.copy()
     out[:n] += w[:, None, None] * (expected - x[0])[None]
     return out
