@@ -93,6 +93,10 @@ def run_vmc(args: argparse.Namespace) -> int:
           f"{config.send[0]}:{config.send[1]}{' as an assistant (generated bones only)' if config.assistant else ''}; "
           f"hands from {where}", flush=True)
     signal.signal(signal.SIGTERM, _interrupt)
+    # A shell starts background jobs with SIGINT ignored, and Python then installs no
+    # KeyboardInterrupt handler: `handprior vmc ... &` could not be stopped with
+    # SIGINT (found by the test suite run in the background). Installed explicitly.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     # The receive thread wakes once per datagram (a sender that bundles nothing sends
     # ~60 a frame); with the generator's threads busy in Python each wake-up waits for
     # the GIL up to the switch interval (5 ms by default), long enough for the socket
