@@ -24,7 +24,7 @@ sys.path.insert(0, str(ROOT))
 
 from handprior_runtime.core.bvh import BvhData, read_bvh, write_bvh  # noqa: E402
 from handprior_runtime.engine.complete import complete_file  # noqa: E402
-from handprior_runtime.engine.core import EngineConfig, load_engine  # noqa: E402
+from handprior_runtime.engine.core import EngineConfig, load_engine, runs_distilled  # noqa: E402
 from handprior_runtime.engine.options import BATCH_COMMIT, DEFAULTS  # noqa: E402
 from handprior_runtime.engine.session import SessionOptions  # noqa: E402
 
@@ -61,7 +61,7 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         n = complete_file(engine, src, dst, "bandai", opts, progress=False)
         wall = time.perf_counter() - t0
-    ran = "distilled" if (args.sampler in ("auto", "distilled") and engine.student is not None) else "ddim"
+    ran = "distilled" if runs_distilled(opts, None, engine.student) else "ddim"
     result = {"frames": n, "seconds": round(wall, 2), "fps": round(n / wall, 1), "backend": engine.backend.name,
               "sampler": args.sampler, "ran": ran, "steps": engine.student.steps if ran == "distilled" else args.steps}
     print(f"{n} frames completed in {wall:.2f} s ({n / wall:.0f} frames/s, {engine.backend.name}, sampler "

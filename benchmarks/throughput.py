@@ -233,7 +233,7 @@ COMMITS = {"distilled": (45, 15, 5, 2, 1), "ddim": (45, 15, 5)}
 
 
 def sampler_cases(engine: Engine, body, hierarchy: str, sampler: str, steps: int, counts: list[int], frames: int,
-                  quick: bool) -> dict:
+                  quick: bool, peak: float) -> dict:
     """One sampler on one engine: one stream, the session/commit grid, the denoiser's rate."""
     one_stream(engine, body, hierarchy, steps, 90, sampler)  # warm up
     r = {"one_stream": one_stream(engine, body, hierarchy, steps, 900 if quick else 2700, sampler), "cases": []}
@@ -249,14 +249,11 @@ def sampler_cases(engine: Engine, body, hierarchy: str, sampler: str, steps: int
         r.setdefault("denoiser", []).append({
             "windows": b, "rows": rows, "calls_per_s": round(rate, 1),
             "gflops": round(rate * rows * flops_call / 1e9, 2),
-            "fraction_of_peak": round(rate * rows * flops_call / 1e9 / PEAK[0], 3),
+            "fraction_of_peak": round(rate * rows * flops_call / 1e9 / peak, 3),
         })
     r["passes_per_window"] = passes
     r["flops_per_generated_frame"] = {c: int(passes * flops_call / c) for c in COMMITS[sampler]}
     return r
-
-
-PEAK = [0.0]  # the matmul peak of this run (GFLOP/s), measured once in main
 
 
 def main(argv=None) -> int:
@@ -286,7 +283,7 @@ def main(argv=None) -> int:
     cfg = loaded.config
     counts = [1, 4, 16] if args.quick else [1, 4, 16, 64]
     frames = 180 if args.quick else 450
-    PEAK[0] = peak = matmul_peak_gflops()
+    peak = matmul_peak_gflops()
     results = {"machine": {"cpu": platform.processor() or platform.machine(), "threads": threads,
                            "torch": torch.__version__, "matmul_peak_gflops": round(peak, 1)}, "compile": args.compile,
                "model": {"config": cfg.to_dict(), "flops_per_denoise_per_window": denoiser_flops(cfg, batch=1)},
@@ -299,7 +296,8 @@ def main(argv=None) -> int:
             if sampler == "distilled" and engine.student is None:
                 print(f"[{name}] no student served: sampler 'distilled' skipped")
                 continue
-            out[sampler] = sampler_cases(engine, body, hierarchy, sampler, args.steps, counts, frames, args.quick)
+            out[sampler] = sampler_cases(engine, body, hierarchy, sampler, args.steps, counts, frames, args.quick,
+                                         peak)
         if engine.student is not None:
             results["student"] = engine.model_info["student"]
         results["backends"][name] = out

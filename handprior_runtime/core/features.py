@@ -70,8 +70,9 @@ def body_features(motion: Motion, previous: np.ndarray | None = None) -> np.ndar
 
 def body_features_and_positions(motion: Motion, previous: np.ndarray | None = None
                                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`body_features`, :func:`body_world_positions` and the :func:`hand_basis`
-    from one forward kinematics (a stream needs all three for every window)."""
+    """:func:`body_features`, the world positions (T, 22, 3) of the body joints (what
+    ``previous`` wants) and the :func:`hand_basis`, from one forward kinematics (a
+    stream needs all three for every window)."""
     g_rot, g_pos = motion.fk()
     face = facing_rotation(g_rot[:, PELVIS])
     face_t = rot.transpose(face)
@@ -83,11 +84,6 @@ def body_features_and_positions(motion: Motion, previous: np.ndarray | None = No
     local[:, _WRIST_BODY] = np.eye(3)
     feats = np.concatenate([pos, vel, rot.matrix_to_r6d(local)], axis=-1).astype(np.float32)
     return feats, g_pos[:, _BODY_IDX], g_rot[:, _BASIS]
-
-
-def body_world_positions(motion: Motion) -> np.ndarray:
-    """(T, 22, 3) world positions of the body joints (what ``previous`` wants)."""
-    return motion.fk()[1][:, _BODY_IDX]
 
 
 def hand_state(motion: Motion) -> np.ndarray:

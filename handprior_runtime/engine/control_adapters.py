@@ -65,7 +65,7 @@ def retrain_command(kind: str, train: dict | None = None, data_dir: str = "DATA"
             f"handprior_runtime/assets/default_adapters/{kind}/")
 
 
-def _bundled_prior_sha() -> str | None:
+def bundled_prior_sha() -> str | None:
     from handprior_runtime.model.checkpoint import read_checkpoint_config
 
     try:
@@ -172,7 +172,7 @@ def load_controls(prior_sha256: str, adapters: Sequence[str | Path] | None = Non
         docs = {d: ad.read_adapter_config(d) for d in dirs}
         fits = [d for d in dirs if docs[d].get("prior_sha256") == prior_sha256]
         stale = [d for d in dirs if d not in fits]
-        if stale and prior_sha256 == _bundled_prior_sha():
+        if stale and prior_sha256 == bundled_prior_sha():
             raise ad.AdapterPriorMismatch(
                 f"the bundled control adapters {', '.join(map(str, stale))} were trained on another prior "
                 f"(weights sha256 {docs[stale[0]].get('prior_sha256')}) than the bundled prior ({prior_sha256}); "

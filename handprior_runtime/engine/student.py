@@ -22,12 +22,12 @@ from pathlib import Path
 
 import torch
 
-from handprior_runtime.model.checkpoint import CheckpointError, LoadedModel, load_checkpoint, read_checkpoint_config
+from handprior_runtime.engine.control_adapters import bundled_prior_sha
+from handprior_runtime.model.checkpoint import CheckpointError, LoadedModel, load_checkpoint
 from handprior_runtime.model.diffusion import CosineSchedule
-from handprior_runtime.model.distillation import META_KEY, encoders_match, schedule_over
+from handprior_runtime.model.distillation import META_KEY, distillation_record, encoders_match, schedule_over
 
 BUNDLED_STUDENT = Path(__file__).parents[1] / "assets" / "default_student"
-BUNDLED_PRIOR = Path(__file__).parents[1] / "assets" / "default_model"
 NO_STUDENT = "none"
 # The recipe of the bundled student: two progressive stages, 8 guided DDIM
 # steps -> 4 single passes -> 2 (README "Distilled sampler").
@@ -72,15 +72,11 @@ class Student:
 
 def _read(directory: Path, teacher: LoadedModel, device) -> Student:
     loaded = load_checkpoint(directory, device)
-    d = loaded.meta.get(META_KEY)
-    if not loaded.config.guidance_input or not isinstance(d, dict):
-        raise CheckpointError(f"{directory}: not a distilled student (no guidance input or no distillation record)")
     try:
-        timesteps = [int(t) for t in d["timesteps"]]
-        lo, hi = (float(x) for x in d["guidance_range"])
-        teacher_sha = str(d["teacher"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{directory}: malformed distillation record ({e})") from None
+        rec = distillation_record(loaded, directory)
+    except ValueError as e:
+        raise CheckpointError(str(e)) from None
+    teacher_sha = rec.teacher
     if teacher_sha != teacher.meta["checksum"]:
         raise StudentMismatch(f"{directory}: distilled from the prior {teacher_sha[:12]}, not from the served "
                               f"prior {teacher.meta['checksum'][:12]}")
@@ -88,14 +84,7 @@ def _read(directory: Path, teacher: LoadedModel, device) -> Student:
         raise StudentMismatch(f"{directory}: its architecture differs from the served prior's")
     if not encoders_match(loaded.model, teacher.model):
         raise StudentMismatch(f"{directory}: its condition encoder differs from the served prior's")
-    return Student(loaded, timesteps, (lo, hi), str(directory))
-
-
-def _bundled_prior_sha() -> str | None:
-    try:
-        return read_checkpoint_config(BUNDLED_PRIOR).get("sha256")
-    except CheckpointError:
-        return None
+    return Student(loaded, rec.timesteps, rec.guidance_range, str(directory))
 
 
 def load_student(teacher: LoadedModel, student: str | None = None, device: str | torch.device = "cpu") -> Student | None:
@@ -109,6 +98,6 @@ def load_student(teacher: LoadedModel, student: str | None = None, device: str |
     try:
         return _read(BUNDLED_STUDENT, teacher, device)
     except StudentMismatch as e:
-        if teacher.meta["checksum"] == _bundled_prior_sha():
+        if teacher.meta["checksum"] == bundled_prior_sha():
             raise StudentMismatch(f"the bundled student is stale ({e}); re-distil it: {REDISTIL_COMMAND}") from None
         return None

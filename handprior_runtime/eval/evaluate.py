@@ -90,9 +90,9 @@ def _run_eval(model_dir, data_dir, out_dir, settings: EvalSettings, log) -> dict
     from handprior_runtime.eval import report
     from handprior_runtime.eval.ablations import run_ablations, run_baselines
     from handprior_runtime.eval.clips import select_clips
-    from handprior_runtime.eval.generate import generate, make_engine
+    from handprior_runtime.eval.generate import make_engine
     from handprior_runtime.eval.motion_embedding import clip_windows, embed_windows, load_or_train
-    from handprior_runtime.eval.scoring import Scored, score, score_ground_truth, train_window_sample
+    from handprior_runtime.eval.scoring import Scored, score_ground_truth, train_window_sample
     from handprior_runtime.eval.sweep import run_sweep, sweep_key
     from handprior_runtime.eval.wild import run_wild
     from handprior_runtime.model.checkpoint import load_checkpoint
@@ -131,13 +131,10 @@ def _run_eval(model_dir, data_dir, out_dir, settings: EvalSettings, log) -> dict
     engine = make_engine(loaded, st)
     opts = st.session_options()
     log(f"generating with the model: {opts.sampler} {opts.steps} steps, guidance {opts.guidance}, commit {opts.commit}")
-    preds, wall = generate(engine, clips, seeds, opts)
+    model = _model_row(engine, clips, seeds, opts, report.MODEL_LABEL, ae, gt_emb)
+    preds = model.samples
     frames = sum(c.num_frames for c in clips) * len(seeds)
-    model = Scored(report.MODEL_LABEL, {**score(preds, clips, ae, gt_emb), "fps": frames / wall,
-                                        "generation_seconds": wall}, preds)
-    # One stream alone (latency-bound rather than batched).
-    _, wall1 = generate(engine, clips[:1], [seeds[0]], opts)
-    model.metrics["fps_single_stream"] = clips[0].num_frames / wall1
+    wall = model.metrics["generation_seconds"]
     log(f"model: {frames} frames in {wall:.1f} s ({frames / wall:.0f} FPS batched)")
 
     # --- the same model under its other sampler: the distilled student beside the
@@ -147,12 +144,7 @@ def _run_eval(model_dir, data_dir, out_dir, settings: EvalSettings, log) -> dict
     if other is not None:
         key, label, other_opts = other
         log(f"generating with {label}")
-        other_preds, other_wall = generate(engine, clips, seeds, other_opts)
-        extra[key] = Scored(f"{report.MODEL_LABEL} ({label})", {**score(other_preds, clips, ae, gt_emb),
-                                                                "fps": frames / other_wall,
-                                                                "generation_seconds": other_wall}, other_preds)
-        _, wall1 = generate(engine, clips[:1], [seeds[0]], other_opts)
-        extra[key].metrics["fps_single_stream"] = clips[0].num_frames / wall1
+        extra[key] = _model_row(engine, clips, seeds, other_opts, f"{report.MODEL_LABEL} ({label})", ae, gt_emb)
 
     # --- what it is compared with, and the ground truth reference
     compared = {**run_baselines(st, data_dir, out, clips, ae, gt_emb, log),
@@ -209,6 +201,20 @@ def _run_eval(model_dir, data_dir, out_dir, settings: EvalSettings, log) -> dict
     report.write_json(out / "metrics.json", doc)
     log(f"wrote {out / 'metrics.json'} and {out / 'results.md'} ({doc['seconds']} s)")
     return doc
+
+
+def _model_row(engine, clips, seeds: list[int], opts: SessionOptions, label: str, ae, gt_emb):
+    """The model's row (a ``Scored``) under ``opts``: all clips and seeds streamed
+    together, then one stream alone (latency-bound rather than batched)."""
+    from handprior_runtime.eval.generate import generate
+    from handprior_runtime.eval.scoring import Scored, score
+
+    preds, wall = generate(engine, clips, seeds, opts)
+    frames = sum(c.num_frames for c in clips) * len(seeds)
+    row = Scored(label, {**score(preds, clips, ae, gt_emb), "fps": frames / wall, "generation_seconds": wall}, preds)
+    _, wall1 = generate(engine, clips[:1], [seeds[0]], opts)
+    row.metrics["fps_single_stream"] = clips[0].num_frames / wall1
+    return row
 
 
 def _other_sampler(engine, opts: SessionOptions) -> tuple[str, str, SessionOptions] | None:

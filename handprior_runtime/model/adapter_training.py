@@ -55,7 +55,7 @@ from handprior_runtime.model.diffusion import CosineSchedule
 from handprior_runtime.model.losses import prior_loss
 from handprior_runtime.model.network import hold_future, sample_condition_masks
 from handprior_runtime.model.train_state import load_train_state, save_train_state
-from handprior_runtime.model.training import plot_loss_curve
+from handprior_runtime.model.training import derived_seed, plot_loss_curve, truncate_log
 
 ADAPTER_DIR = "adapter"
 PRIOR_DIR = "prior"  # end to end only
@@ -109,10 +109,6 @@ class AdapterTrainResult:
     adapter_dir: Path
     step: int
     train_loss: float | None
-
-
-def _seed(*parts: int) -> int:
-    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1, dtype=np.uint64)[0] % (2**63 - 1))
 
 
 def _window_labels(ds: HandWindowDataset, positions: np.ndarray) -> dict[str, np.ndarray]:
@@ -238,9 +234,9 @@ def train_adapter(prior_dir: str | Path, data_dir: str | Path, control: str, out
         start, records = 0, []
         if resume and has_state:
             start = int(_load_state(out_dir / STATE_DIR, adapter, opt, prior if c.end_to_end else None)["step"])
-            records = [json.loads(l) for l in (out_dir / LOG_FILE).read_text().splitlines() if l.strip()]
-            records = [r for r in records if r["step"] <= start]
-        (out_dir / LOG_FILE).write_text("".join(json.dumps(r) + "\n" for r in records))
+            records = truncate_log(out_dir / LOG_FILE, start)
+        else:
+            (out_dir / LOG_FILE).write_text("")
         saved_path.write_text(json.dumps({"control": control, "config": asdict(c), "prior": str(prior_dir),
                                           "data": str(data_dir)}, indent=1) + "\n")
 
@@ -276,9 +272,9 @@ def train_adapter(prior_dir: str | Path, data_dir: str | Path, control: str, out
             pick = positions[batch_indices(positions.size, c.batch_size, step, c.seed)]
             b = ds.get_batch(pick)
             B = len(pick)
-            gen = torch.Generator().manual_seed(_seed(c.seed, step, 1))
+            gen = torch.Generator().manual_seed(derived_seed(c.seed, step, 1))
             if c.end_to_end:  # the fresh prior's dropout: drawn per step, so a resumed run follows the same path
-                torch.manual_seed(_seed(c.seed, step, 2))
+                torch.manual_seed(derived_seed(c.seed, step, 2))
             hands = b["hands"].reshape(B, ds.L, -1).to(dev)
             history = b["history"].reshape(B, ds.P, -1).to(dev)
             t = torch.randint(0, schedule.num_steps, (B,), generator=gen).to(dev)

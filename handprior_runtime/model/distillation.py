@@ -45,13 +45,14 @@ import copy
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from handprior_runtime.core.constants import DIFFUSION_STEPS
+from handprior_runtime.dataclass_cli import add_fields, given
 from handprior_runtime.data.dataset import HandWindowDataset, batch_indices
 from handprior_runtime.engine import samplers
 from handprior_runtime.engine.options import DEFAULTS, SessionOptions
@@ -59,7 +60,7 @@ from handprior_runtime.model.checkpoint import LoadedModel, load_checkpoint, sav
 from handprior_runtime.model.diffusion import CosineSchedule
 from handprior_runtime.model.network import Condition, HandPrior, hold_future, sample_condition_masks
 from handprior_runtime.model.train_state import load_train_state, save_train_state
-from handprior_runtime.model.training import plot_loss_curve
+from handprior_runtime.model.training import derived_seed, plot_loss_curve, truncate_log, window_batch
 
 STUDENT_DIR = "student"
 STATE_DIR = "state"
@@ -134,16 +135,34 @@ class Teacher:
         return samplers.combine_guidance(self.model.denoise(torch.cat([z, z]), torch.cat([t, t]), both), w)
 
 
+@dataclass(frozen=True)
+class DistillationRecord:
+    """What a student's ``meta["distillation"]`` says about how to run it."""
+
+    teacher: str  # checksum of the prior at the root of its chain
+    timesteps: list[int]  # model steps of its entries, ascending
+    guidance_range: tuple[float, float]
+
+
+def distillation_record(loaded: LoadedModel, where: str | Path) -> DistillationRecord:
+    """The record of a student checkpoint; ValueError naming ``where`` if it is not one."""
+    d = loaded.meta.get(META_KEY)
+    if not loaded.config.guidance_input or not isinstance(d, dict):
+        raise ValueError(f"{where}: not a distilled student (no guidance input or no distillation record)")
+    try:
+        lo, hi = (float(x) for x in d["guidance_range"])
+        return DistillationRecord(str(d["teacher"]), [int(t) for t in d["timesteps"]], (lo, hi))
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{where}: malformed distillation record ({e})") from None
+
+
 def load_teacher(directory: str | Path, teacher_steps: int, device: torch.device) -> tuple[Teacher, LoadedModel]:
     """A prior (its guided DDIM over ``teacher_steps`` entries) or a student (its own entries)."""
     loaded = load_checkpoint(directory, device)
     model = loaded.model.eval().requires_grad_(False)
     if loaded.config.guidance_input:
-        d = loaded.meta.get(META_KEY)
-        if not isinstance(d, dict) or "timesteps" not in d or "teacher" not in d:
-            raise ValueError(f"{directory}: a guidance-input model without its distillation record")
-        return Teacher(model, list(d["timesteps"]), d["teacher"], loaded.meta["checksum"],
-                       tuple(d["guidance_range"])), loaded
+        rec = distillation_record(loaded, directory)
+        return Teacher(model, rec.timesteps, rec.teacher, loaded.meta["checksum"], rec.guidance_range), loaded
     timesteps = samplers.schedule_for(teacher_steps).timesteps.tolist()
     return Teacher(model, timesteps, loaded.meta["checksum"], loaded.meta["checksum"]), loaded
 
@@ -279,17 +298,6 @@ class DistillResult:
     train_loss: float | None
 
 
-def _seed(*parts: int) -> int:
-    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1, dtype=np.uint64)[0] % (2**63 - 1))
-
-
-def _batch(ds: HandWindowDataset, idx: np.ndarray, dev: torch.device) -> dict[str, torch.Tensor]:
-    b = ds.get_batch(idx)
-    B = len(idx)
-    return {"body": b["body"].to(dev), "history": b["history"].reshape(B, ds.P, -1).to(dev),
-            "hands": b["hands"].reshape(B, ds.L, -1).to(dev)}
-
-
 @torch.no_grad()
 def validate(student: Teacher, teacher: Teacher, ds: HandWindowDataset, config: DistillConfig) -> dict:
     """On fixed test windows, fixed initial noise and the default guidance: the
@@ -297,7 +305,7 @@ def validate(student: Teacher, teacher: Teacher, ds: HandWindowDataset, config: 
     n = min(config.val_windows, len(ds))
     idx = np.linspace(0, len(ds) - 1, n).round().astype(np.int64)
     dev = next(student.model.parameters()).device
-    b = _batch(ds, idx, dev)
+    b = window_batch(ds, idx, dev)
     g = torch.Generator().manual_seed(config.seed + 12345)
     x_T = torch.randn(b["hands"].shape, generator=g).to(dev)
     cond = teacher.model.encode_condition(b["body"], b["history"])
@@ -366,9 +374,9 @@ def train_student(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | 
             student.load_state_dict(modules["student"])
             ema.load_state_dict(modules["ema"])
             start = int(doc["step"])
-            records = [json.loads(line) for line in (out_dir / LOG_FILE).read_text().splitlines() if line.strip()]
-            records = [r for r in records if r["step"] <= start]
-        (out_dir / LOG_FILE).write_text("".join(json.dumps(r) + "\n" for r in records))
+            records = truncate_log(out_dir / LOG_FILE, start)
+        else:
+            (out_dir / LOG_FILE).write_text("")
         saved_path.write_text(json.dumps({"config": asdict(c), "teacher": str(teacher_dir), "data": str(data_dir)},
                                          indent=1) + "\n")
 
@@ -400,9 +408,9 @@ def train_student(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | 
             for group in opt.param_groups:  # cosine decay to 10%
                 group["lr"] = c.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * step / c.train_steps)))
             idx = batch_indices(len(train_ds), c.batch_size, step, c.seed)
-            b = _batch(train_ds, idx, dev)
+            b = window_batch(train_ds, idx, dev)
             B = len(idx)
-            gen = torch.Generator().manual_seed(_seed(c.seed, step))
+            gen = torch.Generator().manual_seed(derived_seed(c.seed, step))
             _, keep_hist, known = sample_condition_masks(no_uncond, B, gen, dev)
             entry = torch.randint(0, c.steps, (B,), generator=gen).to(dev)
             w = (c.guidance_lo + (c.guidance_hi - c.guidance_lo) * torch.rand(B, generator=gen)).to(dev)
@@ -471,18 +479,15 @@ def add_student_arguments(p) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--overwrite", action="store_true", help="start over in an --out that holds a run")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    defaults = DistillConfig()
-    for f in fields(DistillConfig):
-        p.add_argument(f"--{f.name.replace('_', '-')}", type=type(getattr(defaults, f.name)), default=None,
-                       help=f"(default {getattr(defaults, f.name)})")
+    add_fields(p, DistillConfig)
 
 
 def run_student_command(args) -> int:
     import sys
 
-    given = {f.name: getattr(args, f.name) for f in fields(DistillConfig) if getattr(args, f.name) is not None}
+    flags = given(args, DistillConfig)
     try:
-        config = None if (args.resume and not given) else DistillConfig(**given)
+        config = None if (args.resume and not flags) else DistillConfig(**flags)
         res = train_student(args.teacher, args.data, args.out, config, resume=args.resume, overwrite=args.overwrite,
                             progress=not args.quiet)
     except (ValueError, FileNotFoundError, FileExistsError, RuntimeError) as e:

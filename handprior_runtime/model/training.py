@@ -200,7 +200,7 @@ class TrainResult:
 # --------------------------------------------------------------------------- helpers
 
 
-def _derived_seed(*parts: int) -> int:
+def derived_seed(*parts: int) -> int:
     return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1, dtype=np.uint64)[0] % (2**63 - 1))
 
 
@@ -246,7 +246,7 @@ def _param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
 
 
-def _window_batch(ds: HandWindowDataset, idx: np.ndarray, device: torch.device) -> dict[str, torch.Tensor]:
+def window_batch(ds: HandWindowDataset, idx: np.ndarray, device: torch.device) -> dict[str, torch.Tensor]:
     b = ds.get_batch(idx)
     B = len(idx)
     return {
@@ -275,7 +275,7 @@ def _load_state(path: Path, model, ema, opt, scaler, device) -> dict:
     return doc
 
 
-def _truncate_log(path: Path, step: int) -> list[dict]:
+def truncate_log(path: Path, step: int) -> list[dict]:
     """Keep the records up to ``step`` (a resumed run rewrites what came after)."""
     if not path.is_file():
         return []
@@ -340,9 +340,9 @@ def evaluate(
         idx = np.arange(i * batch_size, min(n, (i + 1) * batch_size))
         if idx.size == 0:
             break
-        b = _window_batch(ds, idx, device)
+        b = window_batch(ds, idx, device)
         B = idx.size
-        g = torch.Generator().manual_seed(_derived_seed(seed, 7, i))
+        g = torch.Generator().manual_seed(derived_seed(seed, 7, i))
         t = torch.randint(0, schedule.num_steps, (B,), generator=g).to(device)
         noise = torch.randn(b["hands"].shape, generator=g).to(device)
         keep = torch.ones(B, dtype=torch.bool, device=device)
@@ -354,12 +354,12 @@ def evaluate(
     out = {k: v / max(count, 1) for k, v in sums.items()}
     if sample_windows > 0 and n > 0:
         idx = np.arange(min(n, sample_windows))
-        b = _window_batch(ds, idx, device)
+        b = window_batch(ds, idx, device)
         B = idx.size
         cond = model.encode_condition(b["body"], b["history"])
         if cfg_scale != 1.0:
             cond = Condition.cat([cond, model.null_condition(B, device)])
-        g = torch.Generator().manual_seed(_derived_seed(seed, 11))
+        g = torch.Generator().manual_seed(derived_seed(seed, 11))
         x0 = _ddpm_samples(lambda x, t: model.denoise(x, t, cond), b["hands"].shape, schedule, g, cfg_scale, device)
         out["sample_l1"] = float((x0 - b["hands"]).abs().mean())
         pos_hat = hand_joint_positions(x0, b["wrist"])
@@ -536,7 +536,7 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
         info = _load_state(state_dir, model, ema, opt, scaler, dev)
         start_step, best_val = int(info["step"]), info.get("best_val_loss")
         if is_main:
-            records = _truncate_log(log_path, start_step)
+            records = truncate_log(log_path, start_step)
     elif is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
         log_path.write_text("")
@@ -616,10 +616,10 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
             for group in opt.param_groups:
                 group["lr"] = lr_at(s, c.lr, c.steps, warmup_steps, c.min_lr_ratio)
             idx = batch_indices(len(train_ds), c.batch_size, s, c.seed, run.rank, run.world)
-            b = _window_batch(train_ds, idx, dev)
+            b = window_batch(train_ds, idx, dev)
             B = len(idx)
-            g = torch.Generator().manual_seed(_derived_seed(c.seed, s, run.rank, 1))
-            torch.manual_seed(_derived_seed(c.seed, s, run.rank, 2))  # dropout
+            g = torch.Generator().manual_seed(derived_seed(c.seed, s, run.rank, 1))
+            torch.manual_seed(derived_seed(c.seed, s, run.rank, 2))  # dropout
             t = torch.randint(0, schedule.num_steps, (B,), generator=g).to(dev)
             noise = torch.randn(b["hands"].shape, generator=g).to(dev)
             keep, keep_hist, known = sample_condition_masks(cfg, B, g, dev)
