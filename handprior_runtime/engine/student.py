@@ -29,12 +29,17 @@ from handprior_runtime.model.distillation import META_KEY, distillation_record, 
 
 BUNDLED_STUDENT = Path(__file__).parents[1] / "assets" / "default_student"
 NO_STUDENT = "none"
-# The recipe of the bundled student: two progressive stages, 8 guided DDIM
-# steps -> 4 single passes -> 2 (README "Distilled sampler").
+# The recipe of the bundled student (README "The distilled sampler"): two
+# progressive stages, 8 guided DDIM steps -> 4 single passes -> 2, then the
+# 2-pass student against the prior itself with the derivative terms.
 REDISTIL_COMMAND = (
     "handprior train student --teacher handprior_runtime/assets/default_model --data DATA --steps 4 "
-    "--out runs/student-4 --overwrite && handprior train student --teacher runs/student-4/student --data DATA "
-    "--steps 2 --out runs/student-2 --overwrite && cp runs/student-2/student/* handprior_runtime/assets/default_student/"
+    "--train-steps 2000 --out runs/student-4 --overwrite && "
+    "handprior train student --teacher runs/student-4/student --data DATA --steps 2 --train-steps 1500 "
+    "--out runs/student-2 --overwrite && "
+    "handprior train student --teacher handprior_runtime/assets/default_model --init runs/student-2/student "
+    "--data DATA --steps 2 --derivative-weight 1.0 --lr 0.0001 --train-steps 600 --out runs/student-2s --overwrite && "
+    "cp runs/student-2s/student/* handprior_runtime/assets/default_student/"
 )
 
 
