@@ -58,6 +58,8 @@ sys.path.insert(0, str(REPO))
 
 FPS, COMMIT = 30.0, 15
 MAX_GAP_S, MAX_RSS_GROWTH_MB = 2.0, 100.0
+_NOT_RUN = {"good_frames_sent": 0, "good_frames_back": 0, "back_in_order_once": True,
+            "nonfinite_values": 0}  # the poisoned session's report when --only leaves it out
 
 
 def pack(msg: dict) -> bytes:
@@ -365,7 +367,11 @@ class Abuse:
         await self._loop("slow-loris", once, 0.5)
 
 
-async def run_chaos(url: str, http: str, seconds: float, warmup: float) -> dict:
+ABUSERS = ("huge-rigs", "ping-floods", "churn", "drops", "rest-quitters", "slow-loris", "absurd")
+
+
+async def run_chaos(url: str, http: str, seconds: float, warmup: float,
+                    only: tuple[str, ...] = ABUSERS) -> dict:
     """The canary alone for ``warmup`` s; then every abuser acts once (the first use of
     each code path: lazy imports, pools, allocator high-water marks) and the RSS
     baseline is taken; then ``seconds`` of abuse, all at once."""
@@ -378,20 +384,23 @@ async def run_chaos(url: str, http: str, seconds: float, warmup: float) -> dict:
     rss_cold = await _rss(http)
     stop = asyncio.Event()
     abuse = Abuse(url, http, stop)
-    looped = [abuse.huge_rigs(), abuse.ping_floods(), abuse.churn(), abuse.drops(), abuse.rest_quitters()]
+    loops = {"huge-rigs": abuse.huge_rigs, "ping-floods": abuse.ping_floods, "churn": abuse.churn,
+             "drops": abuse.drops, "rest-quitters": abuse.rest_quitters}
+    looped = [loops[name]() for name in only if name in loops]
     tasks = [asyncio.create_task(c) for c in looped]
     while len(abuse.warmed) < len(looped):  # each has acted once; now they wait for go
         await asyncio.sleep(0.1)
     rss_start = await _rss(http)
     abuse_start = time.monotonic()
     abuse.go.set()
-    tasks.append(asyncio.create_task(abuse.slow_loris()))
-    poisoned = asyncio.create_task(abuse.absurd())
+    if "slow-loris" in only:
+        tasks.append(asyncio.create_task(abuse.slow_loris()))
+    poisoned = asyncio.create_task(abuse.absurd()) if "absurd" in only else None
     await asyncio.sleep(seconds)
     stop.set()
     abuse_end = time.monotonic()
     await asyncio.gather(*tasks, return_exceptions=True)
-    poisoned_result = await poisoned
+    poisoned_result = await poisoned if poisoned is not None else None
     done.set()
     canary_result = await asyncio.to_thread(results.get, True, 300)
     await asyncio.sleep(3)  # let the last dropped connections go
@@ -428,7 +437,7 @@ def _server_counts(text: str) -> dict:
 
 
 def checks(report: dict) -> dict[str, bool]:
-    c, p = report["canary"], report["poisoned_session"]
+    c, p = report["canary"], report["poisoned_session"] or _NOT_RUN
     return {
         "canary loses, duplicates, reorders nothing": c["lost"] == c["duplicated"] == c["reordered"] == 0
         and report["abuse_s"] >= 20,
@@ -441,7 +450,7 @@ def checks(report: dict) -> dict[str, bool]:
 
 
 def text_report(report: dict) -> str:
-    c, p = report["canary"], report["poisoned_session"]
+    c, p = report["canary"], report["poisoned_session"] or _NOT_RUN
     lines = ["| check | measured | pass |", "|---|---|:---:|"]
     measured = [
         f"{c['frames_sent']} frames ({c['seconds']:.0f} s, {report['abuse_s']:.0f} s of it under abuse), "
@@ -495,7 +504,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--url", default=None, help="an existing server's websocket (default: start one)")
     p.add_argument("--model", default=None, help="model directory for the server started here")
     p.add_argument("--json", default=None, help="write the report here")
+    p.add_argument("--only", default=",".join(ABUSERS),
+                   help="comma-separated abusers to run (to measure one alone): " + ", ".join(ABUSERS))
     args = p.parse_args(argv)
+    only = tuple(a.strip() for a in args.only.split(",") if a.strip())
+    if unknown := sorted(set(only) - set(ABUSERS)):
+        p.error(f"unknown abuser {', '.join(unknown)}; choose from {', '.join(ABUSERS)}")
     proc = None
     if args.url:
         url = args.url
@@ -504,7 +518,7 @@ def main(argv: list[str] | None = None) -> int:
         proc, http = start_server(args.model)
         url = http.replace("http://", "ws://") + "/v1/stream"
     try:
-        report = asyncio.run(run_chaos(url, http, args.seconds, args.warmup))
+        report = asyncio.run(run_chaos(url, http, args.seconds, args.warmup, only))
     finally:
         if proc is not None:
             proc.terminate()

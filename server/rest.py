@@ -332,8 +332,8 @@ class CompletionLane:
         task = asyncio.ensure_future(turn())
         try:
             while True:
-                done, _ = await asyncio.wait({task}, timeout=self.POLL_S)
-                if done:
+                await asyncio.wait({task}, timeout=self.POLL_S)  # its (done, pending) sets, unbound: they hold the task
+                if task.done():
                     return task.result()
                 if await request.is_disconnected():
                     raise _ClientGone()
@@ -344,6 +344,12 @@ class CompletionLane:
             with contextlib.suppress(BaseException):
                 await task  # a running one stops within one poll of its session
             raise
+        finally:
+            # The raised exception's traceback holds this frame, and the task holds an
+            # exception whose traceback holds the work's frames (its session, the whole
+            # clip): a cycle while this frame holds the task, freed only by a full GC
+            # pass, which a busy server runs rarely. Abandoned completions piled up.
+            del task
 
 
 def _gone(m) -> Response:
@@ -381,7 +387,8 @@ async def _read_limited(request: Request, limit: int) -> bytes | None:
 
 async def _complete_json(request: Request, body: bytes, engine, settings, m, lane: CompletionLane) -> Response:
     try:
-        req = CompleteJsonRequest.model_validate_json(body)
+        # Off the loop: a long clip is a few hundred thousand floats to validate.
+        req = await asyncio.to_thread(CompleteJsonRequest.model_validate_json, body)
     except ValidationError as exc:
         m.error("invalid_request")
         return JSONResponse({"error": "invalid_request", "message": P.describe_validation(exc),
@@ -396,6 +403,7 @@ async def _complete_json(request: Request, body: bytes, engine, settings, m, lan
         # Validated already (the same array types): constructed, not copied again.
         msg = P.FramesMsg.model_construct(type="frames", root=req.root, rotations=req.rotations, channels=req.channels)
         form, arrays = P.frames_from_message(msg, 0, 0)
+        del msg  # it holds the validated lists (a Python float per value): only the arrays are kept
         # The whole clip is pushed at once: it must fit under the pending limit.
         options = clip_options(req.options, fps=req.fps, max_pending=max(DEFAULTS.max_pending, T))
         options.validate(max_steps=settings.max_steps)
@@ -415,7 +423,8 @@ async def _complete_json(request: Request, body: bytes, engine, settings, m, lan
         m.error(exc.code)
         return error_response(422, exc.code, exc.message)
     m.completions.labels(outcome="ok").inc()
-    return JSONResponse({"hand_joints": hand_joints, "frames": int(quats.shape[0]), "rotations": quats.tolist()})
+    return await asyncio.to_thread(  # rendered off the loop, as the body was parsed
+        lambda: JSONResponse({"hand_joints": hand_joints, "frames": int(quats.shape[0]), "rotations": quats.tolist()}))
 
 
 def _jsonable_errors(exc: ValidationError) -> list[dict]:

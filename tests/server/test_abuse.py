@@ -486,3 +486,43 @@ def test_json_never_carries_a_non_finite_number():
 
     with pytest.raises(ValueError):
         P.encode({"type": "hands", "rotations": [[[math.nan, 0, 0, 0]]]}, binary=False)
+
+
+def test_an_abandoned_completion_frees_its_clip_without_a_gc_pass():
+    """A cancelled completion's exception, its task and the lane's frame formed a cycle
+    holding the whole clip until a full GC pass, which a busy server runs rarely:
+    abandoned REST completions piled up (the chaos benchmark's RSS climbed steadily)."""
+    import gc
+    import weakref
+
+    from server.rest import CompletionLane, _ClientGone
+
+    class Gone:  # a request whose client has left
+        async def is_disconnected(self) -> bool:
+            return True
+
+    class Clip:  # stands for the arrays and session a completion holds
+        pass
+
+    clip_ref = None
+
+    def work(cancel):
+        nonlocal clip_ref
+        clip = Clip()
+        clip_ref = weakref.ref(clip)
+        while not cancel.wait(0.01):
+            pass
+        raise _ClientGone()
+
+    async def main() -> None:
+        lane = CompletionLane(running=1, waiting=0)
+        lane.POLL_S = 0.01
+        with pytest.raises(_ClientGone):
+            await lane.run(Gone(), work)
+
+    gc.disable()
+    try:
+        asyncio.run(main())
+        assert clip_ref is not None and clip_ref() is None, "the abandoned clip is still held"
+    finally:
+        gc.enable()
