@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 from typing import Any, Callable
 
@@ -55,6 +56,12 @@ def create_app(settings: Settings | None = None, engine_factory: EngineFactory |
     async def lifespan(app: FastAPI):
         hub: stream.Hub = app.state.hub
         engine = await asyncio.to_thread(factory, settings)
+        # The model, torch and the app are ~280k objects that live as long as the
+        # process; a full GC pass over them took 120-250 ms, a stall of the event loop
+        # and of the engine that /healthz and every stream saw (issue 11: 141-179 ms).
+        # Frozen, later passes scan only what the requests make.
+        gc.collect()
+        gc.freeze()
         engine.start()
         app.state.engine = engine
         app.state.completions = rest.CompletionLane(settings.max_concurrent_completions,
@@ -72,6 +79,7 @@ def create_app(settings: Settings | None = None, engine_factory: EngineFactory |
                 await poller
             await asyncio.to_thread(engine.shutdown, True)
             hub.close()
+            gc.unfreeze()  # an app built again in this process (tests) freezes afresh
 
     protected = [Depends(require_api_key)] if settings.key is not None else []
     app = FastAPI(

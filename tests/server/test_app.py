@@ -43,6 +43,13 @@ def test_health_ready_models(client):
     assert m["parameters"] > 0 and "latent_dim" in m["config"] and m["licence"]
 
 
+def test_the_heap_of_startup_is_left_out_of_gc_passes(client):
+    """A full GC pass over the model, torch and the app stalled everything 120-250 ms."""
+    import gc
+
+    assert gc.get_freeze_count() > 50_000
+
+
 def test_openapi_documents_both_request_forms(client):
     schema = client.get("/openapi.json").json()
     op = schema["paths"]["/v1/complete"]["post"]
