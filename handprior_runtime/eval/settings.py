@@ -65,6 +65,8 @@ class EvalSettings:
     ae_steps: int | None = _setting(None, "FID autoencoder training steps", full=1500, quick=300)
     regressor_steps: int | None = _setting(None, "Body2Hands-like regressor training steps", full=1000, quick=200)
     fid_model: str | None = _setting(None, "a trained motion autoencoder directory to use instead of training one")
+    student: str | None = _setting(None, "the distilled student to evaluate (a `handprior train student` output's "
+                                         "student/ directory; default: the bundled one where it fits the model)")
     device: str = _setting("auto", "auto, cpu, cuda")
     # Small models on a shared CPU run best on one thread.
     threads: int | None = _setting(None, "CPU threads", full=1, quick=1)
