@@ -53,6 +53,19 @@ def boundary_split(positions: np.ndarray, commit: int) -> tuple[np.ndarray, np.n
     return j[straddle], j[~straddle]
 
 
+def _mean(x: np.ndarray) -> float | None:
+    """None where there is nothing to average: below commit 3 every jerk sample spans a seam."""
+    return float(x.mean()) if x.size else None
+
+
+def _ratio(b: np.ndarray, i: np.ndarray) -> float | None:
+    return float(b.mean() / i.mean()) if b.size and i.size else None
+
+
+def _fmt(x: float | None, width: int, digits: int) -> str:
+    return f"{'-':>{width}}" if x is None else f"{x:>{width}.{digits}f}"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True)
@@ -85,9 +98,8 @@ def main(argv=None) -> int:
             gi.append(i.ravel())
         b, i, gb, gi = (np.concatenate(x) for x in (b_all, i_all, gb, gi))
         results.append({
-            "commit": commit, "boundary_jerk": float(b.mean()), "inside_jerk": float(i.mean()),
-            "ratio": float(b.mean() / i.mean()), "gt_boundary_jerk": float(gb.mean()), "gt_inside_jerk": float(gi.mean()),
-            "gt_ratio": float(gb.mean() / gi.mean()),
+            "commit": commit, "boundary_jerk": _mean(b), "inside_jerk": _mean(i), "ratio": _ratio(b, i),
+            "gt_boundary_jerk": _mean(gb), "gt_inside_jerk": _mean(gi), "gt_ratio": _ratio(gb, gi),
             **{k: quality[k] for k in ("fid", "mpjpe_cm", "root_err_deg", "jerk")},
         })
     print(f"{len(clips)} test clips, sampler {args.sampler} (prior steps {args.steps}); jerk in cm/frame^3 of world "
@@ -95,8 +107,9 @@ def main(argv=None) -> int:
     print(f"{'commit':>6} {'boundary':>9} {'inside':>8} {'ratio':>6} | {'GT bound':>8} {'GT in':>7} {'GT ratio':>8} | "
           f"{'FID':>6} {'MPJPE':>6} {'Root':>6} {'jerk':>6}")
     for r in results:
-        print(f"{r['commit']:>6} {r['boundary_jerk']:>9.3f} {r['inside_jerk']:>8.3f} {r['ratio']:>6.2f} | "
-              f"{r['gt_boundary_jerk']:>8.3f} {r['gt_inside_jerk']:>7.3f} {r['gt_ratio']:>8.2f} | "
+        print(f"{r['commit']:>6} {_fmt(r['boundary_jerk'], 9, 3)} {_fmt(r['inside_jerk'], 8, 3)} "
+              f"{_fmt(r['ratio'], 6, 2)} | {_fmt(r['gt_boundary_jerk'], 8, 3)} {_fmt(r['gt_inside_jerk'], 7, 3)} "
+              f"{_fmt(r['gt_ratio'], 8, 2)} | "
               f"{r['fid']:>6.3f} {r['mpjpe_cm']:>6.2f} {r['root_err_deg']:>6.1f} {r['jerk']:>6.3f}")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))

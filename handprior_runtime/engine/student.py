@@ -30,8 +30,8 @@ from handprior_runtime.model.distillation import META_KEY, distillation_record, 
 BUNDLED_STUDENT = Path(__file__).parents[1] / "assets" / "default_student"
 NO_STUDENT = "none"
 # The recipe of the bundled student (README "The distilled sampler"): two
-# progressive stages, 8 guided DDIM steps -> 4 single passes -> 2, then the
-# 2-pass student against the prior itself with the derivative terms.
+# progressive stages, 8 guided DDIM steps -> 4 single passes -> 2, the 2-pass
+# student against the prior itself with the derivative terms, then 2 -> 1 pass.
 REDISTIL_COMMAND = (
     "handprior train student --teacher handprior_runtime/assets/default_model --data DATA --steps 4 "
     "--train-steps 2000 --out runs/student-4 --overwrite && "
@@ -39,7 +39,9 @@ REDISTIL_COMMAND = (
     "--out runs/student-2 --overwrite && "
     "handprior train student --teacher handprior_runtime/assets/default_model --init runs/student-2/student "
     "--data DATA --steps 2 --derivative-weight 1.0 --lr 0.0001 --train-steps 600 --out runs/student-2s --overwrite && "
-    "cp runs/student-2s/student/* handprior_runtime/assets/default_student/"
+    "handprior train student --teacher runs/student-2s/student --data DATA --steps 1 --derivative-weight 1.0 "
+    "--train-steps 1500 --out runs/student-1 --overwrite && "
+    "cp runs/student-1/student/* handprior_runtime/assets/default_student/"
 )
 
 
