@@ -378,7 +378,8 @@ def test_churn_leaves_no_windows_behind_and_costs_the_others_nothing(server, rig
     async def churner():
         for k in range(12):
             ws = await websockets.connect(server.ws)
-            await ws.send(pack(open_msg(f"churn{k}", hierarchy, steps=40)))
+            # The prior's 40 steps (80 passes a window): its windows are still running when it goes.
+            await ws.send(pack(open_msg(f"churn{k}", hierarchy, steps=40, sampler="ddim")))
             assert (await recv(ws))["type"] == "opened"
             for i in range(12):
                 await ws.send(pack({"type": "frames", "channels": [_row(rig)]}))
