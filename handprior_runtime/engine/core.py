@@ -29,7 +29,7 @@ from handprior_runtime.engine.controls import ControlRequest, ControlsAck, Sessi
 from handprior_runtime.engine.backends import Backend, OnnxBackend, TorchBackend, pick_device, set_cpu_threads
 from handprior_runtime.engine.options import SessionOptions
 from handprior_runtime.engine.scheduler import Plan, Scheduler, SchedulerConfig
-from handprior_runtime.engine.student import Student, load_student
+from handprior_runtime.engine.student import Student, load_student, smooth_over_frames
 from handprior_runtime.engine.session import (
     HandFrames,
     RigSpec,
@@ -167,7 +167,8 @@ class Runner:
         if key != b.key:
             b.cond = self.backend.batch([w.cond for w in ws], nulls=0)
             b.key = key
-        return self.student_backend.denoise(x, t, b.cond, guidance=torch.tensor([w.opts.guidance for w in ws]))
+        x0 = self.student_backend.denoise(x, t, b.cond, guidance=torch.tensor([w.opts.guidance for w in ws]))
+        return smooth_over_frames(x0)  # the distilled error is white over frames (engine/student.py)
 
     def execute(self, plan: Plan) -> dict[int, np.ndarray]:
         """One denoiser call for the prior's windows of ``plan`` and one for the student's;

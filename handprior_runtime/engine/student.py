@@ -45,6 +45,31 @@ REDISTIL_COMMAND = (
 )
 
 
+# The student's prediction is low-passed over the window's frames with this
+# binomial filter (gain 1 for still hands, 0 at 15 Hz, 0.5 at 7.5 Hz at 30 FPS).
+# Measured (README, "The distilled sampler"; 40 test clips x 3 seeds): the
+# distilled x0 carries a residual error that is white over frames, which third
+# differences amplify: jerk 1.15 against the prior's 0.95 (the capture's 0.82).
+# Filtered, jerk is 0.85 while FID (0.342 vs 0.341), MPJPE (4.45 vs 4.45 cm),
+# Root Error and diversity are unchanged: the filter removes that error, not the
+# hands' motion. Five taps (1 4 6 4 1) gave 0.82, three are enough.
+FRAME_FILTER = (0.25, 0.5, 0.25)
+
+
+def smooth_over_frames(x0: torch.Tensor, taps: tuple[float, ...] = FRAME_FILTER) -> torch.Tensor:
+    """``x0`` (B, L, D) filtered along L with ``taps`` (odd, summing to 1); the
+    window's first and last frames are repeated beyond its ends."""
+    r = len(taps) // 2
+    if r == 0:
+        return x0
+    L = x0.shape[1]
+    padded = torch.cat([x0[:, :1].expand(-1, r, -1), x0, x0[:, -1:].expand(-1, r, -1)], dim=1)
+    out = taps[0] * padded[:, :L]
+    for i in range(1, len(taps)):
+        out = out + taps[i] * padded[:, i : i + L]
+    return out
+
+
 class StudentMismatch(CheckpointError):
     """A student distilled from another prior than the one it is served with."""
 

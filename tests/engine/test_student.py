@@ -6,6 +6,7 @@ prior it was distilled from."""
 from __future__ import annotations
 
 import numpy as np
+import torch
 import pytest
 
 from handprior_runtime.core.bvh import read_bvh
@@ -171,3 +172,47 @@ def test_a_stale_bundled_student_on_the_bundled_prior_names_the_command_that_red
     with pytest.raises(StudentMismatch, match="the bundled student is stale") as err:
         load_student(load_checkpoint(BUNDLED_MODEL))
     assert st.REDISTIL_COMMAND in str(err.value)
+
+
+def test_the_frame_filter_keeps_still_and_slow_hands_and_removes_frame_to_frame_noise():
+    from handprior_runtime.engine.student import FRAME_FILTER, smooth_over_frames
+
+    assert abs(sum(FRAME_FILTER) - 1.0) < 1e-9 and len(FRAME_FILTER) % 2 == 1
+    L = 45
+    still = torch.full((2, L, 192), 0.3)
+    torch.testing.assert_close(smooth_over_frames(still), still)  # still hands, edges included
+    ramp = torch.linspace(-1, 1, L)[None, :, None].expand(1, L, 4)
+    torch.testing.assert_close(smooth_over_frames(ramp)[:, 1:-1], ramp[:, 1:-1])  # linear motion, inside
+    alternating = (torch.arange(L) % 2 * 2.0 - 1.0)[None, :, None].expand(1, L, 4)
+    assert smooth_over_frames(alternating)[:, 1:-1].abs().max() < 1e-6  # 15 Hz at 30 FPS: gone
+
+
+def test_the_student_windows_are_its_filtered_prediction(engine):
+    """What the runner takes as the student's x0 is its prediction through the frame filter."""
+    from types import SimpleNamespace
+
+    from handprior_runtime.engine.student import smooth_over_frames
+
+    raw: list = []
+
+    class Recording(_Counting):
+        def denoise(self, x_t, t, cond, controls=None, guidance=None):
+            raw.append(self.backend.denoise(x_t, t, cond, controls, guidance))
+            return raw[-1]
+
+    cfg = engine.loaded.config
+    body = np.zeros((1, cfg.window_frames, cfg.num_body_joints, cfg.body_feat_dim), np.float32)
+    hist = np.zeros((1, cfg.history_frames, 32, 6), np.float32)
+    window = SimpleNamespace(cond=(engine.backend.encode(body, hist, np.ones(1, bool)), 0),
+                             opts=SessionOptions(sampler="distilled"))
+    student_backend = engine.runner.student_backend
+    engine.runner.student_backend = Recording(student_backend)
+    engine.runner._student_batch.key = None  # gather this window's condition
+    try:
+        got = engine.runner._student_x0([-1], [window], torch.randn(1, cfg.window_frames, cfg.hand_dim),
+                                        torch.tensor([49]))
+    finally:
+        engine.runner.student_backend = student_backend
+        engine.runner._student_batch.key = None
+    torch.testing.assert_close(got, smooth_over_frames(raw[-1]))
+    assert not torch.allclose(got, raw[-1])
