@@ -99,7 +99,7 @@ class Student:
         d = self.loaded.meta[META_KEY]
         return {"steps": self.steps, "timesteps": self.timesteps, "guidance_range": list(self.guidance_range),
                 "teacher": d["teacher"], "checksum": self.loaded.meta["checksum"], "source": self.source,
-                "validation": d.get("validation")}
+                "validation": d.get("validation"), "frame_filter": list(FRAME_FILTER)}
 
 
 def _read(directory: Path, teacher: LoadedModel, device) -> Student:
