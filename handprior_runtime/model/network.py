@@ -398,13 +398,19 @@ class KCCA(nn.Module):
         B, Lq, d = x.shape
         G, M = k.shape[2], k.shape[3]
         alpha = self.gate_weights(x, gate_root)
-        q = self.q(x).view(B, Lq, self.h, self.dh).transpose(1, 2)  # (B, H, L, dh)
+        # The 1/sqrt(dh) on the queries (L x dh values) rather than on the scores (L x 5L).
+        q = self.q(x).view(B, Lq, self.h, self.dh).transpose(1, 2) * (self.dh**-0.5)  # (B, H, L, dh)
         # The 5 attentions as one: scores over all 5L keys in one matmul, a softmax
         # per level, each level's weights scaled by its alpha, then one matmul over
         # all 5L values gives sum_k alpha_k Attention(Q, c_k) directly (measured
         # faster than 5 small attentions and their weighted sum; same arithmetic).
-        scores = torch.matmul(q, k.reshape(B, self.h, G * M, self.dh).transpose(-1, -2)) * (self.dh**-0.5)
-        w = torch.softmax(scores.view(B, self.h, Lq, G, M), dim=-1) * alpha[:, None, :, :, None]
+        scores = torch.matmul(q, k.reshape(B, self.h, G * M, self.dh).transpose(-1, -2))
+        w = torch.softmax(scores.view(B, self.h, Lq, G, M), dim=-1)
+        a = alpha[:, None, :, :, None]
+        # In place where no backward needs the softmax's output: the weights are the
+        # largest tensor of a step (B x 4 x 45 x 225), and a second one cost a quarter
+        # of the KCCA's time at 64 windows.
+        w = w * a if torch.is_grad_enabled() else w.mul_(a)
         o = torch.matmul(w.view(B, self.h, Lq, G * M), v.reshape(B, self.h, G * M, self.dh))  # (B, H, L, dh)
         return self.out(o.transpose(1, 2).reshape(B, Lq, d)), alpha
 
