@@ -54,7 +54,7 @@ from handprior_runtime.model.checkpoint import load_checkpoint
 from handprior_runtime.model.diffusion import CosineSchedule
 from handprior_runtime.model.losses import prior_loss
 from handprior_runtime.model.network import hold_future, sample_condition_masks
-from handprior_runtime.model.train_state import load_train_state, save_train_state
+from handprior_runtime.model.train_state import check_run_dir, load_train_state, save_train_state
 from handprior_runtime.model.training import derived_seed, plot_loss_curve, truncate_log
 
 ADAPTER_DIR = "adapter"
@@ -176,10 +176,8 @@ def train_adapter(prior_dir: str | Path, data_dir: str | Path, control: str, out
         raise ValueError(f"control must be one of {', '.join(ad.KINDS)}, got {control!r}")
     out_dir, data_dir = Path(out_dir), Path(data_dir)
     saved_path = out_dir / CONFIG_FILE
-    has_state = (out_dir / STATE_DIR / "state.json").is_file()
-    if has_state and not resume and not overwrite:
-        raise FileExistsError(f"{out_dir} already holds an adapter run; pass resume=True (--resume) to continue it, "
-                              "or overwrite=True (--overwrite) to start over")
+    has_state = check_run_dir(out_dir, out_dir / STATE_DIR / "state.json", "an adapter run",
+                              resume=resume, overwrite=overwrite)
     if resume and saved_path.is_file():
         doc = json.loads(saved_path.read_text())
         if doc.get("control") != control:

@@ -59,7 +59,7 @@ from handprior_runtime.engine.options import DEFAULTS, SessionOptions
 from handprior_runtime.model.checkpoint import LoadedModel, load_checkpoint, save_checkpoint
 from handprior_runtime.model.diffusion import CosineSchedule
 from handprior_runtime.model.network import Condition, HandPrior, hold_future, sample_condition_masks
-from handprior_runtime.model.train_state import load_train_state, save_train_state
+from handprior_runtime.model.train_state import check_run_dir, load_train_state, save_train_state
 from handprior_runtime.model.training import derived_seed, plot_loss_curve, truncate_log, window_batch
 
 STUDENT_DIR = "student"
@@ -327,10 +327,8 @@ def train_student(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | 
 
     out_dir, data_dir = Path(out_dir), Path(data_dir)
     saved_path = out_dir / CONFIG_FILE
-    has_state = (out_dir / STATE_DIR / "state.json").is_file()
-    if has_state and not resume and not overwrite:
-        raise FileExistsError(f"{out_dir} already holds a distillation run; pass --resume to continue it, "
-                              "or --overwrite to start over")
+    has_state = check_run_dir(out_dir, out_dir / STATE_DIR / "state.json", "a distillation run",
+                              resume=resume, overwrite=overwrite)
     if resume and saved_path.is_file():
         config = DistillConfig(**json.loads(saved_path.read_text())["config"])
     c = config or DistillConfig()

@@ -18,6 +18,17 @@ import torch
 from safetensors.torch import load_file, save_file
 
 
+def check_run_dir(out_dir: Path, state_file: Path, what: str, *, resume: bool, overwrite: bool) -> bool:
+    """Whether ``out_dir`` holds a run (its resume state ``state_file``); one that
+    the caller neither resumes nor overwrites is refused with FileExistsError, so
+    a run is never clobbered by accident."""
+    has_state = state_file.is_file()
+    if has_state and not resume and not overwrite:
+        raise FileExistsError(f"{out_dir} already holds {what}; pass resume=True (--resume) to continue it, "
+                              "or overwrite=True (--overwrite) to start over")
+    return has_state
+
+
 def save_train_state(path: Path, stem: str, modules: dict[str, torch.nn.Module | None],
                      opt: torch.optim.Optimizer, info: dict) -> None:
     """Write ``path/<stem>.safetensors`` and ``path/<stem>.json`` (None modules are skipped)."""

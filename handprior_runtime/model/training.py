@@ -42,7 +42,7 @@ from handprior_runtime.engine import samplers
 from handprior_runtime.engine.options import SessionOptions
 from handprior_runtime.model.checkpoint import save_checkpoint
 from handprior_runtime.data.dataset import HandWindowDataset, batch_indices
-from handprior_runtime.model.train_state import load_train_state, save_train_state
+from handprior_runtime.model.train_state import check_run_dir, load_train_state, save_train_state
 from handprior_runtime.model.diffusion import CosineSchedule
 from handprior_runtime.model.losses import hand_joint_positions, prior_loss
 from handprior_runtime.model.network import (
@@ -498,12 +498,7 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
 
     state_dir = out_dir / STATE_DIR
     log_path, curve_path = out_dir / LOG_FILE, out_dir / CURVE_FILE
-    has_state = (state_dir / "trainer.json").is_file()
-    if has_state and not resume and not overwrite:
-        raise FileExistsError(
-            f"{out_dir} already holds a training run; pass resume=True (--resume) to continue it, "
-            "or choose another output directory"
-        )
+    has_state = check_run_dir(out_dir, state_dir / "trainer.json", "a training run", resume=resume, overwrite=overwrite)
 
     train_ds = HandWindowDataset(data_dir, "train", cfg.history_frames, cfg.window_frames)
     try:
