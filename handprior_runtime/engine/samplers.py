@@ -23,7 +23,8 @@ Options (kind, steps, guidance, eta) come from ``engine.options.SessionOptions``
 
 from __future__ import annotations
 
-from typing import Callable
+import functools
+from typing import Callable, Sequence
 
 import torch
 
@@ -33,15 +34,23 @@ from handprior_runtime.model.diffusion import CosineSchedule
 
 DenoiseFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
-_SCHEDULES: dict[int, CosineSchedule] = {}
-
-
 def schedule_for(steps: int) -> CosineSchedule:
     """The training schedule respaced to ``steps`` entries (cached; read-only)."""
-    if steps not in _SCHEDULES:
-        base = CosineSchedule(DIFFUSION_STEPS)
-        _SCHEDULES[steps] = base if steps == DIFFUSION_STEPS else base.respace(steps)
-    return _SCHEDULES[steps]
+    return _respaced(steps)
+
+
+def schedule_over(timesteps: Sequence[int]) -> CosineSchedule:
+    """The training schedule respaced onto these model steps (a distilled student's
+    entries, ascending; cached, read-only: the engine asks for it with every window)."""
+    return _respaced(tuple(int(t) for t in timesteps))
+
+
+@functools.lru_cache(maxsize=None)
+def _respaced(entries: int | tuple[int, ...]) -> CosineSchedule:
+    base = CosineSchedule(DIFFUSION_STEPS)
+    if entries == DIFFUSION_STEPS:
+        return base
+    return base.respace(entries if isinstance(entries, int) else list(entries))
 
 
 def _per_row(values: torch.Tensor | float, like: torch.Tensor) -> torch.Tensor:

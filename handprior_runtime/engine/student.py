@@ -25,7 +25,8 @@ import torch
 from handprior_runtime.engine.control_adapters import bundled_prior_sha
 from handprior_runtime.model.checkpoint import CheckpointError, LoadedModel, load_checkpoint
 from handprior_runtime.model.diffusion import CosineSchedule
-from handprior_runtime.model.distillation import META_KEY, distillation_record, encoders_match, schedule_over
+from handprior_runtime.engine.samplers import schedule_over
+from handprior_runtime.model.distillation import META_KEY, distillation_record, encoders_match
 
 BUNDLED_STUDENT = Path(__file__).parents[1] / "assets" / "default_student"
 NO_STUDENT = "none"

@@ -51,10 +51,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from handprior_runtime.core.constants import DIFFUSION_STEPS
 from handprior_runtime.dataclass_cli import add_fields, given
 from handprior_runtime.data.dataset import HandWindowDataset, batch_indices
 from handprior_runtime.engine import samplers
+from handprior_runtime.engine.samplers import schedule_over
 from handprior_runtime.engine.options import DEFAULTS, SessionOptions
 from handprior_runtime.model.checkpoint import LoadedModel, load_checkpoint, save_checkpoint
 from handprior_runtime.model.diffusion import CosineSchedule
@@ -165,18 +165,6 @@ def load_teacher(directory: str | Path, teacher_steps: int, device: torch.device
         return Teacher(model, rec.timesteps, rec.teacher, loaded.meta["checksum"], rec.guidance_range), loaded
     timesteps = samplers.schedule_for(teacher_steps).timesteps.tolist()
     return Teacher(model, timesteps, loaded.meta["checksum"], loaded.meta["checksum"]), loaded
-
-
-_SCHEDULES: dict[tuple[int, ...], CosineSchedule] = {}
-
-
-def schedule_over(timesteps: list[int]) -> CosineSchedule:
-    """The trained schedule respaced onto ``timesteps`` (ascending model steps; cached,
-    read-only: the engine asks for it with every window)."""
-    key = tuple(int(t) for t in timesteps)
-    if key not in _SCHEDULES:
-        _SCHEDULES[key] = CosineSchedule(DIFFUSION_STEPS).respace(list(key))
-    return _SCHEDULES[key]
 
 
 def student_timesteps(teacher_timesteps: list[int], steps: int) -> list[int]:
