@@ -11,6 +11,15 @@ A window's caption joins what the data itself says about it:
 - the clip's labels: content and style (Bandai-Namco cfg/*_label.txt names,
   resolved by data/build.py), e.g. "wave right hand, angry".
 
+A window has several captions (:func:`window_caption_variants`), and adapter
+training draws one of them each step: the full caption above, the behaviour
+without the labels, and the hand state alone as the attribute functions
+measure it on that window, in one of a few phrasings. A sentence embedding of
+the full caption is dominated by the action and the labels ("runs ...; run,
+active"), so a prompt that only names the hands ("tight fists") lands near
+captions of every hand state; the hand-state caption ties such a prompt to the
+hands it names.
+
 User captions (:func:`load_user_captions`) come from a JSONL file, one object a
 line: ``{"clip": "<clip name in clips.json>", "start": <frame>, "end": <frame>,
 "text": "<caption>"}`` (frames of that clip, ``end`` exclusive); a user caption
@@ -24,6 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from handprior_runtime.data import attributes as attr
 
@@ -33,6 +43,15 @@ MAX_CAPTION_CHARS = 200
 # loose fist ~0.35, fist > 0.5.
 _FIST_WORDS = ((0.45, "clenched in a fist"), (0.25, "curled"), (0.05, "relaxed"), (-1.0, "open"))
 _SPREAD_DEG = 10.0  # mean adjacent-finger angle above which an open hand reads as spread
+# Other phrasings of each hand-state word, for the hand-state-only captions.
+_STATE_PHRASES: dict[str, tuple[str, ...]] = {
+    "clenched in a fist": ("clenched in a fist", "balled into a tight fist", "making a fist"),
+    "curled": ("curled", "with the fingers half bent", "loosely curled"),
+    "relaxed": ("relaxed", "resting loosely", "at ease"),
+    "open": ("open", "flat and open", "with straight fingers"),
+    "open, fingers spread": ("open, fingers spread", "with the fingers spread wide", "splayed open"),
+}
+VARIANTS = 3  # captions per window: full, behaviour only, hand state only
 
 
 class CaptionError(ValueError):
@@ -53,17 +72,37 @@ def label_phrase(content: str | None, style: str | None) -> str:
     return ", ".join(parts)
 
 
+def _state_codes(fist: np.ndarray, spread: np.ndarray) -> np.ndarray:
+    """Raw fist tightness and spread (..., 2) -> index into :data:`STATE_WORDS` per hand."""
+    code = np.full(fist.shape, len(_FIST_WORDS) - 1, dtype=np.int64)  # "open"
+    for i in reversed(range(len(_FIST_WORDS) - 1)):
+        code[fist > _FIST_WORDS[i][0]] = i
+    code[(code == len(_FIST_WORDS) - 1) & (spread > _SPREAD_DEG)] = len(_FIST_WORDS)
+    return code
+
+
+STATE_WORDS = tuple(w for _, w in _FIST_WORDS) + ("open, fingers spread",)
+
+
 def hand_state_words(hands: np.ndarray) -> list[str]:
     """(T, 32, 6) hand states -> per side (left, right) a hand-state phrase from the attributes."""
+    return [STATE_WORDS[c] for c in hand_state_classes(hands[None])[0]]
+
+
+def hand_state_classes(hands: np.ndarray | torch.Tensor) -> np.ndarray:
+    """(B, T, 32, 6) windows -> (B, 2) index into :data:`STATE_WORDS` per window and hand."""
+    if not isinstance(hands, torch.Tensor):  # a copy: the data build's arrays are read-only maps
+        hands = torch.from_numpy(np.array(hands, dtype=np.float32))
     fist = attr.window_attribute("fist", hands).numpy()
     spread = attr.window_attribute("spread", hands).numpy()
-    out = []
-    for side in range(2):
-        word = next(w for thr, w in _FIST_WORDS if fist[side] > thr)
-        if word == "open" and spread[side] > _SPREAD_DEG:
-            word = "open, fingers spread"
-        out.append(word)
-    return out
+    return _state_codes(fist, spread)
+
+
+def hand_state_phrase(words: list[str], phrasing: int = 0) -> str:
+    """Per side (left, right) hand-state words -> one caption of the hands alone,
+    in the ``phrasing``-th of each word's phrasings (wrapping around)."""
+    lw, rw = (_STATE_PHRASES[w][phrasing % len(_STATE_PHRASES[w])] for w in words)
+    return f"both hands {lw}" if lw == rw else f"the left hand {lw}, the right hand {rw}"
 
 
 def _segment_for(segments: list[dict], side: str, a: int, b: int) -> dict | None:
@@ -89,8 +128,7 @@ def behaviour_phrase(clip: dict, a: int, b: int, hands: np.ndarray | None) -> st
             return ", and ".join(dict.fromkeys(captions))
     if hands is None:
         return "hands in a neutral rest"
-    lw, rw = hand_state_words(hands)
-    return f"both hands {lw}" if lw == rw else f"the left hand {lw}, the right hand {rw}"
+    return hand_state_phrase(hand_state_words(hands))
 
 
 def _clip_of(clips: list[dict], frame: int) -> dict:
@@ -102,8 +140,17 @@ def _clip_of(clips: list[dict], frame: int) -> dict:
 
 
 def window_captions(data_dir: str | Path, starts: np.ndarray, history_frames: int, window_frames: int,
-                    clips: list[dict] | None = None, user_captions: list[UserCaption] | None = None) -> list[str]:
-    """One caption per window start (global frame of its history's first frame)."""
+                    user_captions: list[UserCaption] | None = None) -> list[str]:
+    """One caption per window start (global frame of its history's first frame): the full one."""
+    return [v[0] for v in window_caption_variants(data_dir, starts, history_frames, window_frames,
+                                                  user_captions=user_captions)]
+
+
+def window_caption_variants(data_dir: str | Path, starts: np.ndarray, history_frames: int, window_frames: int,
+                            user_captions: list[UserCaption] | None = None) -> list[tuple[str, ...]]:
+    """:data:`VARIANTS` captions per window start: the full caption (behaviour; labels),
+    the behaviour alone and the measured hand state alone (its phrasing chosen by
+    the window's frame, so every phrasing occurs). A user caption is all three."""
     data_dir = Path(data_dir)
     all_clips = sorted(json.loads((data_dir / "clips.json").read_text()), key=lambda c: c["start"])
     hands_arr = np.load(data_dir / "hands.npy", mmap_mode="r", allow_pickle=False)
@@ -117,12 +164,14 @@ def window_captions(data_dir: str | Path, starts: np.ndarray, history_frames: in
         a, b = w0 - clip["start"], w0 - clip["start"] + window_frames
         user = [u for u in by_clip.get(clip["name"], []) if min(b, u.end) - max(a, u.start) >= window_frames / 2]
         if user:
-            out.append(user[0].text)
+            out.append((user[0].text,) * VARIANTS)
             continue
-        hands = None if clip.get("segments") else np.asarray(hands_arr[w0 : w0 + window_frames])
-        behaviour = behaviour_phrase(clip, a, b, hands)
+        hands = np.asarray(hands_arr[w0 : w0 + window_frames])
+        words = hand_state_words(hands)
+        behaviour = behaviour_phrase(clip, a, b, None if clip.get("segments") else hands)
         labels = label_phrase(clip.get("content"), clip.get("style"))
-        out.append(f"{behaviour}; {labels}" if labels else behaviour)
+        full = f"{behaviour}; {labels}" if labels else behaviour
+        out.append((full, behaviour, hand_state_phrase(words, phrasing=w0)))
     return out
 
 

@@ -80,6 +80,10 @@ class AdapterTrainConfig:
     clusters: int = 50  # K-means clusters of the subset selection
     p_drop_control: float = 0.1  # control -> null embedding (CFG over the control)
     p_drop_slot: float = 0.3  # attribute kind: one (attribute, hand) slot marked absent
+    # Windows are drawn with probability freq(hand state)^-balance (0: uniform). Tight
+    # fists are about 1% of the windows: uniformly drawn, a control toward them is
+    # barely trained (data/captions.py hand_state_classes are the classes).
+    balance: float = 0.5
     embed_dim: int = 128
     hidden: int = 64
     log_every: int = 25
@@ -95,6 +99,8 @@ class AdapterTrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 < self.fraction <= 1.0:
             raise ValueError(f"fraction must be in (0, 1], got {self.fraction}")
+        if not 0.0 <= self.balance <= 1.0:
+            raise ValueError(f"balance must be in [0, 1], got {self.balance}")
         for name in ("p_drop_control", "p_drop_slot"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
@@ -121,18 +127,44 @@ def _window_labels(ds: HandWindowDataset, positions: np.ndarray) -> dict[str, np
     return {a: np.concatenate(v) for a, v in out.items()}
 
 
-class _TextLabels:
-    """Per labelled window, the index of its caption; per caption, its embedding."""
+def _draw_weights(ds: HandWindowDataset, positions: np.ndarray, balance: float) -> np.ndarray | None:
+    """Probability of drawing each labelled window: freq(its two hands' states)^-balance."""
+    from handprior_runtime.data.captions import STATE_WORDS, hand_state_classes
 
-    def __init__(self, data_dir: Path, ds: HandWindowDataset, clips: list[dict], positions: np.ndarray):
-        from handprior_runtime.data.captions import window_captions
+    if balance == 0.0:
+        return None
+    codes = np.concatenate([hand_state_classes(ds.get_batch(positions[i : i + 256])["hands"])
+                            for i in range(0, len(positions), 256)])
+    cls = codes[:, 0] * len(STATE_WORDS) + codes[:, 1]
+    freq = np.bincount(cls)[cls] / len(cls)
+    w = freq ** -balance
+    return w / w.sum()
+
+
+def _batch(positions: np.ndarray, weights: np.ndarray | None, c: AdapterTrainConfig, step: int) -> np.ndarray:
+    """The labelled windows of ``step``: stateless in the step, so a resumed run draws the same."""
+    if weights is None:
+        return positions[batch_indices(positions.size, c.batch_size, step, c.seed)]
+    return positions[np.random.default_rng([c.seed, 3, step]).choice(positions.size, c.batch_size, p=weights)]
+
+
+class _TextLabels:
+    """Per labelled window, the indices of its caption variants (n, VARIANTS); per caption, its embedding."""
+
+    def __init__(self, data_dir: Path, ds: HandWindowDataset, positions: np.ndarray):
+        from handprior_runtime.data.captions import window_caption_variants
         from handprior_runtime.model import text_encoder
 
-        captions = window_captions(data_dir, ds.starts[positions], ds.P, ds.L, clips=clips)
-        self.texts = sorted(set(captions))
+        variants = window_caption_variants(data_dir, ds.starts[positions], ds.P, ds.L)
+        self.texts = sorted({c for v in variants for c in v})
         index = {c: i for i, c in enumerate(self.texts)}
-        self.caption_index = np.array([index[c] for c in captions], dtype=np.int64)
+        self.caption_index = np.array([[index[c] for c in v] for v in variants], dtype=np.int64)
         self.embeddings = torch.as_tensor(text_encoder.encode(self.texts))
+
+    def vectors(self, rows: np.ndarray, gen: torch.Generator) -> torch.Tensor:
+        """(B, D) embeddings of one caption variant per window, drawn with ``gen``."""
+        variant = torch.randint(0, self.caption_index.shape[1], (len(rows),), generator=gen).numpy()
+        return self.embeddings[self.caption_index[rows, variant]]
 
 
 def _save_state(path: Path, adapter: ad.ControlAdapter, opt: torch.optim.Optimizer, info: dict,
@@ -226,8 +258,9 @@ def train_adapter(prior_dir: str | Path, data_dir: str | Path, control: str, out
             raw = _window_labels(ds, sample)
             calibration = {a: attr.AttributeCalibration.fit(a, raw[a]) for a in acfg.attributes}
         else:
-            text = _TextLabels(data_dir, ds, clips, positions)
+            text = _TextLabels(data_dir, ds, positions)
 
+        weights = _draw_weights(ds, positions, c.balance)
         out_dir.mkdir(parents=True, exist_ok=True)
         start, records = 0, []
         if resume and has_state:
@@ -267,7 +300,7 @@ def train_adapter(prior_dir: str | Path, data_dir: str | Path, control: str, out
         for step in range(start, end):
             for g in opt.param_groups:  # cosine decay to 10%
                 g["lr"] = g["lr_scale"] * c.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * step / c.steps)))
-            pick = positions[batch_indices(positions.size, c.batch_size, step, c.seed)]
+            pick = _batch(positions, weights, c, step)
             b = ds.get_batch(pick)
             B = len(pick)
             gen = torch.Generator().manual_seed(derived_seed(c.seed, step, 1))
@@ -289,7 +322,7 @@ def train_adapter(prior_dir: str | Path, data_dir: str | Path, control: str, out
                 present = torch.rand(levels.shape, generator=gen) >= c.p_drop_slot
                 vectors = ad.attribute_vectors_from_levels(levels, present, acfg)
             else:
-                vectors = text.embeddings[text.caption_index[np.searchsorted(positions, pick)]]
+                vectors = text.vectors(np.searchsorted(positions, pick), gen)
             hook = adapter.bind(ad.ControlBatch(vectors.to(dev), state.to(dev)))
             x0 = prior.denoise(schedule.q_sample(hands, t, noise), t, cond, adapter=hook)
             loss, _ = prior_loss(x0, hands, b["body_raw_wrist"].to(dev))

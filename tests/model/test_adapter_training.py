@@ -67,7 +67,8 @@ def test_resume_reproduces_the_uninterrupted_run(tiny_checkpoint, data_dir, tmp_
 def test_text_adapter_trains_on_captions(tiny_checkpoint, data_dir, tmp_path, one_thread):
     res = train_adapter(tiny_checkpoint, data_dir, "text", tmp_path / "text", CFG, progress=False)
     a = ad.load_adapter(res.adapter_dir, load_checkpoint(tiny_checkpoint).meta["checksum"])
-    assert a.config.kind == "text" and a.config.layers == (0, 1) and a.meta["captions"] == 3
+    # each clip's full caption, its behaviour alone and the hand states measured on its windows
+    assert a.config.kind == "text" and a.config.layers == (0, 1) and a.meta["captions"] > 6
 
 
 def test_cli_parser_and_readable_errors(tiny_checkpoint, tmp_path, capsys):
@@ -109,3 +110,38 @@ def test_cli_end_to_end_flag_is_a_switch(tiny_checkpoint, tmp_path):
     base = ["adapter", "--prior", str(tiny_checkpoint), "--data", "d", "--control", "text", "--out", "o"]
     assert parser.parse_args(base + ["--end-to-end"]).end_to_end is True
     assert parser.parse_args(base).end_to_end is None  # not given: the config's default (False)
+
+
+def test_balanced_draw_gives_each_hand_state_its_share(tmp_path):
+    import numpy as np
+
+    from handprior_runtime.core import rotations as rot
+    from handprior_runtime.core import skeleton as sk
+    from handprior_runtime.data.captions import STATE_WORDS, hand_state_classes
+    from handprior_runtime.data.dataset import HandWindowDataset
+    from handprior_runtime.model.adapter_training import _batch, _draw_weights
+
+    d = make_synthetic_dataset(tmp_path / "d", num_frames=300, seed=0)
+    # fists for the first 60 frames, flat hands for the next 90, relaxed ones after
+    curl = np.where(np.arange(300) < 60, 85.0, np.where(np.arange(300) < 150, 0.0, 25.0))
+    aa = np.zeros((300, len(sk.HAND_JOINTS), 3))
+    for j, name in enumerate(sk.HAND_JOINTS):
+        if not (name.endswith("_wrist") or "thumb" in name):
+            aa[:, j, 2] = np.deg2rad(curl) * (-1 if name.startswith("left") else 1)
+    np.save(d / "hands.npy", rot.matrix_to_r6d(rot.axis_angle_to_matrix(aa)).astype(np.float32))
+    ds = HandWindowDataset(d, "train", 10, 45)
+    positions = np.arange(len(ds))
+    codes = hand_state_classes(ds.get_batch(positions)["hands"])
+    cls = codes[:, 0] * len(STATE_WORDS) + codes[:, 1]
+    assert _draw_weights(ds, positions, 0.0) is None  # uniform: the epoch permutation
+    full = _draw_weights(ds, positions, 1.0)
+    shares = [full[cls == k].sum() for k in np.unique(cls)]
+    assert len(shares) >= 3
+    np.testing.assert_allclose(shares, 1 / len(shares))  # every class drawn as often
+    half = _draw_weights(ds, positions, 0.5)
+    counts = np.bincount(cls)[cls]
+    order = np.argsort(-counts, kind="stable")
+    assert half.sum() == pytest.approx(1.0) and (np.diff(half[order]) >= -1e-12).all()  # rarer, likelier
+    c = AdapterTrainConfig(batch_size=8)
+    np.testing.assert_array_equal(_batch(positions, half, c, 5), _batch(positions, half, c, 5))  # stateless: resumable
+    assert not np.array_equal(_batch(positions, half, c, 5), _batch(positions, half, c, 6))
