@@ -21,6 +21,7 @@ Three measurements, written to ``controllability.json``, ``controllability.md`` 
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -138,7 +139,12 @@ def run_stage(loaded, data_dir: Path, out: Path, st, clips, seeds, opts, ae, gt_
             doc["text_end_to_end"] = dict(e2e.to_dict(), run=str(st.end_to_end), step=e2e_adapter.meta.get("step"))
         log(f"text: match rate {text.adapter_match_rate:.2f} (prior alone {text.prior_match_rate:.2f})")
 
-    # 3. the prior's metrics with the adapters
+    # 3. the prior's metrics with the adapters. A controlled window runs on the prior's own
+    # sampler (the student has no adapters), so every row does, the reference included:
+    # a ratio to it then measures the control, not the student against the prior.
+    if opts.sampler in ("auto", "distilled"):
+        opts = replace(opts, sampler="ddim")
+    doc["sampler"] = {"sampler": opts.sampler, "steps": opts.steps, "guidance": opts.guidance}
     rows: dict[str, dict] = {}
     frames = sum(c.num_frames for c in clips) * len(seeds)
     ref = MatchedReference(data_dir, ae, la.calibration.get("fist") if la is not None else None, st.seed)
@@ -178,6 +184,11 @@ def run_stage(loaded, data_dir: Path, out: Path, st, clips, seeds, opts, ae, gt_
     (out / "controllability.md").write_text(controllability_md(doc))
     report.write_json(out / "controllability.json", doc)
     return doc
+
+
+def _sampler_words(doc: dict) -> str:
+    s = doc.get("sampler") or {}
+    return f"{s.get('sampler', 'ddim')} {s.get('steps', '?')} steps, body guidance {s.get('guidance', '?')}"
 
 
 def _f(v, pattern: str = "{:.2f}") -> str:
@@ -248,7 +259,8 @@ def controllability_md(doc: dict) -> str:
             "## The prior's quality with the adapters",
             "",
             "The prior's evaluation (the test clips and seeds of results.md) through the engine's streaming path, "
-            f"control guidance {doc['control_guidance']:g}. The adapters loaded with every control off give the same "
+            f"every row on the prior's own sampler ({_sampler_words(doc)}: controlled windows always run on it, the "
+            f"student has no adapters), control guidance {doc['control_guidance']:g}. The adapters loaded with every control off give the same "
             f"hands as no adapter at all (largest difference {doc['off_max_abs_difference']:.1e}). FID is against "
             "the test split, the data's own distribution, which a control moves away from on purpose when it asks "
             "for hands the data rarely shows; *matched FID* is against the real training windows of the kind the "

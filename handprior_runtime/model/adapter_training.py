@@ -80,10 +80,11 @@ class AdapterTrainConfig:
     clusters: int = 50  # K-means clusters of the subset selection
     p_drop_control: float = 0.1  # control -> null embedding (CFG over the control)
     p_drop_slot: float = 0.3  # attribute kind: one (attribute, hand) slot marked absent
-    # Windows are drawn with probability freq(hand state)^-balance (0: uniform). Tight
-    # fists are about 1% of the windows: uniformly drawn, a control toward them is
-    # barely trained (data/captions.py hand_state_classes are the classes).
-    balance: float = 0.5
+    # Windows are drawn with probability freq(hand state)^-balance (0: uniform). Both
+    # hands in fists are about 1% of the labelled windows: drawn uniformly, a text control
+    # toward them is barely trained (the text recipe uses 0.5; the classes are
+    # data/captions.py hand_state_classes).
+    balance: float = 0.0
     embed_dim: int = 128
     hidden: int = 64
     log_every: int = 25

@@ -85,6 +85,7 @@ def test_adapters_loaded_and_off_are_the_prior_and_controls_are_scored(stage_run
     doc = json.loads((out / "controllability.json").read_text())
     q = doc["quality"]
     assert doc["off_max_abs_difference"] == 0.0
+    assert doc["sampler"]["sampler"] == "ddim"  # every row on the sampler controlled windows run on
     bare, off = q["prior, no adapter loaded"], q["prior, adapters loaded, control off"]
     for k in ("fid", "jerk", "mpjpe_cm", "root_err_deg", "diversity"):
         assert off[k] == bare[k], k
