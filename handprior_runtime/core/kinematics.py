@@ -64,6 +64,27 @@ def forward_kinematics(parents, local_rot, local_pos):
     return g_rot, g_pos
 
 
+def global_rotations(parents, local_rot: np.ndarray) -> np.ndarray:
+    """The rotation half of :func:`forward_kinematics` (numpy): where positions are
+    not needed, e.g. retargeting rotations, it costs half as much."""
+    g_rot = np.array(local_rot, copy=True)
+    for joints, pars in depth_levels(parents):
+        g_rot[..., joints, :, :] = g_rot[..., pars, :, :] @ local_rot[..., joints, :, :]
+    return g_rot
+
+
+def joint_position(parents, global_rot: np.ndarray, local_pos: np.ndarray, j: int) -> np.ndarray:
+    """(..., 3) world position of joint ``j`` alone, along its chain of ancestors
+    (given the global rotations): the root of a retarget without the whole FK."""
+    chain = [j]
+    while parents[chain[-1]] >= 0:
+        chain.append(int(parents[chain[-1]]))
+    pos = np.array(local_pos[..., chain[-1], :], copy=True)
+    for child, parent in zip(reversed(chain[:-1]), reversed(chain[1:])):
+        pos += (global_rot[..., parent, :, :] @ local_pos[..., child, :, None])[..., 0]
+    return pos
+
+
 def global_to_local(parents, global_rot):
     """Inverse of the rotation part of FK: ``R_local[j] = R_global[p]^T R_global[j]``."""
     par = np.asarray(parents)
@@ -111,6 +132,14 @@ class Motion:
     def fk(self) -> tuple[np.ndarray, np.ndarray]:
         """Global (T, J, 3, 3) orientations and (T, J, 3) positions."""
         return forward_kinematics(self.skeleton.parents, self.rotations, self.positions)
+
+    def global_rotations(self) -> np.ndarray:
+        """Global (T, J, 3, 3) orientations only (half the cost of :meth:`fk`)."""
+        return global_rotations(self.skeleton.parents, self.rotations)
+
+    def joint_position(self, j: int) -> np.ndarray:
+        """(T, 3) world position of joint ``j`` (see :func:`joint_position`)."""
+        return joint_position(self.skeleton.parents, self.global_rotations(), self.positions, j)
 
     def slice(self, start: int, stop: int) -> "Motion":
         return replace(self, rotations=self.rotations[start:stop], positions=self.positions[start:stop])

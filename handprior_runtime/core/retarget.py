@@ -64,7 +64,8 @@ import numpy as np
 from handprior_runtime.core import rotations as rot
 from handprior_runtime.core.bvh import BvhData, add_joint, read_bvh
 from handprior_runtime.core.constants import MODEL_FPS
-from handprior_runtime.core.kinematics import Motion, depth_levels, forward_kinematics, global_to_local
+from handprior_runtime.core.kinematics import (Motion, depth_levels, forward_kinematics, global_to_local,
+                                               joint_position)
 from handprior_runtime.core.skeleton import (
     FINGERS,
     TEMPLATE,
@@ -696,7 +697,7 @@ def build_retargeter(source: Motion, rig: RigMap | None = None, up_axis: np.ndar
 def to_template(source: Motion, rt: Retargeter) -> Motion:
     """Retarget a clip onto the template. Template joints the rig lacks keep
     an identity local rotation (so they follow their parent)."""
-    g_src, p_src = source.fk()
+    g_src = source.global_rotations()
     T = source.num_frames
     g_t = np.zeros((T, len(TEMPLATE), 3, 3))
     # Mapped joints in one batched product (a stream converts a few frames per
@@ -709,23 +710,26 @@ def to_template(source: Motion, rt: Retargeter) -> Motion:
             g_t[:, j] = g_t[:, p] if p >= 0 else np.eye(3)
     local = forearm_twist_to_wrist(global_to_local(TEMPLATE.parents, g_t))
     pos = np.broadcast_to(TEMPLATE.offsets, (T, len(TEMPLATE), 3)).copy()
-    pos[:, 0] = (p_src[:, rt.mapping["pelvis"]] @ rt.world.T) * rt.scale
+    pelvis = joint_position(source.skeleton.parents, g_src, source.positions, rt.mapping["pelvis"])
+    pos[:, 0] = (pelvis @ rt.world.T) * rt.scale
     return Motion(TEMPLATE, local, pos, source.fps)
 
 
-_ELBOWS = [(TEMPLATE.index(f"{s}_elbow"), TEMPLATE.index(f"{s}_wrist")) for s in ("left", "right")]
+_ELBOWS = np.array([TEMPLATE.index(f"{s}_elbow") for s in ("left", "right")])
+_WRISTS = np.array([TEMPLATE.index(f"{s}_wrist") for s in ("left", "right")])
+_FOREARM_DIRS = TEMPLATE.offsets[_WRISTS] / np.linalg.norm(TEMPLATE.offsets[_WRISTS], axis=-1, keepdims=True)
 
 
 def forearm_twist_to_wrist(local: np.ndarray) -> np.ndarray:
     """(..., J, 3, 3) template local rotations with each elbow's twist about
     the forearm moved into its wrist (module docstring); no global changes
-    but the forearm's own roll."""
+    but the forearm's own roll. Both arms in one batched product."""
     out = local.copy()
-    for e, w in _ELBOWS:
-        b = TEMPLATE.offsets[w] / np.linalg.norm(TEMPLATE.offsets[w])
-        swing = rot.rotation_between(np.broadcast_to(b, local.shape[:-3] + (3,)), local[..., e, :, :] @ b)
-        out[..., e, :, :] = swing
-        out[..., w, :, :] = rot.transpose(swing) @ local[..., e, :, :] @ local[..., w, :, :]
+    elbow = local[..., _ELBOWS, :, :]
+    b = np.broadcast_to(_FOREARM_DIRS, elbow.shape[:-1])
+    swing = rot.rotation_between(b, (elbow @ _FOREARM_DIRS[:, :, None])[..., 0])
+    out[..., _ELBOWS, :, :] = swing
+    out[..., _WRISTS, :, :] = rot.transpose(swing) @ elbow @ local[..., _WRISTS, :, :]
     return out
 
 
@@ -775,34 +779,45 @@ def to_source(template: Motion, source: Motion, rt: Retargeter, joints: list[str
     """Write the given template joints back onto the source clip: their rotations
     (and, if ``pelvis`` is among them, the root translation). Every other joint
     keeps its original channels, so completing hands leaves the body untouched."""
-    g_t, p_t = template.fk()
-    g_s, p_s = source.fk()
+    g_t = template.global_rotations()
+    g_s = source.global_rotations()
+    pelvis_parent = rt.source.parents[rt.mapping["pelvis"]] if "pelvis" in joints else -1
+    if pelvis_parent >= 0:  # where the written root translation hangs from, before anything moves
+        p_parent = joint_position(rt.source.parents, g_s, source.positions, pelvis_parent)
     rots = source.rotations.copy()
     pos = source.positions.copy()
     targets = {rt.mapping[t]: TEMPLATE.index(t) for t in joints if t in rt.mapping}
+    parents_s = rt.source.parents
     is_target = np.zeros(len(rt.source), bool)
     is_target[list(targets)] = True
+    # Joints whose global changes: the targets and everything below them. The rest keep
+    # the source's globals (a stream writes the hands only: the body's levels are skipped).
+    moved = is_target.copy()
+    for j, p in enumerate(parents_s):  # parents first
+        moved[j] |= p >= 0 and moved[p]
     tmpl = np.zeros(len(rt.source), int)
     tmpl[list(targets)] = list(targets.values())
     align = np.asarray(rt.align)
     # Depth by depth, parents first (one batched product per level, not one per
-    # joint): a target takes its new global, every other joint's global is
+    # joint): a target takes its new global, every other moved joint's global is
     # recomputed from its (possibly new) parent; roots that are targets keep theirs.
-    roots = [s for s in targets if rt.source.parents[s] < 0]
+    roots = [s for s in targets if parents_s[s] < 0]
     for s in roots:
         g_s[:, s] = rots[:, s] = rt.world.T @ g_t[:, targets[s]] @ align[s]
-    for level, parents in depth_levels(rt.source.parents):
+    for level, parents in depth_levels(parents_s):
         tg = is_target[level]
         if tg.any():
             js, ps = level[tg], parents[tg]
             g_s[:, js] = rt.world.T @ g_t[:, tmpl[js]] @ align[js]
             rots[:, js] = rot.transpose(g_s[:, ps]) @ g_s[:, js]
-        if (~tg).any():
-            g_s[:, level[~tg]] = g_s[:, parents[~tg]] @ rots[:, level[~tg]]
+        follow = ~tg & moved[level]
+        if follow.any():
+            g_s[:, level[follow]] = g_s[:, parents[follow]] @ rots[:, level[follow]]
     if "pelvis" in joints:
-        s, p = rt.mapping["pelvis"], rt.source.parents[rt.mapping["pelvis"]]
-        world_pos = (p_t[:, 0] / rt.scale) @ rt.world
-        pos[:, s] = world_pos if p < 0 else np.einsum("tji,tj->ti", g_s[:, p], world_pos - p_s[:, p])
+        world_pos = (template.positions[:, 0] / rt.scale) @ rt.world  # the template's pelvis is its root
+        if pelvis_parent >= 0:
+            world_pos = np.einsum("tji,tj->ti", g_s[:, pelvis_parent], world_pos - p_parent)
+        pos[:, rt.mapping["pelvis"]] = world_pos
     return Motion(source.skeleton, rots, pos, source.fps)
 
 

@@ -278,6 +278,22 @@ def _axis_matrix(axis: str, angle: Array) -> Array:
     return flat.reshape(*flat.shape[:-1], 3, 3)
 
 
+def _euler_to_matrix_np(angles: np.ndarray, order: str) -> np.ndarray:
+    """numpy :func:`euler_to_matrix`: the three axis matrices filled in one array (a
+    streamed frame decodes ~20 joints; nine stacked rows per axis cost more than the
+    rotation itself)."""
+    c, s = np.cos(angles), np.sin(angles)
+    M = np.zeros(angles.shape[:-1] + (3, 3, 3), dtype=np.result_type(angles, np.float32))
+    for k, axis in enumerate(order):
+        i = _AXIS_INDEX[axis]
+        j, l = (i + 1) % 3, (i + 2) % 3
+        M[..., k, i, i] = 1.0
+        M[..., k, j, j] = M[..., k, l, l] = c[..., k]
+        M[..., k, j, l] = -s[..., k]
+        M[..., k, l, j] = s[..., k]
+    return M[..., 0, :, :] @ M[..., 1, :, :] @ M[..., 2, :, :]
+
+
 def _check_order(order: str) -> str:
     order = order.upper()
     if len(order) != 3 or set(order) != {"X", "Y", "Z"}:
@@ -288,6 +304,8 @@ def _check_order(order: str) -> str:
 def euler_to_matrix(angles: Array, order: str) -> Array:
     """(..., 3) radians, intrinsic ``order`` (BVH channel order) -> (..., 3, 3)."""
     order = _check_order(order)
+    if not _is_torch(angles):
+        return _euler_to_matrix_np(np.asarray(angles), order)
     R = _axis_matrix(order[0], angles[..., 0])
     R = R @ _axis_matrix(order[1], angles[..., 1])
     return R @ _axis_matrix(order[2], angles[..., 2])
@@ -328,19 +346,40 @@ def quat_to_euler(q: Array, order: str) -> Array:
 # --- small helpers used by kinematics and features -------------------------
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """np.cross for (..., 3), without its per-call axis handling (a hot path)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Smallest rotation matrix taking direction ``a`` onto direction ``b`` (numpy, (...,3))."""
-    a = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), _EPS)
-    b = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), _EPS)
-    axis = np.cross(a, b)
-    s = np.linalg.norm(axis, axis=-1, keepdims=True)
-    c = (a * b).sum(-1, keepdims=True)
-    angle = np.arctan2(s, c)
-    # Opposite vectors: any axis perpendicular to a works.
-    perp = np.cross(a, np.where(np.abs(a[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]))
-    axis = np.where(s < 1e-9, perp, axis)
-    axis = axis / np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), _EPS)
-    return axis_angle_to_matrix(axis * angle)
+    """Smallest rotation matrix taking direction ``a`` onto direction ``b`` (numpy, (...,3)).
+
+    Closed form, no trigonometry: with unit a, b, v = a x b and c = a . b,
+    R = c I + [v]x + v v^T / (1 + c); opposite directions (c = -1) turn 180 degrees
+    about an axis perpendicular to a."""
+    a = a / np.maximum(np.sqrt((a * a).sum(-1, keepdims=True)), _EPS)
+    b = b / np.maximum(np.sqrt((b * b).sum(-1, keepdims=True)), _EPS)
+    v = _cross(a, b)
+    c = (a * b).sum(-1)
+    opposite = c < -1.0 + 1e-9
+    R = v[..., :, None] * v[..., None, :] / np.maximum(1.0 + c, 1e-12)[..., None, None]
+    R[..., 0, 0] += c
+    R[..., 1, 1] += c
+    R[..., 2, 2] += c
+    R[..., 0, 1] -= v[..., 2]
+    R[..., 0, 2] += v[..., 1]
+    R[..., 1, 0] += v[..., 2]
+    R[..., 1, 2] -= v[..., 0]
+    R[..., 2, 0] -= v[..., 1]
+    R[..., 2, 1] += v[..., 0]
+    if np.any(opposite):
+        n = _cross(a, np.where(np.abs(a[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]))
+        n = n / np.maximum(np.sqrt((n * n).sum(-1, keepdims=True)), _EPS)
+        half_turn = 2.0 * n[..., :, None] * n[..., None, :] - np.eye(3)
+        R = np.where(opposite[..., None, None], half_turn, R)
+    return R
 
 
 def frame_from_two_vectors(primary: np.ndarray, secondary: np.ndarray, primary_axis: int, secondary_axis: int) -> np.ndarray:

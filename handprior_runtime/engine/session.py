@@ -107,10 +107,14 @@ class Rig:
     retargeter: object
     hand_indices: list[int]  # rig joints carrying the output, in output order
     source_index: np.ndarray = None  # index in ``data`` of each joint of ``source`` (added joints interleave)
+    data_offsets: np.ndarray = None  # (J_data, 3) ``data.offsets`` (a BvhData property builds it per call)
+    source_offsets: np.ndarray = None  # (J_source, 3)
 
     def __post_init__(self) -> None:
         # Looked up on every pushed message: computed once here.
         self.source_index = np.array([self.data.names.index(n) for n in self.source.names])
+        self.data_offsets = self.data.offsets
+        self.source_offsets = self.source.offsets
 
     @property
     def hand_joints(self) -> list[dict]:
@@ -339,7 +343,7 @@ class StreamSession:
         check_frames("quaternions", (root_translation, rotations), J, self.num_channels, first_index=self.next_frame,
                      bounds=self.frame_bounds)
         R = rot.quat_to_matrix(rotations)
-        pos = np.broadcast_to(self.rig.source.offsets, (rotations.shape[0], J, 3)).copy()
+        pos = np.broadcast_to(self.rig.source_offsets, (rotations.shape[0], J, 3)).copy()
         for r in np.flatnonzero(self.rig.source.parents < 0):
             pos[:, r] = root_translation
         self._accept(R, pos, first_frame)
@@ -368,7 +372,7 @@ class StreamSession:
             # Everything validated: from here the frames are accepted.
             J_ext = len(self.rig.data.joints)
             Rx = np.broadcast_to(np.eye(3), (T, J_ext, 3, 3)).copy()
-            Px = np.broadcast_to(self.rig.data.offsets, (T, J_ext, 3)).copy()
+            Px = np.broadcast_to(self.rig.data_offsets, (T, J_ext, 3)).copy()
             idx = self.rig.source_index
             Rx[:, idx] = R
             Px[:, idx] = pos
