@@ -17,7 +17,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-from sklearn.cluster import KMeans
 
 from handprior_runtime.core.features import normalize_body
 from handprior_runtime.data.dataset import load_stats
@@ -47,6 +46,10 @@ def diverse_subset(features: np.ndarray, fraction: float = DEFAULT_FRACTION, num
     want = max(1, int(round(fraction * n)))
     k = min(num_clusters, n)
     x = (features - features.mean(0)) / np.maximum(features.std(0), 1e-6)
+    # Imported here: the engine imports this module (via the adapters) and sklearn
+    # would add a second to every server start.
+    from sklearn.cluster import KMeans
+
     labels = KMeans(n_clusters=k, n_init=4, random_state=seed).fit_predict(x)
     rng = np.random.default_rng(seed)
     pools = [list(rng.permutation(np.flatnonzero(labels == c))) for c in rng.permutation(k)]
