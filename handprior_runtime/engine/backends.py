@@ -144,8 +144,13 @@ class TorchBackend:
 
     @torch.inference_mode()
     def batch(self, rows: Rows, nulls: int) -> Condition:
-        parts = [c.index_select(torch.tensor(ks, device=self.device)) for c, ks in runs(rows)]
-        return Condition.cat(parts + [self._null_rows(nulls)])
+        # A whole encoded batch in its own order is taken as it is: a one-pass student's
+        # windows start and finish in the same tick, so that is every tick of a stream.
+        parts = [c if ks == list(range(c.batch_size)) else c.index_select(torch.tensor(ks, device=self.device))
+                 for c, ks in runs(rows)]
+        if nulls:
+            parts.append(self._null_rows(nulls))
+        return parts[0] if len(parts) == 1 else Condition.cat(parts or [self._null_rows(0)])
 
     @torch.inference_mode()
     def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition, controls=None,
