@@ -91,3 +91,29 @@ def test_slerp_endpoints_and_midpoint():
     np.testing.assert_allclose(rot.quat_slerp(a, b, 1.0), b, atol=1e-12)
     mid = rot.quat_to_axis_angle(rot.quat_slerp(a, b, 0.5))
     np.testing.assert_allclose(mid, [0.0, 0.5, 0.0], atol=1e-12)
+
+
+@settings(max_examples=30)
+@given(a=arrays(np.float64, (4, 3), elements=st.floats(-2, 2)), b=arrays(np.float64, (4, 3), elements=st.floats(-2, 2)))
+def test_rotation_between_is_the_smallest_rotation_onto_b(a, b):
+    from hypothesis import assume
+
+    assume((np.linalg.norm(a, axis=-1) > 1e-3).all() and (np.linalg.norm(b, axis=-1) > 1e-3).all())
+    an, bn = (v / np.linalg.norm(v, axis=-1, keepdims=True) for v in (a, b))
+    assume(((an * bn).sum(-1) > -1 + 1e-6).all())  # opposite directions: the test below
+    R = rot.rotation_between(a, b)
+    np.testing.assert_allclose((R @ an[..., None])[..., 0], bn, atol=1e-9)
+    np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), R.shape), atol=1e-9)
+    # the smallest: its angle is the angle between the directions, about their common normal
+    angle = np.linalg.norm(rot.matrix_to_axis_angle(R), axis=-1)
+    np.testing.assert_allclose(angle, np.arccos(np.clip((an * bn).sum(-1), -1, 1)), atol=1e-6)
+
+
+def test_rotation_between_equal_and_opposite_directions():
+    np.testing.assert_allclose(rot.rotation_between(np.array([0.0, 2.0, 0.0]), np.array([0.0, 1.0, 0.0])), np.eye(3))
+    for a in ([1.0, 0.0, 0.0], [0.0, 0.0, 3.0], [0.6, 0.8, 0.0]):
+        a = np.array(a)
+        R = rot.rotation_between(a, -a)
+        np.testing.assert_allclose(R @ (a / np.linalg.norm(a)), -a / np.linalg.norm(a), atol=1e-12)
+        np.testing.assert_allclose(np.linalg.det(R), 1.0)
+        np.testing.assert_allclose(np.linalg.norm(rot.matrix_to_axis_angle(R)), np.pi, atol=1e-6)
