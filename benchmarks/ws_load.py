@@ -17,9 +17,9 @@ sender never fell behind its clock by more than one frame period, and its
 added latency p99 stays under ``--realtime-budget`` seconds (default: one
 window, commit/fps) so hands do not pile up. It reports p50/p99 of both
 latencies per client and overall, and checks that no frame was lost or duplicated.
-Meanwhile it polls ``/healthz`` and ``/metrics`` every quarter second and reports
-how long they took to answer (p50, p99, max): the engine must not starve the
-server's event loop.
+Meanwhile a process of its own polls ``/healthz`` and ``/metrics`` every quarter
+second and reports how long they took to answer (p50, p99, max): the engine must
+not starve the server's event loop.
 """
 
 from __future__ import annotations
@@ -164,25 +164,47 @@ def summarize(results: list[dict], fps: float, commit: int, budget: float | None
     }
 
 
-async def poll_health(url: str, stop: asyncio.Event, api_key: str | None, period: float = 0.25) -> dict:
-    """Response times (s) of /healthz and /metrics, polled until ``stop``."""
+POLL_FLAG = "--poll-health"  # argv[1] of the poller process (below)
+
+
+def _poll_main(base: str, period: float = 0.25) -> int:
+    """The poller process: /healthz and /metrics response times until SIGTERM, as JSON on stdout."""
     import httpx
 
-    base = url.replace("ws://", "http://").replace("wss://", "https://").split("/v1/")[0]
-    headers = {"Authorization": f"Bearer {api_key}"} if api_key else None
+    stop: list[int] = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    key = os.environ.get("HANDPRIOR_API_KEY")
+    headers = {"Authorization": f"Bearer {key}"} if key else None
     times: dict[str, list[float]] = {"healthz": [], "metrics": []}
-    async with httpx.AsyncClient(base_url=base, headers=headers, timeout=10) as client:
-        while not stop.is_set():
+    with httpx.Client(base_url=base, headers=headers, timeout=10) as client:
+        while not stop:
             for name in times:
                 t0 = time.perf_counter()
-                r = await client.get(f"/{name}")
+                r = client.get(f"/{name}")
                 times[name].append(time.perf_counter() - t0 if r.status_code == 200 else float("inf"))
-            try:
-                await asyncio.wait_for(stop.wait(), period)
-            except asyncio.TimeoutError:
-                pass
-    return {name: {"polls": len(v), "p50_s": float(np.percentile(v, 50)), "p99_s": float(np.percentile(v, 99)),
-                   "max_s": float(np.max(v))} for name, v in times.items() if v}
+            time.sleep(period)
+    print(json.dumps({name: {"polls": len(v), "p50_s": float(np.percentile(v, 50)),
+                             "p99_s": float(np.percentile(v, 99)), "max_s": float(np.max(v))}
+                      for name, v in times.items() if v}))
+    return 0
+
+
+async def poll_health(url: str, stop: asyncio.Event, api_key: str | None, period: float = 0.25) -> dict:
+    """Response times (s) of /healthz and /metrics, polled until ``stop`` from a process of
+    its own: polled from this one, each answer also waited for the clients' event loop
+    (and its GC passes), which put /healthz's max at 106 ms under 16 clients while a
+    separate poller measured 9.5 ms against the same server."""
+    base = url.replace("ws://", "http://").replace("wss://", "https://").split("/v1/")[0]
+    env = dict(os.environ, PYTHONWARNINGS="ignore")
+    env.pop("HANDPRIOR_API_KEY", None)
+    if api_key:
+        env["HANDPRIOR_API_KEY"] = api_key  # the environment, not argv: no key in the process list
+    proc = await asyncio.create_subprocess_exec(sys.executable, str(Path(__file__).resolve()), POLL_FLAG, base,
+                                                str(period), stdout=asyncio.subprocess.PIPE, env=env)
+    await stop.wait()
+    proc.send_signal(signal.SIGTERM)
+    out, _ = await proc.communicate()
+    return json.loads(out) if out.strip() else {}
 
 
 async def run_load(url: str, clients: int, seconds: float, fps: float = 30.0, commit: int = DEFAULTS.commit,
@@ -280,4 +302,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] == [POLL_FLAG]:
+        sys.exit(_poll_main(sys.argv[2], float(sys.argv[3])))
     sys.exit(main())
