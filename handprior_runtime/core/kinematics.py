@@ -137,10 +137,6 @@ class Motion:
         """Global (T, J, 3, 3) orientations only (half the cost of :meth:`fk`)."""
         return global_rotations(self.skeleton.parents, self.rotations)
 
-    def joint_position(self, j: int) -> np.ndarray:
-        """(T, 3) world position of joint ``j`` (see :func:`joint_position`)."""
-        return joint_position(self.skeleton.parents, self.global_rotations(), self.positions, j)
-
     def slice(self, start: int, stop: int) -> "Motion":
         return replace(self, rotations=self.rotations[start:stop], positions=self.positions[start:stop])
 

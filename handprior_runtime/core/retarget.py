@@ -781,13 +781,13 @@ def to_source(template: Motion, source: Motion, rt: Retargeter, joints: list[str
     keeps its original channels, so completing hands leaves the body untouched."""
     g_t = template.global_rotations()
     g_s = source.global_rotations()
-    pelvis_parent = rt.source.parents[rt.mapping["pelvis"]] if "pelvis" in joints else -1
+    parents_s = rt.source.parents
+    pelvis_parent = parents_s[rt.mapping["pelvis"]] if "pelvis" in joints else -1
     if pelvis_parent >= 0:  # where the written root translation hangs from, before anything moves
-        p_parent = joint_position(rt.source.parents, g_s, source.positions, pelvis_parent)
+        p_parent = joint_position(parents_s, g_s, source.positions, pelvis_parent)
     rots = source.rotations.copy()
     pos = source.positions.copy()
     targets = {rt.mapping[t]: TEMPLATE.index(t) for t in joints if t in rt.mapping}
-    parents_s = rt.source.parents
     is_target = np.zeros(len(rt.source), bool)
     is_target[list(targets)] = True
     # Joints whose global changes: the targets and everything below them. The rest keep

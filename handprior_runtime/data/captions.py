@@ -116,8 +116,9 @@ def _segment_for(segments: list[dict], side: str, a: int, b: int) -> dict | None
     return best
 
 
-def behaviour_phrase(clip: dict, a: int, b: int, hands: np.ndarray | None) -> str:
-    """Hand behaviour over clip frames [a, b): the recorded segments, else the attribute words."""
+def behaviour_phrase(clip: dict, a: int, b: int, words: list[str] | None) -> str:
+    """Hand behaviour over clip frames [a, b): the recorded segments, else the measured
+    hand-state ``words`` (per side, :func:`hand_state_words`)."""
     segs = clip.get("segments") or []
     if segs:
         left, right = _segment_for(segs, "left", a, b), _segment_for(segs, "right", a, b)
@@ -126,9 +127,9 @@ def behaviour_phrase(clip: dict, a: int, b: int, hands: np.ndarray | None) -> st
         captions = [s["caption"] for s in (right, left) if s is not None]
         if captions:
             return ", and ".join(dict.fromkeys(captions))
-    if hands is None:
+    if words is None:
         return "hands in a neutral rest"
-    return hand_state_phrase(hand_state_words(hands))
+    return hand_state_phrase(words)
 
 
 def _clip_of(clips: list[dict], frame: int) -> dict:
@@ -157,18 +158,23 @@ def window_caption_variants(data_dir: str | Path, starts: np.ndarray, history_fr
     by_clip: dict[str, list[UserCaption]] = {}
     for u in user_captions or []:
         by_clip.setdefault(u.clip, []).append(u)
+    w0s = np.asarray(starts, dtype=np.int64) + history_frames
+    # Every window's hands measured in batches (one FK per 256 windows, not per window).
+    codes = np.zeros((0, 2), np.int64)
+    if len(w0s):
+        codes = np.concatenate([
+            hand_state_classes(np.stack([hands_arr[w : w + window_frames] for w in w0s[i : i + 256]]))
+            for i in range(0, len(w0s), 256)])
     out = []
-    for s in np.asarray(starts, dtype=np.int64):
-        w0 = int(s) + history_frames
+    for w0, code in zip(w0s.tolist(), codes):
         clip = _clip_of(all_clips, w0)
         a, b = w0 - clip["start"], w0 - clip["start"] + window_frames
         user = [u for u in by_clip.get(clip["name"], []) if min(b, u.end) - max(a, u.start) >= window_frames / 2]
         if user:
             out.append((user[0].text,) * VARIANTS)
             continue
-        hands = np.asarray(hands_arr[w0 : w0 + window_frames])
-        words = hand_state_words(hands)
-        behaviour = behaviour_phrase(clip, a, b, None if clip.get("segments") else hands)
+        words = [STATE_WORDS[c] for c in code]
+        behaviour = behaviour_phrase(clip, a, b, None if clip.get("segments") else words)
         labels = label_phrase(clip.get("content"), clip.get("style"))
         full = f"{behaviour}; {labels}" if labels else behaviour
         out.append((full, behaviour, hand_state_phrase(words, phrasing=w0)))

@@ -187,8 +187,8 @@ def run_stage(loaded, data_dir: Path, out: Path, st, clips, seeds, opts, ae, gt_
 
 
 def _sampler_words(doc: dict) -> str:
-    s = doc.get("sampler") or {}
-    return f"{s.get('sampler', 'ddim')} {s.get('steps', '?')} steps, body guidance {s.get('guidance', '?')}"
+    s = doc["sampler"]
+    return f"{s['sampler']} {s['steps']} steps, body guidance {s['guidance']:g}"
 
 
 def _f(v, pattern: str = "{:.2f}") -> str:
