@@ -30,6 +30,7 @@ KNOWN_ERRORS: tuple[str, ...] = (
     "handprior_runtime.engine.errors.SessionError",
     "handprior_runtime.eval.motion_embedding.MotionAEError",
     "handprior_client.client.HandpriorError",
+    "handprior_server.workers.WorkerStartError",
     "pydantic_core._pydantic_core.ValidationError",
     "builtins.OSError",
     "builtins.ValueError",

@@ -11,6 +11,7 @@ import argparse
 import contextlib
 import logging
 import socket
+from typing import Any, Callable
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -35,6 +36,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                          "'auto' (default: the bundled student where it fits the model)")
     st.add_argument("--no-student", action="store_true", help="no distilled student: 'auto' runs the model's own sampler")
     p.add_argument("--max-sessions", type=int, default=None)
+    p.add_argument("--workers", type=int, default=None,
+                   help="server processes sharing the port (default 1); on a CPU, one per core for many "
+                        "streams; the session and completion limits are shared among them")
     p.add_argument("--insecure-bind", action="store_true", default=None,
                    help="allow a non-loopback host without an API key (HANDPRIOR_ALLOW_PUBLIC=1)")
     p.add_argument("--log-level", default=None, choices=("critical", "error", "warning", "info", "debug", "trace"))
@@ -47,7 +51,8 @@ def settings_from_args(args: argparse.Namespace):
 
     given = {
         "host": args.host, "port": args.port, "model": args.model, "device": args.device, "backend": args.backend,
-        "max_sessions": args.max_sessions, "allow_public": args.insecure_bind, "log_level": args.log_level,
+        "max_sessions": args.max_sessions, "workers": args.workers, "allow_public": args.insecure_bind,
+        "log_level": args.log_level,
         "adapters": () if args.no_adapters else tuple(args.adapters) if args.adapters else None,
         "student": "none" if args.no_student else args.student,
     }
@@ -65,20 +70,32 @@ def run_serve(args: argparse.Namespace) -> int:
 
 
 def serve(settings) -> None:
-    """Bind the port, load the model, then run ``create_app(settings)`` under
-    uvicorn until SIGINT/SIGTERM."""
+    """Bind the port, then serve on it until SIGINT/SIGTERM: in this process, or
+    in ``settings.workers`` processes sharing the socket (server/workers.py)."""
+    # Bound first (not yet listening): a bad host or a port in use fails at once, not after the model loads.
+    sock = _listen(settings.host, settings.port)
+    try:
+        if settings.workers > 1:
+            from .workers import supervise
+
+            supervise(settings, sock)
+        else:
+            serve_on(settings, sock)
+    finally:
+        sock.close()
+
+
+def serve_on(settings, sock: socket.socket | None, on_started: Callable[[Any], None] | None = None,
+             announce: bool = True) -> None:
+    """Load the model, then run ``create_app(settings)`` under uvicorn on the bound
+    ``sock`` (None: no listener; a worker of server/workers.py is handed its
+    connections); ``on_started(server)`` once the app has started."""
     import uvicorn
 
     from .app import build_engine, create_app
     from .transport import AbortableWebSocketProtocol, http_protocol
 
-    # Bound first (not yet listening): a bad host or a port in use fails at once, not after the model loads.
-    sock = _listen(settings.host, settings.port)
-    try:
-        engine = build_engine(settings)  # a missing or broken model: CheckpointError, before anything listens
-    except BaseException:
-        sock.close()
-        raise
+    engine = build_engine(settings)  # a missing or broken model: CheckpointError, before anything listens
     logging.basicConfig(level=settings.log_level.upper() if settings.log_level != "trace" else "DEBUG",
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     app = create_app(settings, engine_factory=lambda _settings: engine)
@@ -93,16 +110,14 @@ def serve(settings) -> None:
         ws_per_message_deflate=False,
         timeout_graceful_shutdown=int(settings.shutdown_timeout_s) + 5,
     )
-    # uvicorn says where it listens only for sockets it binds itself.
-    logging.getLogger("uvicorn.error").info("Uvicorn running on http://%s:%d (Press CTRL+C to quit)",
-                                            settings.host, sock.getsockname()[1])
+    if announce and sock is not None:  # uvicorn says where it listens only for sockets it binds itself.
+        logging.getLogger("uvicorn.error").info("Uvicorn running on http://%s:%d (Press CTRL+C to quit)",
+                                                settings.host, sock.getsockname()[1])
     try:
-        _DrainingServer(config, app).run(sockets=[sock])
+        _DrainingServer(config, app, on_started).run(sockets=[sock] if sock is not None else [])
     except KeyboardInterrupt:
         # uvicorn re-raises the SIGINT it handled once it has shut down cleanly.
         pass
-    finally:
-        sock.close()
 
 
 def _listen(host: str, port: int) -> socket.socket:
@@ -129,10 +144,15 @@ class _DrainingServer:
     session with reason 'server_shutdown' (uvicorn would otherwise drop open
     websockets with code 1012 before the app's lifespan shutdown runs)."""
 
-    def __new__(cls, config, app):
+    def __new__(cls, config, app, on_started: Callable[[Any], None] | None = None):
         import uvicorn
 
         class Server(uvicorn.Server):
+            async def startup(self, sockets=None) -> None:
+                await super().startup(sockets)
+                if on_started is not None and not self.should_exit:  # should_exit: the lifespan failed
+                    on_started(self)
+
             async def shutdown(self, sockets=None) -> None:
                 with contextlib.suppress(Exception):
                     await app.state.hub.drain("server_shutdown")

@@ -1,6 +1,11 @@
 """Prometheus metrics of one app (its own CollectorRegistry, so several apps in one
 process, as in the tests, do not collide).
 
+Under ``handprior serve --workers N`` (server/workers.py) every worker writes its
+figures to the supervisor's ``PROMETHEUS_MULTIPROC_DIR`` and a scrape of any
+worker renders them all added up: counters and histograms summed, gauges summed
+over the live workers ("livesum"); the process figures are the answering worker's.
+
 Engine figures come from ``Engine.stats()``, whose batch sizes and latencies are
 "since the last call": only :meth:`Metrics.poll` calls it (a background task once a
 second, and every scrape of ``/metrics``), so no sample is counted twice or lost.
@@ -8,11 +13,13 @@ second, and every scrape of ``/metrics``), so no sample is counted twice or lost
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, ProcessCollector, generate_latest
 from prometheus_client import CONTENT_TYPE_LATEST
+from prometheus_client.multiprocess import MultiProcessCollector
 
 __all__ = ["Metrics", "CONTENT_TYPE_LATEST"]
 
@@ -23,13 +30,17 @@ LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0
 class Metrics:
     def __init__(self) -> None:
         r = self.registry = CollectorRegistry(auto_describe=True)
-        self.sessions = Gauge("handprior_sessions", "Open websocket sessions", registry=r)
-        self.connections = Gauge("handprior_connections", "Open websocket connections", registry=r)
+        self.sessions = Gauge("handprior_sessions", "Open websocket sessions",
+                              multiprocess_mode="livesum", registry=r)
+        self.connections = Gauge("handprior_connections", "Open websocket connections",
+                                 multiprocess_mode="livesum", registry=r)
         self.sessions_opened = Counter("handprior_sessions_opened", "Sessions opened", registry=r)
         self.sessions_closed = Counter("handprior_sessions_closed", "Sessions closed, by reason", ["reason"],
                                        registry=r)
-        self.queue_depth = Gauge("handprior_queue_depth", "Windows waiting for the denoiser", registry=r)
-        self.running_windows = Gauge("handprior_running_windows", "Windows being denoised", registry=r)
+        self.queue_depth = Gauge("handprior_queue_depth", "Windows waiting for the denoiser",
+                                 multiprocess_mode="livesum", registry=r)
+        self.running_windows = Gauge("handprior_running_windows", "Windows being denoised",
+                                     multiprocess_mode="livesum", registry=r)
         self.batch_size = Histogram("handprior_batch_size", "Windows per batched denoiser call",
                                     buckets=BATCH_BUCKETS, registry=r)
         self.window_latency = Histogram("handprior_window_latency_seconds",
@@ -41,7 +52,7 @@ class Metrics:
                                        registry=r)
         self.frames_sent = Counter("handprior_frames_sent", "Hand frames sent over the websocket", registry=r)
         self.fps = Gauge("handprior_frames_per_second", "Hand frames generated per second (last interval)",
-                         registry=r)
+                         multiprocess_mode="livesum", registry=r)
         self.errors = Counter("handprior_errors", "Error replies and responses, by kind", ["kind"], registry=r)
         self.completions = Counter("handprior_completions", "POST /v1/complete requests, by outcome", ["outcome"],
                                    registry=r)
@@ -86,4 +97,10 @@ class Metrics:
             self._fps_frames, self._fps_time = total, now
 
     def render(self) -> bytes:
-        return generate_latest(self.registry)
+        path = os.environ.get("PROMETHEUS_MULTIPROC_DIR")
+        if not path:
+            return generate_latest(self.registry)
+        every = CollectorRegistry()
+        MultiProcessCollector(every, path)
+        ProcessCollector(registry=every)
+        return generate_latest(every)
