@@ -66,12 +66,30 @@ class Metrics:
         self._counted = 0  # engine frames already added to frames_generated
         self._totals: dict[str, int] = {}  # engine totals already added to their counters
         self._fps_frames, self._fps_time = 0, time.monotonic()
+        # Frames counted per message and added to their counters at each poll: an
+        # increment takes a lock, and under --workers writes a shared file, which
+        # was 2.5% of a worker's event loop at 240 messages/s.
+        self._received = self._sent = 0
+
+    def add_received(self, frames: int) -> None:
+        """Body frames accepted (event loop only; in the counter from the next poll)."""
+        self._received += frames
+
+    def add_sent(self, frames: int) -> None:
+        """Hand frames sent (event loop only; in the counter from the next poll)."""
+        self._sent += frames
 
     def error(self, kind: str) -> None:
         self.errors.labels(kind=kind).inc()
 
     def poll(self, engine: Any) -> None:
-        """Fold the engine's figures since the last poll into the metrics."""
+        """Fold the frame counts and the engine's figures since the last poll into the metrics."""
+        if self._received:
+            self.frames_received.inc(self._received)
+            self._received = 0
+        if self._sent:
+            self.frames_sent.inc(self._sent)
+            self._sent = 0
         if engine is None:
             return
         stats = engine.stats()

@@ -393,7 +393,7 @@ class Connection:
                 self.out_bytes -= size
                 if count:
                     st.sent += count
-                    self.metrics.frames_sent.inc(count)
+                    self.metrics.add_sent(count)
         except Exception:
             # The peer went away; the receive loop sees the disconnect and cleans up.
             self.alive = False
@@ -694,7 +694,7 @@ class Connection:
             return
         self.hub.submit(st, ("frames", form, arrays, st.accepted))
         st.accepted += T
-        self.metrics.frames_received.inc(T)
+        self.metrics.add_received(T)
 
     def _engine_failed(self, st: _Session, item: tuple, exc: Exception) -> None:  # loop thread
         """An engine call failed after the server had accepted the work: the session's

@@ -137,12 +137,52 @@ def quat_to_matrix(q: Array) -> Array:
     return flat.reshape(*flat.shape[:-1], 3, 3)
 
 
+def _quat_candidates() -> tuple[np.ndarray, np.ndarray]:
+    """The four candidate quaternions of :func:`matrix_to_quat` (each times twice its
+    square-root denominator) as one affine map of the 9 matrix entries: (9, 16) and
+    (16,), candidate k in row k of the 4 x 4. Entry (k, k) is candidate k's denominator."""
+    A, b = np.zeros((3, 3, 4, 4)), np.zeros((4, 4))
+    for k, signs in enumerate(((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))):
+        b[k, k] = 1.0
+        for d in range(3):
+            A[d, d, k, k] = signs[d]
+    # w with x, y, z: the antisymmetric parts m21 - m12, m02 - m20, m10 - m01.
+    for slot, (i, j) in ((1, (2, 1)), (2, (0, 2)), (3, (1, 0))):
+        for k, c in ((0, slot), (slot, 0)):
+            A[i, j, k, c] += 1.0
+            A[j, i, k, c] -= 1.0
+    # x, y, z with each other: the symmetric parts m01 + m10, m02 + m20, m12 + m21.
+    for (a, c), (i, j) in (((1, 2), (0, 1)), ((1, 3), (0, 2)), ((2, 3), (1, 2))):
+        for k, slot in ((a, c), (c, a)):
+            A[i, j, k, slot] += 1.0
+            A[j, i, k, slot] += 1.0
+    return A.reshape(9, 16), b.reshape(16)
+
+
+_QUAT_A, _QUAT_B = _quat_candidates()
+
+
+def _matrix_to_quat_np(R: np.ndarray) -> np.ndarray:
+    """numpy :func:`matrix_to_quat` in a few array calls (the engine converts every
+    window's hands; the stacked candidates cost 10x the arithmetic)."""
+    m = R.reshape(-1, 9)
+    cand = (m @ _QUAT_A.astype(m.dtype, copy=False) + _QUAT_B.astype(m.dtype, copy=False)).reshape(-1, 4, 4)
+    n = np.arange(len(m))
+    best = np.argmax(cand[:, [0, 1, 2, 3], [0, 1, 2, 3]], axis=-1)
+    q = cand[n, best] / (2.0 * np.sqrt(np.maximum(cand[n, best, best], _EPS)))[:, None]
+    q = np.where(q[:, :1] < 0, -q, q)
+    q /= np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), _EPS)
+    return q.reshape(R.shape[:-2] + (4,))
+
+
 def matrix_to_quat(R: Array) -> Array:
     """(..., 3, 3) -> (..., 4) wxyz with w >= 0.
 
     Uses the numerically stable branch per element (the largest of the four
     candidate denominators), so it is exact near 180-degree rotations too.
     """
+    if not _is_torch(R):
+        return _matrix_to_quat_np(np.asarray(R))
     m = R
     m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
     # Four candidates, each stable where its leading component is large.

@@ -71,6 +71,22 @@ def test_euler_gimbal_lock_round_trips(order):
     np.testing.assert_allclose(rot.euler_to_matrix(rot.matrix_to_euler(R, order), order), R, atol=1e-6)
 
 
+def test_matrix_to_quat_near_half_turns_matches_torch_and_keeps_shape_and_dtype():
+    """The numpy path picks the stable candidate per matrix as the torch one does:
+    half turns about every axis and near them, the identity, and float32 windows."""
+    axes = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [0, 1, 1], [1, 1, 1], [1, -2, 0.5]], float)
+    axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
+    angles = np.array([np.pi, np.pi - 1e-7, np.pi - 1e-3, 1e-9, 0.0, 2.0])
+    aa = (axes[:, None] * angles[None, :, None]).reshape(-1, 3)
+    R = rot.axis_angle_to_matrix(aa)
+    q = rot.matrix_to_quat(R)
+    np.testing.assert_allclose(q, rot.matrix_to_quat(torch.tensor(R)).numpy(), atol=1e-9)
+    np.testing.assert_allclose(rot.quat_to_matrix(q), R, atol=1e-9)
+    assert (q[:, 0] >= 0).all()
+    w = rot.matrix_to_quat(R.astype(np.float32).reshape(6, 7, 3, 3))
+    assert w.dtype == np.float32 and w.shape == (6, 7, 4)
+
+
 def test_torch_matches_numpy_and_is_differentiable():
     rng = np.random.default_rng(0)
     q = _canon(rng.normal(size=(20, 4)))

@@ -112,7 +112,8 @@ def test_two_workers_share_the_connections_and_add_up_the_metrics(model_dir, tmp
         assert sorted(counts.values()) == [2, 2], counts  # handed in turn, not all to the quicker one
         for i, msgs in enumerate(results):
             check_hands(msgs, f"c{i}", FRAMES)
-        # Any worker answers /metrics with every worker's figures.
+        # Any worker answers /metrics with every worker's figures (each folds its frame counts once a second).
+        time.sleep(1.5)
         for _ in range(4):
             assert metric(srv, "handprior_sessions_opened_total") == 4
             assert metric(srv, "handprior_frames_sent_total") == 4 * FRAMES
