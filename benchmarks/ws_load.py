@@ -13,8 +13,9 @@ records for every frame:
   beyond the ``commit`` frames of buffering that the protocol itself implies.
 
 A client keeps real time when every frame came back, in order and once, its
-sender never fell behind its clock by more than one frame period, and its
-added latency p99 stays under ``--realtime-budget`` seconds (default: one
+sender kept its clock within one frame period for 99% of the frames (a client on
+the server's two cores can stall once for longer; its clock is absolute, so it
+catches up), and its added latency p99 stays under ``--realtime-budget`` seconds (default: one
 window, commit/fps) so hands do not pile up. It reports p50/p99 of both
 latencies per client and overall, and checks that no frame was lost or duplicated.
 Meanwhile a process of its own polls ``/healthz`` and ``/metrics`` every quarter
@@ -66,7 +67,7 @@ async def run_client(url: str, index: int, header: str, motion: np.ndarray, seco
     order_ok = True
     errors: list[dict] = []
     closed: dict | None = None
-    behind = 0.0
+    late = np.zeros(total)  # how far each frame's send was behind the clock
     async with websockets.connect(url, additional_headers=headers, max_size=64 << 20) as ws:
         sid = f"load{index}"
         await ws.send(msgpack.packb({"type": "open", "session": sid, "rig": {"hierarchy": header}, "fps": fps,
@@ -107,7 +108,7 @@ async def run_client(url: str, index: int, header: str, motion: np.ndarray, seco
             if delay > 0:
                 await asyncio.sleep(delay)
             else:
-                behind = max(behind, -delay)
+                late[i] = -delay
             row = motion[i % len(motion)]
             sent_at[i] = time.perf_counter()
             await ws.send(msgpack.packb({"type": "frames", "session": sid, "first_frame": i,
@@ -126,7 +127,8 @@ async def run_client(url: str, index: int, header: str, motion: np.ndarray, seco
     return {
         "client": index, "frames": total, "lost": lost, "duplicated": dup, "in_order": order_ok,
         "errors": [e.get("code") for e in errors], "closed": (closed or {}).get("reason"),
-        "sender_behind_s": behind, "latency_s": lat, "added_s": added, "added_p99_steady_s": added_p99,
+        "sender_behind_s": float(late.max()), "sender_late_p99_s": float(np.percentile(late, 99)),
+        "latency_s": lat, "added_s": added, "added_p99_steady_s": added_p99,
     }
 
 
@@ -143,7 +145,7 @@ def summarize(results: list[dict], fps: float, commit: int, budget: float | None
             "added_p99_s": float(np.percentile(added[ok], 99)) if ok.any() else None,
         })
         r["keeps_real_time"] = bool(r["lost"] == 0 and r["duplicated"] == 0 and r["in_order"]
-                                    and r["sender_behind_s"] <= 1.0 / fps
+                                    and r["sender_late_p99_s"] <= 1.0 / fps
                                     and r["added_p99_steady_s"] <= budget)
         r["_lat"], r["_added"] = lat[ok], added[ok]
         per.append(r)
