@@ -40,7 +40,7 @@ import torch
 
 from handprior_runtime.engine import samplers
 from handprior_runtime.engine.options import SessionOptions
-from handprior_runtime.model.checkpoint import save_checkpoint
+from handprior_runtime.model.checkpoint import load_checkpoint, save_checkpoint
 from handprior_runtime.data.dataset import HandWindowDataset, batch_indices
 from handprior_runtime.model.train_state import check_run_dir, load_train_state, save_train_state
 from handprior_runtime.model.diffusion import CosineSchedule
@@ -94,6 +94,12 @@ class TrainConfig:
     min_lr_ratio: float = _knob(0.05, "the cosine decay ends at this fraction of lr")
     grad_clip: float = _knob(1.0, "gradient norm clip (0: off)")
     ema_decay: float = _knob(0.999, "EMA of the weights, used for validation and the checkpoints (0: off)")
+    history_noise: float = _knob(0.0, "std of Gaussian noise added to every entry of the history's 6D rotations: "
+                                      "a streaming model is fed its own, imperfect history, and one trained on "
+                                      "the captured history only leaned on it (README, 'Where the prior's wrist "
+                                      "error comes from')")
+    init: str | None = _knob(None, "start from this checkpoint's weights (fine-tuning; its model config must be "
+                                   "the run's); the optimiser, the schedule and the EMA start afresh")
     amp: str = _knob("auto", "mixed precision: auto (bf16, or fp16 with loss scaling, on CUDA; off on CPU)",
                      fixed=False, choices=AMP_MODES)
     val_every: int = _knob(500, "validation period in steps (rank 0, test split; also at the end)", fixed=False)
@@ -113,7 +119,7 @@ class TrainConfig:
         for name in ("steps", "batch_size", "val_every", "ckpt_every", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("val_batches", "sample_eval_windows", "weight_decay", "grad_clip"):
+        for name in ("val_batches", "sample_eval_windows", "weight_decay", "grad_clip", "history_noise"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.warmup_steps is not None and self.warmup_steps < 0:
@@ -477,6 +483,16 @@ def _run_config(out_dir: Path, config: TrainConfig | None, resume: bool) -> Trai
     return config
 
 
+def _load_init(model: HandPrior, path: str) -> None:
+    """``model`` takes the weights of the checkpoint at ``path``, whose config must be its own."""
+    loaded = load_checkpoint(path)
+    if loaded.config.to_dict() != model.config.to_dict():
+        theirs, ours = loaded.config.to_dict(), model.config.to_dict()
+        diff = ", ".join(f"{k}: {theirs.get(k)!r} there, {ours.get(k)!r} here" for k in ours if theirs.get(k) != ours[k])
+        raise ValueError(f"{path}: --init needs a checkpoint of the run's model config ({diff})")
+    model.load_state_dict(loaded.model.state_dict())
+
+
 def _check_data_dir(data_dir: Path) -> None:
     if not data_dir.is_dir():
         raise FileNotFoundError(f"{data_dir}: no such data directory (make one with `handprior data build`)")
@@ -512,6 +528,8 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
 
     torch.manual_seed(c.seed)
     model = HandPrior(cfg).to(dev)
+    if c.init is not None and not (resume and has_state):
+        _load_init(model, c.init)
     ema = None
     if c.ema_decay > 0 and is_main:
         ema = copy.deepcopy(model).eval()
@@ -559,6 +577,8 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
             "seed": c.seed,
             "total_steps": c.steps,
             "ema_decay": c.ema_decay,
+            "history_noise": c.history_noise,
+            "init": c.init,
             "parameters": count_parameters(model),
             "train_windows": len(train_ds),
         },
@@ -618,6 +638,8 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
             t = torch.randint(0, schedule.num_steps, (B,), generator=g).to(dev)
             noise = torch.randn(b["hands"].shape, generator=g).to(dev)
             keep, keep_hist, known = sample_condition_masks(cfg, B, g, dev)
+            if c.history_noise > 0:  # drawn after the others, so runs without it keep their trajectory
+                b["history"] = b["history"] + c.history_noise * torch.randn(b["history"].shape, generator=g).to(dev)
             body = hold_future(b["body"], known)
             x_t = schedule.q_sample(b["hands"], t, noise)
             with autocast():

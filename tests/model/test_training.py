@@ -202,3 +202,33 @@ def test_training_refuses_a_folder_that_is_no_data_build(tmp_path):
     with pytest.raises(ValueError, match=r"empty: not a data directory written by `handprior data build` \(no body\.npy"):
         train_prior(tmp_path / "empty", tmp_path / "run", TrainConfig(**FAST), progress=False)
     assert not (tmp_path / "run").exists()
+
+
+def test_init_starts_from_a_checkpoint_and_refuses_another_config(data_dir, tmp_path):
+    first = train_prior(data_dir, tmp_path / "a", TrainConfig(steps=3, batch_size=4, **FAST), progress=False)
+    # A learning rate too small to move anything: the fine-tune's weights are the init's.
+    tuned = train_prior(data_dir, tmp_path / "b", TrainConfig(steps=1, batch_size=4, lr=1e-12, ema_decay=0.0,
+                                                               init=str(first.checkpoint_dir), **FAST), progress=False)
+    a = load_checkpoint(first.checkpoint_dir).model.state_dict()
+    b = load_checkpoint(tuned.checkpoint_dir).model.state_dict()
+    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+    assert load_checkpoint(tuned.checkpoint_dir).meta["training"]["init"] == str(first.checkpoint_dir)
+    fresh = train_prior(data_dir, tmp_path / "c", TrainConfig(steps=1, batch_size=4, lr=1e-12, ema_decay=0.0, **FAST),
+                        progress=False)
+    c = load_checkpoint(fresh.checkpoint_dir).model.state_dict()
+    assert not all(torch.allclose(a[k], c[k], atol=1e-6) for k in a)  # without init: the seed's weights
+    other = replace(TrainConfig(steps=1, batch_size=4, init=str(first.checkpoint_dir), **FAST),
+                    config=CONFIGS["tiny"].replace(num_layers=3))
+    with pytest.raises(ValueError, match="num_layers"):
+        train_prior(data_dir, tmp_path / "d", other, progress=False)
+
+
+def test_history_noise_changes_the_run_and_keeps_it_reproducible(data_dir, tmp_path):
+    base = TrainConfig(steps=3, batch_size=4, **FAST)
+    runs = [train_prior(data_dir, tmp_path / name, cfg, progress=False) for name, cfg in
+            (("plain", base), ("noisy", replace(base, history_noise=0.1)), ("again", replace(base, history_noise=0.1)))]
+    plain, noisy, again = ([r["loss"] for r in _log(tmp_path / n)] for n in ("plain", "noisy", "again"))
+    assert noisy == again and noisy != plain
+    assert all(r.step == 3 for r in runs)
+    with pytest.raises(ValueError, match="history_noise"):
+        TrainConfig(history_noise=-0.1)
