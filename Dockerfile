@@ -9,6 +9,8 @@
 # "Authorization: Bearer KEY"), or HANDPRIOR_ALLOW_PUBLIC=1 to serve without one
 # on a network you trust. Every other setting is a HANDPRIOR_* variable too
 # (docs/protocol.md, "Server settings"), e.g. -e HANDPRIOR_MAX_SESSIONS=32.
+# Many characters on a CPU: -e HANDPRIOR_WORKERS=<cores> (one server process per
+# core behind the port; README, "Use").
 #
 # CUDA variant: build FROM an NVIDIA CUDA runtime image with Python 3.11, e.g.
 #   FROM nvidia/cuda:12.8.0-cudnn-runtime-ubuntu24.04

@@ -7,7 +7,8 @@ Reports generated hand frames per second for one stream and in aggregate for
 1, 4, 16 (and 64) concurrent sessions at commits 45, 15, 5, 2 and 1 (the prior's
 own sampler: 45, 15 and 5), per-window latency p50/p99, the denoiser's FLOPs per
 generated frame and the fraction of this machine's matrix-multiply peak it
-reaches (the peak measured in the same run), for each sampler (the distilled
+reaches (against the peak measured at the start of the run, and against the
+larger of the peaks measured just before and after it), for each sampler (the distilled
 student: one pass per step; the prior's 'ddim': two) and backend (torch; ONNX
 Runtime runs the prior only). Real model, real BVH bodies.
 
@@ -244,12 +245,18 @@ def sampler_cases(engine: Engine, body, hierarchy: str, sampler: str, steps: int
     passes = engine.student.steps if student else 2 * steps  # denoiser passes (rows per window) per window
     flops_call = denoiser_flops(engine.loaded.config, batch=1, guidance_input=student)
     for b in (1, 16, 64, 128):
+        # The peak again just before and after: this VM's peak moved between 100 and
+        # 322 GFLOP/s over a day, sometimes within one run, so the share is taken
+        # against the larger of the two adjacent peaks as well as the run's first.
+        before = matmul_peak_gflops(1.0)
         rate = denoiser_rate(engine, b, student=student)
+        adjacent = max(before, matmul_peak_gflops(1.0))
         rows = b if student else 2 * b
+        gflops = rate * rows * flops_call / 1e9
         r.setdefault("denoiser", []).append({
-            "windows": b, "rows": rows, "calls_per_s": round(rate, 1),
-            "gflops": round(rate * rows * flops_call / 1e9, 2),
-            "fraction_of_peak": round(rate * rows * flops_call / 1e9 / peak, 3),
+            "windows": b, "rows": rows, "calls_per_s": round(rate, 1), "gflops": round(gflops, 2),
+            "fraction_of_peak": round(gflops / peak, 3),
+            "adjacent_peak_gflops": round(adjacent, 1), "fraction_of_adjacent_peak": round(gflops / adjacent, 3),
         })
     r["passes_per_window"] = passes
     r["flops_per_generated_frame"] = {c: int(passes * flops_call / c) for c in COMMITS[sampler]}
@@ -315,7 +322,8 @@ def main(argv=None) -> int:
                       f"{c['window_ms_p50']:>8} {c['window_ms_p99']:>8} {c['mean_batch']:>6}")
             for d in r["denoiser"]:
                 print(f"  denoiser, {d['windows']:>3} windows ({d['rows']:>3} rows)/call: {d['gflops']} GFLOP/s = "
-                      f"{100 * d['fraction_of_peak']:.0f}% of peak")
+                      f"{100 * d['fraction_of_peak']:.0f}% of the run's peak, "
+                      f"{100 * d['fraction_of_adjacent_peak']:.0f}% of the adjacent peak ({d['adjacent_peak_gflops']})")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
         print(f"\nwrote {args.json}")
