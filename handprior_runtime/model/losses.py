@@ -129,18 +129,36 @@ def _as_joints(x: torch.Tensor) -> torch.Tensor:
     return x if x.shape[-1] == 6 else x.reshape(*x.shape[:-1], -1, 6)
 
 
-def rec_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+WRIST_JOINTS = tuple(sk.HAND_JOINTS.index(f"{side}_wrist") for side in sk.SIDES)
+
+
+def joint_weights(wrist_weight: float = 1.0) -> torch.Tensor:
+    """(32, 1) weights of the hand state's rotations in L_rec: the two wrists
+    ``wrist_weight``, every finger joint 1."""
+    w = torch.ones(len(sk.HAND_JOINTS), 1)
+    w[list(WRIST_JOINTS)] = wrist_weight
+    return w
+
+
+def rec_loss(pred: torch.Tensor, target: torch.Tensor, wrist_weight: float = 1.0) -> torch.Tensor:
     """L_rec: L1 on the 6D rotations + L1 on their frame differences.
 
     pred, target: (B, L, 192) or (B, L, 32, 6). Mean over entries and frames
-    (the frame differences cover the L-1 steps within the window).
+    (the frame differences cover the L-1 steps within the window); the wrists'
+    entries count ``wrist_weight`` times (1: the paper's plain mean).
     """
-    err = (pred - target).abs().mean()
+    pred, target = _as_joints(pred), _as_joints(target)
+    w = joint_weights(wrist_weight).to(pred) if wrist_weight != 1.0 else None
+
+    def l1(d: torch.Tensor) -> torch.Tensor:
+        return (d.abs() * w).mean() if w is not None else d.abs().mean()
+
+    err = l1(pred - target)
     if pred.shape[1] < 2:
         return err
     dp = pred[:, 1:] - pred[:, :-1]
     dt = target[:, 1:] - target[:, :-1]
-    return err + (dp - dt).abs().mean()
+    return err + l1(dp - dt)
 
 
 def geo_loss(pred_pos: torch.Tensor, target_pos: torch.Tensor) -> torch.Tensor:
@@ -168,6 +186,7 @@ def prior_loss(
     lambda_geo: float = LAMBDA_GEO,
     lambda_sym: float = LAMBDA_SYM,
     target_pos: torch.Tensor | None = None,
+    wrist_weight: float = 1.0,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The composite loss.
 
@@ -179,7 +198,7 @@ def prior_loss(
     pred = _as_joints(pred.float())
     target = _as_joints(target.float())
     wrist_pos = wrist_pos.float()
-    l_rec = rec_loss(pred, target)
+    l_rec = rec_loss(pred, target, wrist_weight)
     pred_pos = hand_joint_positions(pred, wrist_pos)
     if target_pos is None:
         with torch.no_grad():

@@ -98,6 +98,8 @@ class TrainConfig:
                                       "a streaming model is fed its own, imperfect history, and one trained on "
                                       "the captured history only leaned on it (README, 'Where the prior's wrist "
                                       "error comes from')")
+    wrist_weight: float = _knob(1.0, "weight of the wrists' rotations in L_rec against each finger joint's (1: "
+                                      "the paper's plain mean; the wrists are 2 of the 32 rotations)")
     init: str | None = _knob(None, "start from this checkpoint's weights (fine-tuning; its model config must be "
                                    "the run's); the optimiser, the schedule and the EMA start afresh")
     amp: str = _knob("auto", "mixed precision: auto (bf16, or fp16 with loss scaling, on CUDA; off on CPU)",
@@ -119,7 +121,7 @@ class TrainConfig:
         for name in ("steps", "batch_size", "val_every", "ckpt_every", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("val_batches", "sample_eval_windows", "weight_decay", "grad_clip", "history_noise"):
+        for name in ("val_batches", "sample_eval_windows", "weight_decay", "grad_clip", "history_noise", "wrist_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.warmup_steps is not None and self.warmup_steps < 0:
@@ -578,6 +580,7 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
             "total_steps": c.steps,
             "ema_decay": c.ema_decay,
             "history_noise": c.history_noise,
+            "wrist_weight": c.wrist_weight,
             "init": c.init,
             "parameters": count_parameters(model),
             "train_windows": len(train_ds),
@@ -644,7 +647,7 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
             x_t = schedule.q_sample(b["hands"], t, noise)
             with autocast():
                 x0_hat = train_model(x_t, t, body, b["history"], keep, keep_hist)
-            loss, terms = prior_loss(x0_hat.float(), b["hands"], b["wrist"])
+            loss, terms = prior_loss(x0_hat.float(), b["hands"], b["wrist"], wrist_weight=c.wrist_weight)
             opt.zero_grad(set_to_none=True)
             if scaler is not None and scaler.is_enabled():
                 scaler.scale(loss).backward()

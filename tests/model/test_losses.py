@@ -85,6 +85,20 @@ def test_each_term_zero_on_ground_truth_positive_otherwise():
     assert rec_loss(off, target).item() == pytest.approx(0.1, abs=1e-6)
 
 
+def test_wrist_weight_scales_the_wrists_error_alone():
+    from handprior_runtime.core import skeleton as sk
+    from handprior_runtime.model.losses import WRIST_JOINTS
+
+    target, _ = _pred_target()
+    finger = sk.HAND_JOINTS.index("left_index1")
+    for joint, factor in ((WRIST_JOINTS[0], 5.0), (WRIST_JOINTS[1], 5.0), (finger, 1.0)):
+        off = target.clone()
+        off[..., joint, :] += 0.1 * torch.arange(6.0)  # one joint off, by the same amount in every frame
+        plain, weighted = rec_loss(off, target).item(), rec_loss(off, target, wrist_weight=5.0).item()
+        assert plain > 0 and weighted == pytest.approx(factor * plain, rel=1e-6)
+    assert rec_loss(target, target, wrist_weight=5.0).item() == 0
+
+
 def test_geometric_scale_and_dual_pairs():
     target, wrist = _pred_target()
     pos = hand_joint_positions(target, wrist)
