@@ -21,7 +21,8 @@ handed round, they get 8 and 8. Meanwhile it watches the workers:
 - SIGINT / SIGTERM reach the supervisor alone (the workers run in sessions of
   their own, so a terminal's Ctrl+C is not seen twice, which would make uvicorn
   skip the drain); it stops accepting, asks each worker once to drain and stop,
-  and waits for them.
+  and waits for them. A worker whose supervisor is gone (even killed) drains and
+  stops by itself.
 
 Limits are shared: each worker takes ``ceil(limit / workers)`` of the session and
 completion limits, and ``threads`` defaults to the cores divided among workers.
@@ -226,18 +227,23 @@ def _wait_all(workers: list[_Worker], timeout: float) -> None:
 
 
 def receive_connections(channel: socket.socket, loop: asyncio.AbstractEventLoop,
-                        serve_one: Callable[[socket.socket], Any]) -> threading.Thread:
+                        serve_one: Callable[[socket.socket], Any], orphaned: Callable[[], None]) -> threading.Thread:
     """A thread taking the connections the supervisor hands over on ``channel``
-    and passing each to ``serve_one`` on ``loop``; it ends when the channel closes."""
+    and passing each to ``serve_one`` on ``loop``. When the channel closes (the
+    supervisor is gone, even killed) it calls ``orphaned()`` on ``loop`` and ends."""
 
     def run() -> None:
         while True:
             try:
                 msg, fds, _, _ = socket.recv_fds(channel, 16, 8)
             except OSError:
-                return
+                msg, fds = b"", []
             if not msg and not fds:
-                return  # the supervisor is gone
+                try:
+                    loop.call_soon_threadsafe(orphaned)
+                except RuntimeError:  # the loop has closed already
+                    pass
+                return
             for fd in fds:
                 conn = socket.socket(fileno=fd)
                 conn.setblocking(False)
@@ -276,7 +282,10 @@ def worker_main() -> int:
 
             loop.create_task(loop.connect_accepted_socket(protocol, sock=conn))
 
-        receive_connections(channel, loop, serve_one)
+        def orphaned() -> None:  # nobody hands out connections any more: drain the sessions and stop
+            server.should_exit = True
+
+        receive_connections(channel, loop, serve_one, orphaned)
         os.write(ready, b"1")
         os.close(ready)
 

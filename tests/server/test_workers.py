@@ -191,6 +191,21 @@ def test_shutdown_drains_the_sessions_of_every_worker(model_dir, tmp_path_factor
     assert "Traceback" not in srv.log_text(), srv.log_text()
 
 
+def test_workers_stop_when_their_supervisor_is_killed(model_dir, tmp_path_factory):
+    srv = start_server(tmp_path_factory.mktemp("orphans"), model_dir, args=["--workers", "2"])
+    workers = _children(srv.proc.pid)
+    assert len(workers) == 2
+    srv.proc.kill()
+    srv.proc.wait(10)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and any(Path(f"/proc/{pid}").exists() for pid in workers):
+        time.sleep(0.2)
+    alive = [pid for pid in workers if Path(f"/proc/{pid}").exists()]
+    for pid in alive:
+        os.kill(pid, signal.SIGKILL)
+    assert not alive, "workers outlived their supervisor"
+
+
 def test_a_worker_that_cannot_start_fails_the_start_in_one_line_each(tmp_path):
     env = dict(os.environ, HANDPRIOR_DEVICE="cpu", PYTHONWARNINGS="ignore")
     res = subprocess.run(serve_command() + ["--port", "0", "--workers", "2", "--model", str(tmp_path / "missing")],
