@@ -71,7 +71,8 @@ def run_serve(args: argparse.Namespace) -> int:
 
 def serve(settings) -> None:
     """Bind the port, then serve on it until SIGINT/SIGTERM: in this process, or
-    in ``settings.workers`` processes sharing the socket (server/workers.py)."""
+    with ``settings.workers`` worker processes that this one hands the
+    connections to (server/workers.py)."""
     # Bound first (not yet listening): a bad host or a port in use fails at once, not after the model loads.
     sock = _listen(settings.host, settings.port)
     try:
