@@ -3,9 +3,10 @@
     python benchmarks/ws_load.py --clients 16 --commit 5 --seconds 20 --json out.json [--url ws://HOST:PORT/v1/stream]
 
 Without ``--url`` it starts its own ``handprior serve`` on a free loopback port
-(``--model``, ``--device`` passed through). Every client sends one body frame per
-message on a 30 FPS clock (never waiting for replies), with ``commit`` 15, and
-records for every frame:
+(``--model``, ``--device``, ``--workers`` passed through). The same clients first
+stream ``--warmup`` seconds (3) that are not measured. Every client sends one body
+frame per message on a 30 FPS clock (never waiting for replies), with ``commit``
+15, and records for every frame:
 
 * latency: from sending the body frame to receiving its hand frame;
 * added latency: from sending the *last* body frame of the frame's window (the
@@ -273,14 +274,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--api-key", default=os.environ.get("HANDPRIOR_API_KEY"))
     p.add_argument("--realtime-budget", type=float, default=None, help="added-latency p99 limit (s)")
     p.add_argument("--json", type=Path, default=None, help="write the full report here")
+    p.add_argument("--warmup", type=float, default=3.0,
+                   help="seconds the same clients stream first, not measured (a fresh server's first windows "
+                        "pay torch's first calls)")
     args = p.parse_args(argv)
     proc = None
     url = args.url
     if url is None:
         proc, url = start_server(args.model, args.device, max(64, args.clients), args.workers)
     try:
+        if args.warmup > 0:
+            asyncio.run(run_load(url, args.clients, args.warmup, args.fps, args.commit, args.steps,
+                                 args.clip, args.api_key, args.realtime_budget, args.sampler))
         report = asyncio.run(run_load(url, args.clients, args.seconds, args.fps, args.commit, args.steps,
                                       args.clip, args.api_key, args.realtime_budget, args.sampler))
+        report["warmup_s"] = args.warmup
     finally:
         if proc is not None:
             proc.send_signal(signal.SIGINT)
