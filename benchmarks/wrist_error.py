@@ -1,6 +1,7 @@
 """Where a prior's wrist error comes from, on the test split of a data build.
 
     python benchmarks/wrist_error.py --data DATA [--model DIR] [--sampler auto|ddim] [--clips 20] [--seeds 4]
+                                     [--captured-history]
 
 The wrist error is the angle of the wrist relative to its forearm (the
 evaluation's Root Error). Two parts:
@@ -11,7 +12,10 @@ evaluation's Root Error). Two parts:
 * whole test clips streamed through the engine (the model's own history, its
   default sampler), several seeds per body: one sample, the mean of the seeds'
   samples per frame, how far the samples spread around that mean, and how far
-  the captured wrist moves around its own clip mean.
+  the captured wrist moves around its own clip mean;
+* the same clips streamed with the captured history put in before every window
+  (``--captured-history``), which tells the model's rollout apart from the
+  engine's handling of the history.
 
 Both next to a constant wrist: straight (identity) and the training windows'
 mean. A model whose wrists are no nearer the capture than the training mean
@@ -31,7 +35,9 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from handprior_runtime.core.constants import HISTORY_FRAMES  # noqa: E402
 from handprior_runtime.data.dataset import HandWindowDataset  # noqa: E402
+from handprior_runtime.engine import session as session_module  # noqa: E402
 from handprior_runtime.engine import samplers  # noqa: E402
 from handprior_runtime.engine.options import SessionOptions  # noqa: E402
 from handprior_runtime.eval.baselines import chordal_mean, load_clips  # noqa: E402
@@ -103,6 +109,37 @@ def rollouts(loaded, data: str, clips: int, seeds: int, threads: int | None, sam
     return {k: float(np.mean(v)) for k, v in rows.items()} | {"clips": len(test), "seeds": seeds}
 
 
+def captured_history_rollouts(loaded, data: str, clips: int, threads: int | None, sampler: str) -> float:
+    """Wrist error of one seed's rollouts whose every window gets the captured
+    history of its P frames in place of the hands the session emitted."""
+    settings = EvalSettings(threads=threads, sampler=sampler)
+    test = select_clips(load_clips(data, "test"), clips, 300)
+    engine = make_engine(loaded, settings)
+    captured: dict[str, np.ndarray] = {}
+    order = iter(test)
+    real_open, real_submit = engine.open_session, session_module.StreamSession._maybe_submit
+
+    def open_session(*args, **kwargs):  # generate() opens the clips' sessions in order
+        s = real_open(*args, **kwargs)
+        captured[s.id] = next(order).hands
+        return s
+
+    def submit(self) -> None:  # a diagnostic's hook into the session: its history, then the window as usual
+        hands, done = captured.get(self.id), self.timeline.done
+        if hands is not None and done >= HISTORY_FRAMES:
+            self._history = hands[done - HISTORY_FRAMES : done].astype(np.float32)
+        real_submit(self)
+
+    engine.open_session = open_session
+    session_module.StreamSession._maybe_submit = submit
+    try:
+        preds, _ = generate(engine, test, [0], settings.session_options())
+    finally:
+        session_module.StreamSession._maybe_submit = real_submit
+    return float(np.mean([geodesic_deg(wrist_local(preds[0][i], c.body), wrist_local(c.hands, c.body)).mean()
+                          for i, c in enumerate(test)]))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", required=True, help="a `handprior data build` directory")
@@ -113,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--sampler", default="auto", help="the clips' sampler (auto: the student where it fits)")
+    ap.add_argument("--captured-history", action="store_true",
+                    help="also stream the clips with the captured history before every window (one seed)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     loaded = load_checkpoint(args.model)
@@ -124,6 +163,9 @@ def main(argv: list[str] | None = None) -> int:
     for k, v in roll.items():
         if k not in ("clips", "seeds"):
             print(f"  clips,   {k:<40} {v:6.2f}")
+    if args.captured_history:
+        v = captured_history_rollouts(loaded, args.data, args.clips, args.threads, args.sampler)
+        print(f"  clips,   {'captured history before every window':<40} {v:6.2f}")
     print(f"({args.windows} test windows; {roll['clips']} test clips x {roll['seeds']} seeds, sampler {args.sampler}; "
           f"{time.perf_counter() - t0:.0f} s)")
     return 0
