@@ -26,6 +26,7 @@ from handprior_runtime.core.kinematics import Motion
 from handprior_runtime.core.skeleton import (
     BODY_JOINTS,
     HAND_JOINTS,
+    HAND_WRISTS,
     NUM_BODY_JOINTS,
     TEMPLATE,
     mirror_permutation,
@@ -34,7 +35,7 @@ from handprior_runtime.core.skeleton import (
 
 _BODY_IDX = np.array(TEMPLATE.indices(BODY_JOINTS))
 _HAND_IDX = np.array(TEMPLATE.indices(HAND_JOINTS))
-_WRISTS = np.array([HAND_JOINTS.index("left_wrist"), HAND_JOINTS.index("right_wrist")])
+_WRISTS = np.array(HAND_WRISTS)
 _WRIST_PARENTS = np.array(TEMPLATE.indices(["left_elbow", "right_elbow"]))
 _WRIST_BODY = np.array([BODY_JOINTS.index("left_wrist"), BODY_JOINTS.index("right_wrist")])
 PELVIS = 0

@@ -182,6 +182,7 @@ def hand_tip_joints(side: str) -> tuple[str, ...]:
 
 HAND_JOINTS: tuple[str, ...] = hand_rot_joints("left") + hand_rot_joints("right")  # (32,)
 HAND_JOINT_INDICES: np.ndarray = np.array(TEMPLATE.indices(HAND_JOINTS))
+HAND_WRISTS: tuple[int, int] = tuple(HAND_JOINTS.index(f"{side}_wrist") for side in SIDES)  # (0, 16) in HAND_JOINTS
 FINGER_JOINTS: tuple[str, ...] = tuple(n for n in HAND_JOINTS if not n.endswith("_wrist"))
 
 # KCCA chain levels, root to wrist (see module docstring).

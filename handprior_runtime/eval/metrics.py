@@ -42,13 +42,13 @@ import torch
 from handprior_runtime.data import anatomy as hand_anatomy
 from handprior_runtime.core import rotations as rot
 from handprior_runtime.model.losses import hand_joint_positions
-from handprior_runtime.core.skeleton import BODY_JOINTS, HAND_JOINTS, SIDES, TEMPLATE
+from handprior_runtime.core.skeleton import BODY_JOINTS, HAND_JOINTS, HAND_WRISTS, SIDES, TEMPLATE
 
 # Indices into the 21 joints per hand of losses.hand_joint_positions: the wrist
 # and the 5 fingertips (the end effectors of the paper's MPJPE).
 END_EFFECTORS = (0, 16, 17, 18, 19, 20)
 FINGERTIPS = (16, 17, 18, 19, 20)
-WRIST_STATE = (HAND_JOINTS.index("left_wrist"), HAND_JOINTS.index("right_wrist"))  # (0, 16)
+WRIST_STATE = HAND_WRISTS  # (0, 16)
 _BODY_PARENTS = tuple(TEMPLATE.parents[: len(BODY_JOINTS)])
 _ELBOWS = (BODY_JOINTS.index("left_elbow"), BODY_JOINTS.index("right_elbow"))
 _WRIST_BODY = (BODY_JOINTS.index("left_wrist"), BODY_JOINTS.index("right_wrist"))

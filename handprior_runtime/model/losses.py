@@ -129,14 +129,11 @@ def _as_joints(x: torch.Tensor) -> torch.Tensor:
     return x if x.shape[-1] == 6 else x.reshape(*x.shape[:-1], -1, 6)
 
 
-WRIST_JOINTS = tuple(sk.HAND_JOINTS.index(f"{side}_wrist") for side in sk.SIDES)
-
-
 def joint_weights(wrist_weight: float = 1.0) -> torch.Tensor:
     """(32, 1) weights of the hand state's rotations in L_rec: the two wrists
     ``wrist_weight``, every finger joint 1."""
     w = torch.ones(len(sk.HAND_JOINTS), 1)
-    w[list(WRIST_JOINTS)] = wrist_weight
+    w[list(sk.HAND_WRISTS)] = wrist_weight
     return w
 
 

@@ -302,7 +302,6 @@ CONDITION_BATCH_AXIS = {"hand_cond": 0, "history_tokens": 0, "cross_k": 1, "cros
 
 _BODY_PARENTS = tuple(sk.TEMPLATE.parents[: sk.NUM_BODY_JOINTS])
 _FOREARMS = (sk.BODY_JOINTS.index("left_elbow"), sk.BODY_JOINTS.index("right_elbow"))
-_HAND_WRISTS = (sk.HAND_JOINTS.index("left_wrist"), sk.HAND_JOINTS.index("right_wrist"))
 
 
 def body_rotation_matrices(body: torch.Tensor) -> torch.Tensor:
@@ -328,8 +327,8 @@ def rotate_wrists(hands: torch.Tensor, basis: torch.Tensor, inverse: bool = Fals
     B, T = hands.shape[:2]
     x = hands.reshape(B, T, -1, 2, 3)  # (B, T, 32 joints, 2 columns, 3)
     R = basis.transpose(-1, -2) if inverse else basis
-    left, right = (torch.einsum("btij,btcj->btci", R[:, :, s], x[:, :, w]) for s, w in enumerate(_HAND_WRISTS))
-    w0, w1 = _HAND_WRISTS
+    left, right = (torch.einsum("btij,btcj->btci", R[:, :, s], x[:, :, w]) for s, w in enumerate(sk.HAND_WRISTS))
+    w0, w1 = sk.HAND_WRISTS
     parts = [x[:, :, :w0], left[:, :, None], x[:, :, w0 + 1 : w1], right[:, :, None], x[:, :, w1 + 1 :]]
     return torch.cat(parts, dim=2).reshape(hands.shape)
 

@@ -488,8 +488,8 @@ def _run_config(out_dir: Path, config: TrainConfig | None, resume: bool) -> Trai
 def _load_init(model: HandPrior, path: str) -> None:
     """``model`` takes the weights of the checkpoint at ``path``, whose config must be its own."""
     loaded = load_checkpoint(path)
-    if loaded.config.to_dict() != model.config.to_dict():
-        theirs, ours = loaded.config.to_dict(), model.config.to_dict()
+    theirs, ours = loaded.config.to_dict(), model.config.to_dict()
+    if theirs != ours:
         diff = ", ".join(f"{k}: {theirs.get(k)!r} there, {ours.get(k)!r} here" for k in ours if theirs.get(k) != ours[k])
         raise ValueError(f"{path}: --init needs a checkpoint of the run's model config ({diff})")
     model.load_state_dict(loaded.model.state_dict())

@@ -87,11 +87,9 @@ def test_each_term_zero_on_ground_truth_positive_otherwise():
 
 def test_wrist_weight_scales_the_wrists_error_alone():
     from handprior_runtime.core import skeleton as sk
-    from handprior_runtime.model.losses import WRIST_JOINTS
-
     target, _ = _pred_target()
     finger = sk.HAND_JOINTS.index("left_index1")
-    for joint, factor in ((WRIST_JOINTS[0], 5.0), (WRIST_JOINTS[1], 5.0), (finger, 1.0)):
+    for joint, factor in ((sk.HAND_WRISTS[0], 5.0), (sk.HAND_WRISTS[1], 5.0), (finger, 1.0)):
         off = target.clone()
         off[..., joint, :] += 0.1 * torch.arange(6.0)  # one joint off, by the same amount in every frame
         plain, weighted = rec_loss(off, target).item(), rec_loss(off, target, wrist_weight=5.0).item()
