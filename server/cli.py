@@ -97,8 +97,7 @@ def serve_on(settings, sock: socket.socket | None, on_started: Callable[[Any], N
     from .transport import AbortableWebSocketProtocol, http_protocol
 
     engine = build_engine(settings)  # a missing or broken model: CheckpointError, before anything listens
-    logging.basicConfig(level=settings.log_level.upper() if settings.log_level != "trace" else "DEBUG",
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging(settings)
     app = create_app(settings, engine_factory=lambda _settings: engine)
     config = uvicorn.Config(
         app, host=settings.host, port=settings.port, log_level=settings.log_level, lifespan="on",
@@ -119,6 +118,12 @@ def serve_on(settings, sock: socket.socket | None, on_started: Callable[[Any], N
     except KeyboardInterrupt:
         # uvicorn re-raises the SIGINT it handled once it has shut down cleanly.
         pass
+
+
+def configure_logging(settings) -> None:
+    """The process's log level and format from ``settings.log_level`` (uvicorn's 'trace' is DEBUG here)."""
+    logging.basicConfig(level=settings.log_level.upper() if settings.log_level != "trace" else "DEBUG",
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
 
 def _listen(host: str, port: int) -> socket.socket:

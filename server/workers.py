@@ -133,10 +133,11 @@ def supervise(settings, sock: socket.socket) -> None:
     SIGINT/SIGTERM. Raises WorkerStartError when a worker fails to start."""
     from prometheus_client import multiprocess
 
+    from .cli import configure_logging
+
     if not hasattr(socket, "send_fds"):
         raise ValueError("--workers above 1 needs a POSIX system (connections are handed over as file descriptors)")
-    logging.basicConfig(level=settings.log_level.upper() if settings.log_level != "trace" else "DEBUG",
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging(settings)
     metrics_dir = tempfile.mkdtemp(prefix="handprior-metrics-")
     settings_json = _settings_json(worker_settings(settings))
     stopping = threading.Event()
