@@ -89,11 +89,36 @@ class HandWindowDataset(torch.utils.data.Dataset):
     def get_batch(self, indices) -> dict[str, torch.Tensor]:
         """A batch of windows (indices into this split) as stacked tensors:
         body (B, L, 22, 12), body_raw_wrist (B, L, 2, 3), history (B, P, 32, 6), hands (B, L, 32, 6)."""
-        idx = np.asarray(indices, dtype=np.int64)
-        frames = self.starts[idx][:, None] + self._offsets  # (B, P+L)
+        return self.batch_at(self.starts[np.asarray(indices, dtype=np.int64)])
+
+    def earlier_starts(self, indices, frames_back) -> np.ndarray:
+        """(B,) start frames ``frames_back`` earlier than the windows ``indices``,
+        or -1 where that would leave the window's clip (the window a stream
+        committed its history from, :func:`model.training.own_history`)."""
+        starts = self.starts[np.asarray(indices, dtype=np.int64)]
+        earlier = starts - np.asarray(frames_back, dtype=np.int64)
+        ok = earlier >= self._clip_first[starts]
+        return np.where(ok, earlier, -1)
+
+    @functools.cached_property
+    def _clip_first(self) -> np.ndarray:
+        """(N,) the first frame of each frame's clip (clips.json; a directory
+        without one, as :func:`make_synthetic_dataset` writes, is one clip)."""
+        first = np.zeros(self.body.shape[0], dtype=np.int64)
+        path = self.data_dir / "clips.json"
+        if path.exists():
+            for c in json.loads(path.read_text()):
+                first[c["start"] : c["start"] + c["length"]] = c["start"]
+        return first
+
+    def batch_at(self, starts) -> dict[str, torch.Tensor]:
+        """:meth:`get_batch` for windows given by their start frames."""
+        starts = np.asarray(starts, dtype=np.int64)
+        frames = starts[:, None] + self._offsets  # (B, P+L)
         win = frames[:, self.P :]
-        body = np.asarray(self.body[win.reshape(-1)], dtype=np.float32).reshape(len(idx), self.L, *self.body.shape[1:])
-        hands = np.asarray(self.hands[frames.reshape(-1)], dtype=np.float32).reshape(len(idx), self.P + self.L, *self.hands.shape[1:])
+        n = len(starts)
+        body = np.asarray(self.body[win.reshape(-1)], dtype=np.float32).reshape(n, self.L, *self.body.shape[1:])
+        hands = np.asarray(self.hands[frames.reshape(-1)], dtype=np.float32).reshape(n, self.P + self.L, *self.hands.shape[1:])
         wrist = body[:, :, WRIST_INDICES, 0:3].copy()
         body[..., NORMALISED_FEATURES] = (body[..., NORMALISED_FEATURES] - self._mean) * self._inv_std
         return {

@@ -98,6 +98,12 @@ class TrainConfig:
                                       "a streaming model is fed its own, imperfect history, and one trained on "
                                       "the captured history only leaned on it (README, 'Where the prior's wrist "
                                       "error comes from')")
+    own_history: float = _knob(0.0, "fraction of windows whose history is the model's own: the frames a "
+                                    "stream would have committed from the window P to L frames earlier, "
+                                    "predicted by the model in training (one pass from noise, no gradient) "
+                                    "from that window's body and captured history; on its own history a "
+                                    "model trained on the captured one drifts (README, 'Where the prior's "
+                                    "wrist error comes from')")
     wrist_weight: float = _knob(1.0, "weight of the wrists' rotations in L_rec against each finger joint's (1: "
                                       "the paper's plain mean; the wrists are 2 of the 32 rotations)")
     init: str | None = _knob(None, "start from this checkpoint's weights (fine-tuning; its model config must be "
@@ -124,6 +130,8 @@ class TrainConfig:
         for name in ("val_batches", "sample_eval_windows", "weight_decay", "grad_clip", "history_noise", "wrist_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 <= self.own_history <= 1:
+            raise ValueError(f"own_history must be in [0, 1], got {self.own_history}")
         if self.warmup_steps is not None and self.warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
         if self.threads is not None and self.threads < 1:
@@ -254,15 +262,48 @@ def _param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
 
 
-def window_batch(ds: HandWindowDataset, idx: np.ndarray, device: torch.device) -> dict[str, torch.Tensor]:
-    b = ds.get_batch(idx)
-    B = len(idx)
+def window_batch(ds: HandWindowDataset, idx: np.ndarray | None, device: torch.device, *,
+                 starts: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+    """The windows ``idx`` of ``ds`` (or those starting at the frames ``starts``) on ``device``."""
+    b = ds.get_batch(idx) if starts is None else ds.batch_at(starts)
+    B = b["body"].shape[0]
     return {
         "body": b["body"].to(device, non_blocking=True),
         "wrist": b["body_raw_wrist"].to(device, non_blocking=True),
         "history": b["history"].reshape(B, ds.P, -1).to(device, non_blocking=True),
         "hands": b["hands"].reshape(B, ds.L, -1).to(device, non_blocking=True),
     }
+
+
+def own_history(model: HandPrior, ds: HandWindowDataset, idx: np.ndarray, history: torch.Tensor, fraction: float,
+                g: torch.Generator, device: torch.device) -> torch.Tensor:
+    """``history`` (B, P, D) with a ``fraction`` of its windows' history replaced
+    by what a stream would have fed the model: the frames [c - P, c) of its own
+    prediction for the window c frames earlier (c uniform in [P, L], the commits
+    whose history comes from one window), made from that window's body and
+    captured history in one pass from noise (its conditional mean). Windows
+    whose earlier window would leave their clip keep the captured history."""
+    B, P, L = len(idx), ds.P, ds.L
+    pick = torch.rand(B, generator=g) < fraction
+    back = torch.randint(P, L + 1, (B,), generator=g)
+    noise = torch.randn(B, L, history.shape[-1], generator=g)
+    earlier = ds.earlier_starts(idx, back.numpy())
+    rows = np.flatnonzero(pick.numpy() & (earlier >= 0))
+    if rows.size == 0:
+        return history
+    prev = window_batch(ds, None, device, starts=earlier[rows])
+    n = rows.size
+    ones = torch.ones(n, dtype=torch.bool, device=device)
+    t = torch.full((n,), model.config.diffusion_steps - 1, dtype=torch.long, device=device)
+    was_training = model.training
+    model.eval()
+    with torch.no_grad():
+        x0 = model(noise[rows].to(device), t, prev["body"], prev["history"], ones, ones)
+    model.train(was_training)
+    frames = (back[rows, None] - P + torch.arange(P)).to(device)  # (n, P) rows of the earlier window
+    out = history.clone()
+    out[torch.as_tensor(rows, device=device)] = torch.gather(x0, 1, frames[..., None].expand(-1, -1, x0.shape[-1]))
+    return out
 
 
 # ---- resume state (safetensors for tensors, JSON for scalars; no pickle)
@@ -581,6 +622,7 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
             "ema_decay": c.ema_decay,
             "history_noise": c.history_noise,
             "wrist_weight": c.wrist_weight,
+            "own_history": c.own_history,
             "init": c.init,
             "parameters": count_parameters(model),
             "train_windows": len(train_ds),
@@ -643,6 +685,8 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
             keep, keep_hist, known = sample_condition_masks(cfg, B, g, dev)
             if c.history_noise > 0:  # drawn after the others, so runs without it keep their trajectory
                 b["history"] = b["history"] + c.history_noise * torch.randn(b["history"].shape, generator=g).to(dev)
+            if c.own_history > 0:  # drawn after the others too
+                b["history"] = own_history(model, train_ds, idx, b["history"], c.own_history, g, dev)
             body = hold_future(b["body"], known)
             x_t = schedule.q_sample(b["hands"], t, noise)
             with autocast():

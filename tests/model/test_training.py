@@ -232,3 +232,66 @@ def test_history_noise_changes_the_run_and_keeps_it_reproducible(data_dir, tmp_p
     assert all(r.step == 3 for r in runs)
     with pytest.raises(ValueError, match="history_noise"):
         TrainConfig(history_noise=-0.1)
+
+
+def test_earlier_starts_stay_inside_the_clip(data_dir, tmp_path):
+    ds = HandWindowDataset(data_dir, "train")  # no clips.json: one clip
+    idx = np.arange(len(ds))
+    earlier = ds.earlier_starts(idx, np.full(len(ds), 12))
+    want = np.where(ds.starts >= 12, ds.starts - 12, -1)
+    np.testing.assert_array_equal(earlier, want)
+    assert (earlier == -1).any() and (earlier >= 0).any()
+    # With clips.json, a window near the start of the second clip cannot reach into the first.
+    built = tmp_path / "two"
+    built.mkdir()
+    for f in data_dir.iterdir():
+        (built / f.name).symlink_to(f)
+    n = np.load(data_dir / "body.npy").shape[0]
+    (built / "clips.json").write_text(json.dumps([{"start": 0, "length": 100}, {"start": 100, "length": n - 100}]))
+    two = HandWindowDataset(built, "train")
+    i = int(np.flatnonzero(two.starts == 105)[0])
+    assert two.earlier_starts([i], [5])[0] == 100 and two.earlier_starts([i], [6])[0] == -1
+
+
+def test_own_history_is_the_models_prediction_for_the_earlier_window(data_dir):
+    from handprior_runtime.model.network import HandPrior
+    from handprior_runtime.model.training import own_history, window_batch
+
+    torch.manual_seed(0)
+    model = HandPrior(CONFIGS["tiny"]).train()
+    ds = HandWindowDataset(data_dir, "train")
+    idx = np.arange(len(ds) - 6, len(ds))  # late windows: their earlier windows are in the clip
+    b = window_batch(ds, idx, torch.device("cpu"))
+    assert torch.equal(own_history(model, ds, idx, b["history"], 0.0, torch.Generator().manual_seed(1), "cpu"), b["history"])
+    out = own_history(model, ds, idx, b["history"], 1.0, torch.Generator().manual_seed(1), "cpu")
+    assert model.training  # put back in training mode
+    # The same draws, in the order own_history makes them.
+    g = torch.Generator().manual_seed(1)
+    torch.rand(len(idx), generator=g)
+    back = torch.randint(ds.P, ds.L + 1, (len(idx),), generator=g)
+    noise = torch.randn(len(idx), ds.L, b["history"].shape[-1], generator=g)
+    for r in range(len(idx)):
+        c = int(back[r])
+        prev = window_batch(ds, None, torch.device("cpu"), starts=ds.starts[idx[r : r + 1]] - c)
+        with torch.no_grad():
+            model.eval()
+            t = torch.full((1,), model.config.diffusion_steps - 1)
+            x0 = model(noise[r : r + 1], t, prev["body"], prev["history"], torch.ones(1, dtype=torch.bool),
+                       torch.ones(1, dtype=torch.bool))
+            model.train()
+        torch.testing.assert_close(out[r], x0[0, c - ds.P : c], rtol=1e-4, atol=1e-5)
+    # A window at its clip's first frame has no earlier window: its captured history stays.
+    first = np.array([0])
+    b0 = window_batch(ds, first, torch.device("cpu"))
+    assert torch.equal(own_history(model, ds, first, b0["history"], 1.0, torch.Generator().manual_seed(1), "cpu"),
+                       b0["history"])
+
+
+def test_own_history_changes_the_run_and_keeps_it_reproducible(data_dir, tmp_path):
+    base = TrainConfig(steps=3, batch_size=4, **FAST)
+    for name, cfg in (("plain", base), ("own", replace(base, own_history=1.0)), ("again", replace(base, own_history=1.0))):
+        train_prior(data_dir, tmp_path / name, cfg, progress=False)
+    plain, own, again = ([r["loss"] for r in _log(tmp_path / n)] for n in ("plain", "own", "again"))
+    assert own == again and own != plain
+    with pytest.raises(ValueError, match="own_history"):
+        TrainConfig(own_history=1.5)
