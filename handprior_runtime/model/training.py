@@ -262,10 +262,12 @@ def _param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
 
 
-def window_batch(ds: HandWindowDataset, idx: np.ndarray | None, device: torch.device, *,
-                 starts: np.ndarray | None = None) -> dict[str, torch.Tensor]:
-    """The windows ``idx`` of ``ds`` (or those starting at the frames ``starts``) on ``device``."""
-    b = ds.get_batch(idx) if starts is None else ds.batch_at(starts)
+def window_batch(ds: HandWindowDataset, idx: np.ndarray, device: torch.device) -> dict[str, torch.Tensor]:
+    """The windows ``idx`` of ``ds`` on ``device``, hands flattened per frame."""
+    return _on_device(ds.get_batch(idx), ds, device)
+
+
+def _on_device(b: dict[str, torch.Tensor], ds: HandWindowDataset, device: torch.device) -> dict[str, torch.Tensor]:
     B = b["body"].shape[0]
     return {
         "body": b["body"].to(device, non_blocking=True),
@@ -291,7 +293,7 @@ def own_history(model: HandPrior, ds: HandWindowDataset, idx: np.ndarray, histor
     rows = np.flatnonzero(pick.numpy() & (earlier >= 0))
     if rows.size == 0:
         return history
-    prev = window_batch(ds, None, device, starts=earlier[rows])
+    prev = _on_device(ds.batch_at(earlier[rows]), ds, device)
     n = rows.size
     ones = torch.ones(n, dtype=torch.bool, device=device)
     t = torch.full((n,), model.config.diffusion_steps - 1, dtype=torch.long, device=device)

@@ -272,7 +272,8 @@ def test_own_history_is_the_models_prediction_for_the_earlier_window(data_dir):
     noise = torch.randn(len(idx), ds.L, b["history"].shape[-1], generator=g)
     for r in range(len(idx)):
         c = int(back[r])
-        prev = window_batch(ds, None, torch.device("cpu"), starts=ds.starts[idx[r : r + 1]] - c)
+        prev = ds.batch_at(ds.starts[idx[r : r + 1]] - c)
+        prev = {"body": prev["body"], "history": prev["history"].reshape(1, ds.P, -1)}
         with torch.no_grad():
             model.eval()
             t = torch.full((1,), model.config.diffusion_steps - 1)
