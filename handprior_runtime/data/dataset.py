@@ -7,6 +7,7 @@ Layout of a data directory::
     windows_train.npy  (W,) int64           start frame of each window of P + L frames
     windows_test.npy   (W',) int64
     stats.json         {"body_mean": (22, 12), "body_std": (22, 12), ...}
+    clips.json         each clip's first frame and length (and its labels), in frame order
 
 Window starting at ``s``: frames s .. s+P-1 are the hand history, s+P .. s+P+L-1
 the window. Arrays are memory-mapped; :meth:`HandWindowDataset.get_batch` reads
