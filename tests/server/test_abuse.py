@@ -337,8 +337,10 @@ def test_many_slow_readers_are_bounded_by_the_total(model_dir, tmp_path, hierarc
 
 
 def test_rest_completions_are_bounded_and_cancelled_when_the_client_goes(server, rig, hierarchy):
-    # One running and one waiting (the server's limits); each would take many seconds.
-    body = {"rig": {"hierarchy": hierarchy}, "channels": [_row(rig)] * 450, "options": {"steps": 50, "commit": 5}}
+    # One running and one waiting (the server's limits); each would take many seconds: the prior's
+    # 50-step DDPM (the default sampler would run the 1-pass student, done in about a second).
+    body = {"rig": {"hierarchy": hierarchy}, "channels": [_row(rig)] * 450,
+            "options": {"sampler": "ddpm", "steps": 50, "commit": 5}}
     cancelled_before = metric(server, "handprior_completions_total", outcome="cancelled")
 
     async def main():
