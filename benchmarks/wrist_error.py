@@ -43,7 +43,7 @@ from handprior_runtime.engine.options import SessionOptions  # noqa: E402
 from handprior_runtime.eval.baselines import chordal_mean, load_clips  # noqa: E402
 from handprior_runtime.eval.clips import select_clips  # noqa: E402
 from handprior_runtime.eval.generate import generate, make_engine  # noqa: E402
-from handprior_runtime.eval.metrics import geodesic_deg, wrist_local  # noqa: E402
+from handprior_runtime.eval.metrics import forearm_twist, geodesic_deg, wrist_local  # noqa: E402
 from handprior_runtime.eval.settings import EvalSettings  # noqa: E402
 from handprior_runtime.model.checkpoint import load_checkpoint  # noqa: E402
 
@@ -96,6 +96,8 @@ def rollouts(loaded, data: str, clips: int, seeds: int, threads: int | None, sam
     preds, _ = generate(make_engine(loaded, settings), test, list(range(seeds)), settings.session_options())
     rows: dict[str, list[float]] = {k: [] for k in ("one sample", "mean of the samples", "training mean", "straight",
                                                     "samples around their mean", "capture around its clip mean")}
+    train_twist = np.concatenate([forearm_twist(wrist_local(c.hands, c.body)) for c in train]).mean(0)  # (2,)
+    twists: list[tuple[np.ndarray, np.ndarray]] = []
     for ci, c in enumerate(test):
         G = wrist_local(c.hands, c.body)  # (T, 2, 3, 3)
         S = np.stack([wrist_local(preds[s][ci], c.body) for s in range(seeds)])
@@ -106,7 +108,13 @@ def rollouts(loaded, data: str, clips: int, seeds: int, threads: int | None, sam
         rows["straight"].append(_angle(G, np.eye(3)))
         rows["samples around their mean"].append(float(geodesic_deg(S, M[None]).mean()))
         rows["capture around its clip mean"].append(_angle(G, _mean_wrist(G)))
-    return {k: float(np.mean(v)) for k, v in rows.items()} | {"clips": len(test), "seeds": seeds}
+        twists.append((forearm_twist(G), forearm_twist(S[0])))
+    tg, tp = (np.concatenate(t) for t in zip(*twists))  # (frames, 2): captured, seed 0's
+    # The twist about the forearm (pronation) alone: how much of it the body tells.
+    twist = {"twist about the forearm: one sample, |error|": float(np.abs(tp - tg).mean()),
+             "twist about the forearm: training mean, |error|": float(np.abs(train_twist - tg).mean()),
+             "twist about the forearm: correlation, one sample": float(np.mean([np.corrcoef(tg[:, h], tp[:, h])[0, 1] for h in range(2)]))}
+    return {k: float(np.mean(v)) for k, v in rows.items()} | twist | {"clips": len(test), "seeds": seeds}
 
 
 def captured_history_rollouts(loaded, data: str, clips: int, threads: int | None, sampler: str) -> float:

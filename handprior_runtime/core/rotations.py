@@ -386,6 +386,19 @@ def quat_to_euler(q: Array, order: str) -> Array:
 # --- small helpers used by kinematics and features -------------------------
 
 
+def twist_deg(R: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) -> (...,) signed angle (deg) of each rotation's twist about the
+    unit ``axis`` (swing-twist decomposition: R = swing @ twist)."""
+    q = matrix_to_quat(np.asarray(R, dtype=np.float64))  # wxyz, w >= 0
+    return np.degrees(2.0 * np.arctan2(q[..., 1:] @ np.asarray(axis, dtype=np.float64), q[..., 0]))
+
+
+def swing_deg(R: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) -> (...,) angle (deg) by which each rotation moves the unit ``axis``."""
+    a = np.asarray(axis, dtype=np.float64)
+    return np.degrees(np.arccos(np.clip((np.asarray(R, dtype=np.float64) @ a) @ a, -1.0, 1.0)))
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """np.cross for (..., 3), without its per-call axis handling (a hot path)."""
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]

@@ -15,6 +15,14 @@ channels hold, as ``bvhcheck realfingers`` reads them):
 - **wrist error**: mean geodesic angle, over frames and both wrists, between
   the generated and the captured wrist rotation;
 - **finger error**: the same over the 15 finger joints of each hand;
+- where the wrist error lies: the error rotation split into its **twist**
+  about the hand's own axis (wrist to middle knuckle: how far the palm is
+  turned, pronation and supination) and its **swing** (how far the hand points
+  elsewhere: flexion and deviation), and each clip's twist of the wrist about
+  the forearm next to the training data's (:func:`forearm_twist_deg`). The body
+  hardly shows the forearm's twist (the template's elbow only swings), so a clip
+  whose palms turn unlike the training data's has a wrist error the model
+  cannot be expected to remove;
 - next to three baselines that need no model: the **straight wrist** and
   **flat fingers** (identity local rotations: the rig's rest), and the
   training data's **mean hand pose** (each hand joint's mean local rotation
@@ -48,6 +56,7 @@ from handprior_runtime.core import rotations as rot
 from handprior_runtime.core.bvh import BvhData, parse_bvh, read_bvh
 from handprior_runtime.core.kinematics import Motion
 from handprior_runtime.core.skeleton import HAND_JOINTS, TEMPLATE, hand_rot_joints, hand_subtree
+from handprior_runtime.eval.metrics import forearm_twist
 
 MOVING_STD_DEG = 10.0  # a hand whose captured total flexion varies less is held still (as bvhcheck)
 PICTURE_FRAMES = 6
@@ -125,9 +134,23 @@ def _flexion(R: np.ndarray) -> np.ndarray:
     return np.degrees(np.linalg.norm(rot.matrix_to_axis_angle(R), axis=-1)).sum(axis=-1)
 
 
+def hand_axis(clip: CapturedClip, side: str) -> np.ndarray:
+    """Unit direction from the wrist to the middle knuckle in the wrist joint's
+    own frame (its rest frame is the world's, as in any BVH rest pose)."""
+    from handprior_runtime.core.skeleton import finger_joint_name
+
+    skel = clip.motion.skeleton
+    w, knuckle = clip.hand_index(side)[0], clip.retargeter.mapping[finger_joint_name(side, "middle", 1)]
+    v, j = np.zeros(3), knuckle
+    while j != w:
+        v, j = v + skel.offsets[j], skel.parents[j]
+    return v / np.linalg.norm(v)
+
+
 def compare_hands(clip: CapturedClip, rotations: np.ndarray) -> dict:
     """Errors of (T, J, 3, 3) rig-local rotations (generated, or a baseline's)
-    against the capture: wrist and finger error (deg), per side and both."""
+    against the capture: wrist and finger error (deg), per side and both, and
+    the wrist's error split into its twist about the hand's axis and its swing."""
     cap = clip.motion.rotations
     out: dict = {}
     wrist, finger = [], []
@@ -137,6 +160,9 @@ def compare_hands(clip: CapturedClip, rotations: np.ndarray) -> dict:
         fe = _geodesic_deg(rotations[:, f], cap[:, f])
         out[f"{side}_wrist_err_deg"] = float(we.mean())
         out[f"{side}_finger_err_deg"] = float(fe.mean())
+        error, axis = rot.transpose(cap[:, w]) @ rotations[:, w], hand_axis(clip, side)
+        out[f"{side}_wrist_twist_err_deg"] = float(np.abs(rot.twist_deg(error, axis)).mean())
+        out[f"{side}_wrist_swing_err_deg"] = float(rot.swing_deg(error, axis).mean())
         wrist.append(we.mean())
         finger.append(fe.mean())
     out["wrist_err_deg"] = float(np.mean(wrist))
@@ -158,6 +184,15 @@ def flexion_agreement(clip: CapturedClip, rotations: np.ndarray) -> dict:
             entry["corr"] = float(np.corrcoef(real, gen)[0, 1]) if gen.std() > 1e-6 else 0.0
         out[side] = entry
     return out
+
+
+def forearm_twist_deg(clip: CapturedClip, rotations: np.ndarray) -> dict[str, np.ndarray]:
+    """Per side, (T,) signed twist (deg) of the wrist about the forearm on the
+    template at 30 FPS, where the elbow only swings and the wrist carries all of
+    the forearm's twist whatever the rig did: the same quantity on every rig and
+    in the training data (:func:`training_hand_rotations`)."""
+    m = _on_template(clip, rotations)
+    return {side: forearm_twist(m.rotations[:, TEMPLATE.index(f"{side}_wrist")]) for side in SIDES}
 
 
 def identity_baseline(clip: CapturedClip) -> np.ndarray:
@@ -188,7 +223,24 @@ def _mean_rotation(R: np.ndarray) -> np.ndarray:
 
 
 def training_mean_hands(data_dir: str | Path, max_frames: int = 20000) -> np.ndarray:
-    """(32, 3, 3) mean hand of the train split of a built data directory, as
+    """(32, 3, 3) mean hand of the train split of a built data directory
+    (:func:`training_hand_rotations`)."""
+    return _mean_rotation(training_hand_rotations(data_dir, max_frames))
+
+
+def twist_statistics(R: np.ndarray) -> dict[str, dict[str, float]]:
+    """Per side, mean and standard deviation (deg) of the wrist's twist about the
+    forearm over (N, 32, 3, 3) template hands (:func:`training_hand_rotations`),
+    as :func:`forearm_twist_deg` measures a clip."""
+    out = {}
+    for side in SIDES:
+        t = forearm_twist(R[:, HAND_JOINTS.index(f"{side}_wrist")])
+        out[side] = {"mean_deg": float(t.mean()), "std_deg": float(t.std())}
+    return out
+
+
+def training_hand_rotations(data_dir: str | Path, max_frames: int = 20000) -> np.ndarray:
+    """(N, 32, 3, 3) hands of the train split of a built data directory, as
     template local rotations: fingers as stored, the wrist relative to its
     forearm (the stored wrist is global in the facing frame; the forearm's
     orientation there comes from the stored body rotations). ``max_frames``
@@ -215,7 +267,7 @@ def training_mean_hands(data_dir: str | Path, max_frames: int = 20000) -> np.nda
     for side in SIDES:
         w = HAND_JOINTS.index(f"{side}_wrist")
         R[:, w] = rot.transpose(g[:, BODY_JOINTS.index(f"{side}_elbow")]) @ R[:, w]
-    return _mean_rotation(R)
+    return R
 
 
 # --- pictures --------------------------------------------------------------------------
@@ -294,10 +346,11 @@ def evaluate_captured(engine, directory: str | Path, out_dir: str | Path, *, opt
     out = Path(out_dir)
     (out / "captured").mkdir(parents=True, exist_ok=True)
     clips, skipped = find_captured_clips(directory, rig, rig_map)
-    mean_hands, mean_source = None, None
+    mean_hands, mean_source, train_twist = None, None, None
     data_dir = data_dir or _recorded_data_dir(engine)
     if data_dir is not None and (Path(data_dir) / "hands.npy").is_file():
-        mean_hands, mean_source = training_mean_hands(data_dir), str(data_dir)
+        train = training_hand_rotations(data_dir)
+        mean_hands, mean_source, train_twist = _mean_rotation(train), str(data_dir), twist_statistics(train)
     log(f"captured: {len(clips)} clips ({sum(c.seconds for c in clips):.1f} s); {len(skipped)} skipped; "
         f"mean pose from {mean_source or 'nowhere (no training data found)'}")
 
@@ -310,7 +363,8 @@ def evaluate_captured(engine, directory: str | Path, out_dir: str | Path, *, opt
         row = {"clip": clip.name, "frames": clip.data.num_frames, "fps": round(clip.data.fps, 3),
                "seconds": round(clip.seconds, 2), "model": compare_hands(clip, gen),
                "straight wrist / flat fingers": compare_hands(clip, identity_baseline(clip)),
-               "flexion": flexion_agreement(clip, gen)}
+               "flexion": flexion_agreement(clip, gen),
+               "forearm_twist": _twist_row(clip, gen)}
         if mean_hands is not None:
             row["training data mean pose"] = compare_hands(clip, mean_pose_baseline(clip, mean_hands))
         if plots:
@@ -326,7 +380,7 @@ def evaluate_captured(engine, directory: str | Path, out_dir: str | Path, *, opt
         "clips": len(per_clip), "seconds": round(sum(r["seconds"] for r in per_clip), 2),
         "frames": int(sum(r["frames"] for r in per_clip)), "source": str(directory), "skipped": skipped,
         "options": {k: getattr(options, k) for k in ("commit", "steps", "sampler", "guidance", "seed")},
-        "mean_pose_from": mean_source, "per_clip": per_clip, "overall": _overall(per_clip),
+        "mean_pose_from": mean_source, "training_twist": train_twist, "per_clip": per_clip, "overall": _overall(per_clip),
         "hand_stats": {k: hand_stats.pooled(v) for k, v in stats.items()},
         "seconds_taken": round(time.perf_counter() - t0, 1),
     }
@@ -334,6 +388,11 @@ def evaluate_captured(engine, directory: str | Path, out_dir: str | Path, *, opt
     (out / "captured.md").write_text(captured_markdown(doc))
     log(f"wrote {out / 'captured.md'} and {out / 'captured.json'} ({doc['seconds_taken']} s)")
     return doc
+
+
+def _twist_row(clip: CapturedClip, generated: np.ndarray) -> dict:
+    captured, made = forearm_twist_deg(clip, clip.motion.rotations), forearm_twist_deg(clip, generated)
+    return {side: {"captured_deg": float(captured[side].mean()), "generated_deg": float(made[side].mean())} for side in SIDES}
 
 
 def _recorded_data_dir(engine) -> str | None:
@@ -429,6 +488,8 @@ def captured_markdown(doc: dict) -> str:
         f"flexion varies (std > {MOVING_STD_DEG:.0f} deg); a held hand has nothing to correlate with, and its "
         "generated std says whether the generated hand holds still too.",
         "",
+        *_wrist_split_lines(doc),
+        "",
         "## How the hands move (on the template, 30 FPS)",
         "",
         "Synthetic: the training data's procedural fingers, generated on the same captured bodies and wrists.",
@@ -442,6 +503,34 @@ def captured_markdown(doc: dict) -> str:
     if doc["skipped"]:
         lines += ["", "## Skipped", ""] + [f"- `{s['file']}`: {s['why']}" for s in doc["skipped"]]
     return "\n".join(lines) + "\n"
+
+
+def _wrist_split_lines(doc: dict) -> list[str]:
+    """The wrist error's twist / swing split per hand, and the twist about the forearm."""
+    base, mean = "straight wrist / flat fingers", "training data mean pose"
+    tt = doc.get("training_twist")
+    lines = [
+        "## Where the wrist error lies",
+        "",
+        "The wrist error's rotation split into its twist about the hand's axis (wrist to middle knuckle: the palm "
+        "turned) and its swing (the hand pointing elsewhere), mean degrees; and the wrist's mean twist about the "
+        "forearm on the template (deg, the same sign for mirror-image arms), captured, generated and over the "
+        "training data (mean ± std). The body hardly shows the forearm's twist, so where a clip's palms turn "
+        "unlike the training data's, the model's wrist is off by about that difference.",
+        "",
+        "| clip | hand | model: twist / swing | straight: twist / swing | mean pose: twist / swing | "
+        "twist about the forearm: captured | generated | training data |",
+        "|---|---|---|---|---|---:|---:|---:|",
+    ]
+    for r in doc["per_clip"]:
+        for side in SIDES:
+            cells = [f"{r[m][f'{side}_wrist_twist_err_deg']:.1f} / {r[m][f'{side}_wrist_swing_err_deg']:.1f}"
+                     if m in r else "–" for m in ("model", base, mean)]
+            tw = r["forearm_twist"][side]
+            train = f"{tt[side]['mean_deg']:.1f} ± {tt[side]['std_deg']:.1f}" if tt else "–"
+            lines.append(f"| {r['clip']} | {side} | {' | '.join(cells)} | {tw['captured_deg']:.1f} | "
+                         f"{tw['generated_deg']:.1f} | {train} |")
+    return lines
 
 
 # --- command line -----------------------------------------------------------------------

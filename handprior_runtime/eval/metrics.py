@@ -108,6 +108,17 @@ def wrist_local(hands: np.ndarray, body_raw: np.ndarray) -> np.ndarray:
     return rot.transpose(F) @ W
 
 
+# The template's forearms lie along +X (left) and -X (right); the twist of either
+# wrist about its forearm is taken about +X, so mirror-image arms have the same sign.
+TWIST_AXIS = np.array([1.0, 0.0, 0.0])
+
+
+def forearm_twist(wrists: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) wrist rotations in their forearm's frame (:func:`wrist_local`)
+    -> (...,) signed twist about the forearm (deg; pronation one way, supination the other)."""
+    return rot.twist_deg(wrists, TWIST_AXIS)
+
+
 def to_local_state(hands: np.ndarray, body_raw: np.ndarray) -> np.ndarray:
     """Hand state with the wrists re-expressed in the forearm frame: (..., 32, 6),
     every entry local. Independent of the arm's pose, so it can be moved between

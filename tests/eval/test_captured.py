@@ -22,6 +22,8 @@ from handprior_runtime.eval.captured import (
     evaluate_captured,
     find_captured_clips,
     flexion_agreement,
+    forearm_twist_deg,
+    hand_axis,
     identity_baseline,
 )
 from handprior_runtime.model.checkpoint import load_checkpoint
@@ -78,6 +80,40 @@ def test_the_metrics_on_the_capture_itself_and_on_the_rest_pose(captured_dir):
     assert moving and all(h["corr"] == pytest.approx(1.0) for h in moving)
 
 
+def test_the_wrist_error_splits_into_twist_and_swing(captured_dir):
+    clips, _ = find_captured_clips(captured_dir)
+    clip = next(c for c in clips if c.name == "waving")
+    w, _ = clip.hand_index("right")
+    axis = hand_axis(clip, "right")
+    across = np.cross(axis, [0.0, 0.0, 1.0] if abs(axis[2]) < 0.9 else [1.0, 0.0, 0.0])
+    across /= np.linalg.norm(across)
+    for about, twist, swing in ((axis, 30.0, 0.0), (across, 0.0, 20.0)):
+        R = clip.motion.rotations.copy()
+        R[:, w] = R[:, w] @ rot.axis_angle_to_matrix(np.radians(twist + swing) * about)
+        e = compare_hands(clip, R)
+        assert e["right_wrist_err_deg"] == pytest.approx(twist + swing, abs=1e-3)
+        assert e["right_wrist_twist_err_deg"] == pytest.approx(twist, abs=1e-3)
+        assert e["right_wrist_swing_err_deg"] == pytest.approx(swing, abs=1e-3)
+        assert e["left_wrist_twist_err_deg"] == pytest.approx(0.0, abs=1e-3)
+
+
+def test_the_forearm_twist_reads_the_same_on_any_rig(shared_data, captured_dir):
+    """The waving clip went onto a Mixamo-named rig with twist bones at 60 FPS;
+    its wrists' twist about the forearm reads as the template clip's."""
+    from handprior_runtime.data.synthetic_hands import synthesize_hands
+    from handprior_runtime.eval.metrics import forearm_twist
+
+    motion, _, _ = load_motion(shared_data / "dataset-2" / "data" / "dataset-2_wave-right-hand_normal_001.bvh")
+    motion, _ = synthesize_hands(motion.slice(0, 150), content="wave-right-hand", seed=1)
+    clip = next(c for c in find_captured_clips(captured_dir)[0] if c.name == "waving")
+    read = forearm_twist_deg(clip, clip.motion.rotations)
+    own = {side: forearm_twist(motion.rotations[:, TEMPLATE.index(f"{side}_wrist")]) for side in read}
+    assert max(abs(t.mean()) for t in own.values()) > 10.0  # a turned wrist, so the comparison means something
+    for side in read:
+        assert read[side].mean() == pytest.approx(own[side].mean(), abs=0.5)
+        assert read[side].std() == pytest.approx(own[side].std(), abs=0.5)
+
+
 def test_evaluation_report_per_clip_and_overall(captured_dir, engine, tmp_path):
     data = make_synthetic_dataset(tmp_path / "data", num_frames=200)
     out = tmp_path / "eval"
@@ -96,6 +132,8 @@ def test_evaluation_report_per_clip_and_overall(captured_dir, engine, tmp_path):
     assert doc["overall"]["held_hands"] >= 1 and doc["overall"]["moving_hands"] >= 1
     md = (out / "captured.md").read_text()
     assert "2 clips, 10.0 s" in md and "held (gen std" in md and "![waving](captured/waving.png)" in md
+    assert "## Where the wrist error lies" in md and doc["training_twist"]["left"]["std_deg"] > 0
+    assert all(set(r["forearm_twist"]) == {"left", "right"} for r in rows.values())
     assert md == captured_markdown(json.loads((out / "captured.json").read_text()))
 
 
