@@ -27,6 +27,18 @@ from handprior_runtime.core import skeleton as sk
 LAMBDA_GEO = 0.1
 LAMBDA_SYM = 0.2
 POSITION_SCALE = 0.1  # cm -> dm inside L_geo and L_sym (see the module docstring)
+# L_rec's norm. The paper's L1 makes x0_hat the per-entry conditional *median*
+# given x_t, not the mean the DDPM/DDIM updates assume: where a minority of
+# windows leave the history's pose (a pose change in 43% of test windows within
+# 45 frames, most of them in different directions), the median stays, and the
+# sampler all but never leaves (7-10% of samples do; README, "Hands that hold
+# one pose"). 'l2' (squared error) is the denoising objective the samplers are
+# derived for. Scaled by L2_SCALE so that, at the typical 6D error of a trained
+# prior (|d| ~ 0.05), its gradient 2 * L2_SCALE * d is L1's 1. 'l2-fingers':
+# L2 on the finger joints, whose poses are the multimodal part, and the paper's
+# L1 on the two wrists.
+REC_NORMS = ("l1", "l2", "l2-fingers")
+L2_SCALE = 10.0
 
 HAND_FK_JOINTS = 21  # per hand: wrist, 15 finger joints, 5 fingertips (hand_subtree order)
 # Indices into the 21 of the L_sym pairs: the wrist and the 5 fingertips.
@@ -137,18 +149,27 @@ def joint_weights(wrist_weight: float = 1.0) -> torch.Tensor:
     return w
 
 
-def rec_loss(pred: torch.Tensor, target: torch.Tensor, wrist_weight: float = 1.0) -> torch.Tensor:
-    """L_rec: L1 on the 6D rotations + L1 on their frame differences.
+def rec_loss(pred: torch.Tensor, target: torch.Tensor, wrist_weight: float = 1.0, norm: str = "l1") -> torch.Tensor:
+    """L_rec: L1 (the paper's; ``norm='l2'``: L2_SCALE x squared error;
+    'l2-fingers': that on the fingers, L1 on the wrists) on the 6D rotations +
+    the same on their frame differences.
 
     pred, target: (B, L, 192) or (B, L, 32, 6). Mean over entries and frames
     (the frame differences cover the L-1 steps within the window); the wrists'
     entries count ``wrist_weight`` times (1: the paper's plain mean).
     """
+    if norm not in REC_NORMS:
+        raise ValueError(f"norm must be one of {', '.join(REC_NORMS)}, got {norm!r}")
     pred, target = _as_joints(pred), _as_joints(target)
     w = joint_weights(wrist_weight).to(pred) if wrist_weight != 1.0 else None
 
+    squared = None if norm == "l1" else torch.ones(len(sk.HAND_JOINTS), 1, dtype=torch.bool, device=pred.device)
+    if norm == "l2-fingers":
+        squared[list(sk.HAND_WRISTS)] = False
+
     def l1(d: torch.Tensor) -> torch.Tensor:
-        return (d.abs() * w).mean() if w is not None else d.abs().mean()
+        e = d.abs() if squared is None else torch.where(squared, L2_SCALE * d.pow(2), d.abs())
+        return (e * w).mean() if w is not None else e.mean()
 
     err = l1(pred - target)
     if pred.shape[1] < 2:
@@ -184,6 +205,7 @@ def prior_loss(
     lambda_sym: float = LAMBDA_SYM,
     target_pos: torch.Tensor | None = None,
     wrist_weight: float = 1.0,
+    rec_norm: str = "l1",
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The composite loss.
 
@@ -195,7 +217,7 @@ def prior_loss(
     pred = _as_joints(pred.float())
     target = _as_joints(target.float())
     wrist_pos = wrist_pos.float()
-    l_rec = rec_loss(pred, target, wrist_weight)
+    l_rec = rec_loss(pred, target, wrist_weight, rec_norm)
     pred_pos = hand_joint_positions(pred, wrist_pos)
     if target_pos is None:
         with torch.no_grad():

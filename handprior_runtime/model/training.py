@@ -44,7 +44,7 @@ from handprior_runtime.model.checkpoint import load_checkpoint, save_checkpoint
 from handprior_runtime.data.dataset import HandWindowDataset, batch_indices
 from handprior_runtime.model.train_state import check_run_dir, load_train_state, save_train_state
 from handprior_runtime.model.diffusion import CosineSchedule
-from handprior_runtime.model.losses import hand_joint_positions, prior_loss
+from handprior_runtime.model.losses import REC_NORMS, hand_joint_positions, prior_loss
 from handprior_runtime.model.network import (
     CONFIGS,
     Condition,
@@ -106,6 +106,11 @@ class TrainConfig:
                                     "wrist error comes from')")
     wrist_weight: float = _knob(1.0, "weight of the wrists' rotations in L_rec against each finger joint's (1: "
                                       "the paper's plain mean; the wrists are 2 of the 32 rotations)")
+    rec_norm: str = _knob("l1", "norm of L_rec: l1 (the paper's; the denoiser learns the conditional median, "
+                                "which stays in the history's pose), l2 (squared error: the mean the samplers "
+                                "assume), or l2-fingers (l2 on the fingers, l1 on the wrists); README, 'Hands "
+                                "that hold one pose'. Validation reports the paper's L1",
+                          choices=REC_NORMS)
     init: str | None = _knob(None, "start from this checkpoint's weights (fine-tuning; its model config must be "
                                    "the run's); the optimiser, the schedule and the EMA start afresh")
     amp: str = _knob("auto", "mixed precision: auto (bf16, or fp16 with loss scaling, on CUDA; off on CPU)",
@@ -141,6 +146,8 @@ class TrainConfig:
                              f"{self.min_lr_ratio}, {self.ema_decay}")
         if self.amp not in AMP_MODES:
             raise ValueError(f"amp must be one of {', '.join(AMP_MODES)}, got {self.amp!r}")
+        if self.rec_norm not in REC_NORMS:
+            raise ValueError(f"rec_norm must be one of {', '.join(REC_NORMS)}, got {self.rec_norm!r}")
 
     @property
     def prior_config(self) -> PriorConfig:
@@ -625,6 +632,7 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
             "history_noise": c.history_noise,
             "wrist_weight": c.wrist_weight,
             "own_history": c.own_history,
+            "rec_norm": c.rec_norm,
             "init": c.init,
             "parameters": count_parameters(model),
             "train_windows": len(train_ds),
@@ -693,7 +701,7 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
             x_t = schedule.q_sample(b["hands"], t, noise)
             with autocast():
                 x0_hat = train_model(x_t, t, body, b["history"], keep, keep_hist)
-            loss, terms = prior_loss(x0_hat.float(), b["hands"], b["wrist"], wrist_weight=c.wrist_weight)
+            loss, terms = prior_loss(x0_hat.float(), b["hands"], b["wrist"], wrist_weight=c.wrist_weight, rec_norm=c.rec_norm)
             opt.zero_grad(set_to_none=True)
             if scaler is not None and scaler.is_enabled():
                 scaler.scale(loss).backward()

@@ -12,6 +12,7 @@ from handprior_runtime.model.losses import (
     DUAL_JOINTS,
     LAMBDA_GEO,
     LAMBDA_SYM,
+    L2_SCALE,
     geo_loss,
     hand_joint_positions,
     prior_loss,
@@ -83,6 +84,29 @@ def test_each_term_zero_on_ground_truth_positive_otherwise():
     # the velocity part of L_rec sees a constant offset as zero, a frame jitter as non-zero
     off = target + 0.1
     assert rec_loss(off, target).item() == pytest.approx(0.1, abs=1e-6)
+
+
+def test_l1_is_minimised_by_the_median_l2_by_the_mean():
+    """Why --rec-norm l2 exists: 7 of 10 windows stay in the history's pose (0),
+    3 change it (1). The best single x0 under L1 stays; under L2 it moves by the
+    share that changes, the mean the DDPM/DDIM updates are derived for."""
+    target = torch.zeros(10, 2, 32, 6)
+    target[7:] = 1.0
+    grid = torch.linspace(0.0, 1.0, 101)
+    best = {norm: grid[int(torch.stack([rec_loss(torch.full_like(target, float(c)), target, norm=norm)
+                                         for c in grid]).argmin())].item() for norm in ("l1", "l2")}
+    assert best["l1"] == pytest.approx(0.0) and best["l2"] == pytest.approx(0.3)
+    assert rec_loss(target + 0.05, target, norm="l2").item() == pytest.approx(L2_SCALE * 0.05**2, rel=1e-5)
+    with pytest.raises(ValueError, match="norm must be one of l1, l2"):
+        rec_loss(target, target, norm="huber")
+    # l2-fingers: the fingers' error squared, the wrists' as L1
+    from handprior_runtime.core import skeleton as sk
+    wrist_off, finger_off = target.clone(), target.clone()
+    wrist_off[..., sk.HAND_WRISTS[0], :] += 0.05
+    finger_off[..., sk.HAND_JOINTS.index("left_index1"), :] += 0.05
+    per_entry = 1 / 32  # one of the 32 joints is off
+    assert rec_loss(wrist_off, target, norm="l2-fingers").item() == pytest.approx(0.05 * per_entry, rel=1e-5)
+    assert rec_loss(finger_off, target, norm="l2-fingers").item() == pytest.approx(L2_SCALE * 0.05**2 * per_entry, rel=1e-5)
 
 
 def test_wrist_weight_scales_the_wrists_error_alone():
