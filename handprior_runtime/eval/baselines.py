@@ -62,6 +62,8 @@ class Clip:
     split: str
     mirrored: bool = False
     hands_source: str = "unknown"  # "synthetic" | "captured"
+    content: str | None = None  # the clip's labels, where the data has them (the synthetic generator reads them)
+    style: str | None = None
 
     @property
     def num_frames(self) -> int:
@@ -81,7 +83,8 @@ def load_clips(data_dir: str | Path, split: str | None = None) -> list[Clip]:
         if split is not None and c["split"] != split:
             continue
         a, b = int(c["start"]), int(c["start"]) + int(c["length"])
-        out.append(Clip(c["name"], body[a:b], hands[a:b], c["split"], bool(c.get("mirrored", False)), c.get("hands", "unknown")))
+        out.append(Clip(c["name"], body[a:b], hands[a:b], c["split"], bool(c.get("mirrored", False)), c.get("hands", "unknown"),
+                        c.get("content"), c.get("style")))
     return out
 
 
