@@ -29,10 +29,10 @@ LAMBDA_SYM = 0.2
 POSITION_SCALE = 0.1  # cm -> dm inside L_geo and L_sym (see the module docstring)
 # L_rec's norm. The paper's L1 makes x0_hat the per-entry conditional *median*
 # given x_t, not the mean the DDPM/DDIM updates assume: where a minority of
-# windows leave the history's pose (a pose change in 43% of test windows within
+# windows leave the history's pose (a pose change in 41% of test windows within
 # 45 frames, most of them in different directions), the median stays, and the
-# sampler all but never leaves (7-10% of samples do; README, "Hands that hold
-# one pose"). 'l2' (squared error) is the denoising objective the samplers are
+# sampler all but never leaves (5% of the bundled prior's samples do; README,
+# "Hands that hold one pose"). 'l2' (squared error) is the denoising objective the samplers are
 # derived for. Scaled by L2_SCALE so that, at the typical 6D error of a trained
 # prior (|d| ~ 0.05), its gradient 2 * L2_SCALE * d is L1's 1. 'l2-fingers':
 # L2 on the finger joints, whose poses are the multimodal part, and the paper's
@@ -167,16 +167,16 @@ def rec_loss(pred: torch.Tensor, target: torch.Tensor, wrist_weight: float = 1.0
     if norm == "l2-fingers":
         squared[list(sk.HAND_WRISTS)] = False
 
-    def l1(d: torch.Tensor) -> torch.Tensor:
+    def norm_of(d: torch.Tensor) -> torch.Tensor:
         e = d.abs() if squared is None else torch.where(squared, L2_SCALE * d.pow(2), d.abs())
         return (e * w).mean() if w is not None else e.mean()
 
-    err = l1(pred - target)
+    err = norm_of(pred - target)
     if pred.shape[1] < 2:
         return err
     dp = pred[:, 1:] - pred[:, :-1]
     dt = target[:, 1:] - target[:, :-1]
-    return err + l1(dp - dt)
+    return err + norm_of(dp - dt)
 
 
 def geo_loss(pred_pos: torch.Tensor, target_pos: torch.Tensor) -> torch.Tensor:
