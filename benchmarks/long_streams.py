@@ -45,9 +45,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from handprior_runtime.core import rotations as rot  # noqa: E402
-from handprior_runtime.core.skeleton import TEMPLATE, hand_rot_joints  # noqa: E402
+from handprior_runtime.core.skeleton import HAND_WRISTS, TEMPLATE, hand_rot_joints  # noqa: E402
 from handprior_runtime.engine.core import BUNDLED_MODEL  # noqa: E402
 from handprior_runtime.eval.baselines import Clip, load_clips  # noqa: E402
+from handprior_runtime.eval.captured import total_flexion  # noqa: E402
 from handprior_runtime.eval.clips import select_clips  # noqa: E402
 from handprior_runtime.eval.generate import generate, make_engine  # noqa: E402
 from handprior_runtime.eval.settings import EvalSettings  # noqa: E402
@@ -55,7 +56,7 @@ from handprior_runtime.model.checkpoint import load_checkpoint  # noqa: E402
 
 SIXTHS = 6
 POSE_CHANGE_DEG = 50.0  # of a hand's total flexion: about 3 deg on every finger joint
-FINGER_STATE = [i for i in range(32) if i not in (0, 16)]  # hand state: each side's wrist, then its 15 finger joints
+FINGER_STATE = [i for i in range(32) if i not in HAND_WRISTS]  # hand state: each side's wrist, then its 15 finger joints
 FINGER_JOINTS = TEMPLATE.indices([j for side in ("left", "right") for j in hand_rot_joints(side)[1:]])
 
 
@@ -77,13 +78,12 @@ def long_clips(data: str, clips: int, frames: int) -> list[Clip]:
 
 def flexion_of_state(hands: np.ndarray) -> np.ndarray:
     """(T, 32, 6) hand state -> (T,) total finger flexion (deg) per hand, averaged over the two hands."""
-    R = rot.r6d_to_matrix(np.asarray(hands, dtype=np.float64)[:, FINGER_STATE])
-    return np.degrees(np.linalg.norm(rot.matrix_to_axis_angle(R), axis=-1)).sum(-1) / 2
+    return total_flexion(rot.r6d_to_matrix(np.asarray(hands, dtype=np.float64)[:, FINGER_STATE])) / 2
 
 
 def flexion_of_motion(rotations: np.ndarray) -> np.ndarray:
     """(T, J, 3, 3) template local rotations -> (T,) as :func:`flexion_of_state`."""
-    return np.degrees(np.linalg.norm(rot.matrix_to_axis_angle(rotations[:, FINGER_JOINTS]), axis=-1)).sum(-1) / 2
+    return total_flexion(rotations[:, FINGER_JOINTS]) / 2
 
 
 def statistics(flex: list[np.ndarray], fps: float) -> dict:

@@ -129,7 +129,7 @@ def _geodesic_deg(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
-def _flexion(R: np.ndarray) -> np.ndarray:
+def total_flexion(R: np.ndarray) -> np.ndarray:
     """(T, J, 3, 3) local finger rotations -> (T,) total angle from rest (deg)."""
     return np.degrees(np.linalg.norm(rot.matrix_to_axis_angle(R), axis=-1)).sum(axis=-1)
 
@@ -176,7 +176,7 @@ def flexion_agreement(clip: CapturedClip, rotations: np.ndarray) -> dict:
     out = {}
     for side in SIDES:
         _, f = clip.hand_index(side)
-        real, gen = _flexion(clip.motion.rotations[:, f]), _flexion(rotations[:, f])
+        real, gen = total_flexion(clip.motion.rotations[:, f]), total_flexion(rotations[:, f])
         entry = {"real_std_deg": float(real.std()), "gen_std_deg": float(gen.std()),
                  "real_mean_deg": float(real.mean()), "gen_mean_deg": float(gen.mean()),
                  "moving": bool(real.std() > MOVING_STD_DEG)}
@@ -220,12 +220,6 @@ def _mean_rotation(R: np.ndarray) -> np.ndarray:
     fix = np.ones((len(u), 3))
     fix[:, 2] = np.sign(np.linalg.det(u @ vt))
     return (u * fix[:, None, :]) @ vt
-
-
-def training_mean_hands(data_dir: str | Path, max_frames: int = 20000) -> np.ndarray:
-    """(32, 3, 3) mean hand of the train split of a built data directory
-    (:func:`training_hand_rotations`)."""
-    return _mean_rotation(training_hand_rotations(data_dir, max_frames))
 
 
 def twist_statistics(R: np.ndarray) -> dict[str, dict[str, float]]:
@@ -507,7 +501,7 @@ def captured_markdown(doc: dict) -> str:
 
 def _wrist_split_lines(doc: dict) -> list[str]:
     """The wrist error's twist / swing split per hand, and the twist about the forearm."""
-    base, mean = "straight wrist / flat fingers", "training data mean pose"
+    base, mean = BASELINES
     tt = doc.get("training_twist")
     lines = [
         "## Where the wrist error lies",
