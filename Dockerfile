@@ -19,6 +19,12 @@
 # run with:  docker run --gpus all -e HANDPRIOR_DEVICE=cuda -e HANDPRIOR_API_KEY=... -p 8000:8000 handprior
 FROM python:3.11-slim
 
+# A C++ compiler for the compiled denoisers (engine/aot.py; README, speed): the server
+# builds them for the host's CPU in the background at its first start and runs eagerly
+# until then. Keep them across containers with a volume:
+#   docker run -v handprior-cache:/root/.cache/handprior ...
+RUN apt-get update && apt-get install -y --no-install-recommends g++ && rm -rf /var/lib/apt/lists/*
+
 WORKDIR /src
 COPY . .
 RUN pip install --no-cache-dir .

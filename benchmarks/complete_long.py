@@ -48,6 +48,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sampler", default=DEFAULTS.sampler)
     ap.add_argument("--model", default=None)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--compile", default="cached", choices=("none", "cached", "aot"),
+                    help="compiled denoisers (default cached: as `handprior complete`, those `handprior compile` built)")
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         src, dst = Path(tmp) / "long.bvh", Path(tmp) / "long_hands.bvh"
@@ -55,7 +57,7 @@ def main(argv=None) -> int:
         write_bvh(src, clip)
         warm = Path(tmp) / "warm.bvh"
         write_bvh(warm, BvhData(clip.joints, clip.frame_time, clip.motion[:200]))
-        engine = load_engine(args.model, EngineConfig(backend=args.backend, device="cpu"))
+        engine = load_engine(args.model, EngineConfig(backend=args.backend, device="cpu", compile=args.compile))
         opts = SessionOptions(commit=BATCH_COMMIT, steps=args.steps, sampler=args.sampler)
         complete_file(engine, warm, dst, "bandai", opts, progress=False)  # warm-up (first-call allocations)
         t0 = time.perf_counter()

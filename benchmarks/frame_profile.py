@@ -154,11 +154,14 @@ def main(argv=None) -> int:
     ap.add_argument("--clip", type=Path, default=CLIP)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--compile", default="cached", choices=("none", "cached", "aot"),
+                    help="compiled denoisers (default cached: as `handprior complete`, those `handprior compile` built)")
     args = ap.parse_args(argv)
     set_cpu_threads(args.threads)
     data = read_bvh(args.clip)
     header = args.clip.read_text().split("MOTION")[0]
-    engine = Engine(load_checkpoint(args.model), EngineConfig(backend="torch", device="cpu", max_wait_ms=0.0))
+    engine = Engine(load_checkpoint(args.model), EngineConfig(backend="torch", device="cpu", max_wait_ms=0.0,
+                                                            compile=args.compile))
     results = []
     for sampler in args.samplers.split(","):
         if sampler == "distilled" and engine.student is None:

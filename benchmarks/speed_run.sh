@@ -1,12 +1,17 @@
 #!/usr/bin/env bash
 # The README's speed and abuse figures, one benchmark after another on a quiet machine
 # (never beside a training run or the test suite: they would measure each other).
-#   benchmarks/speed_run.sh OUT_DIR    (about 8-12 minutes on two cores)
+#   benchmarks/speed_run.sh OUT_DIR    (about 8-12 minutes on two cores, plus 3-6 to compile the denoisers once)
 set -u
 OUT=${1:?usage: benchmarks/speed_run.sh OUT_DIR}
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-.venv/bin/python}
 mkdir -p "$OUT"
+# The compiled denoisers the server runs by default (engine/aot.py), for two threads
+# (one process) and one (each of --workers 2): built once, a minute or two each if missing.
+for t in 2 1; do
+  $PY -m handprior_runtime.cli compile --threads $t >> "$OUT/compile.log" 2>&1
+done
 $PY benchmarks/throughput.py --quick --backends torch --json "$OUT/throughput.json" > "$OUT/throughput.log" 2>&1
 $PY benchmarks/frame_profile.py --sessions 16 --commit 5 --frames 150 --json "$OUT/frame_profile.json" > "$OUT/frame_profile.log" 2>&1
 $PY benchmarks/complete_long.py --json "$OUT/complete_long.json" > "$OUT/complete_long.log" 2>&1

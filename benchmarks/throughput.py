@@ -10,7 +10,10 @@ generated frame and the fraction of this machine's matrix-multiply peak it
 reaches (against the peak measured at the start of the run, and against the
 larger of the peaks measured just before and after it), for each sampler (the distilled
 student: one pass per step; the prior's 'ddim': two) and backend (torch; ONNX
-Runtime runs the prior only). Real model, real BVH bodies.
+Runtime runs the prior only). Real model, real BVH bodies. The torch engine runs the
+compiled denoisers ``handprior serve`` runs (``--compile aot``, engine/aot.py; built
+first if missing), and the denoiser's rate is measured for the eager module too,
+between the same two peaks.
 
 ``--controls``: the cost of the control adapters instead (torch backend, the
 bundled adapters): aggregate frames per second with every session controlled
@@ -128,9 +131,10 @@ def one_stream(engine: Engine, body, hierarchy: str, steps: int, frames: int, sa
             "window_ms_p50": round(float(np.percentile(lat, 50)), 2), "window_ms_p99": round(float(np.percentile(lat, 99)), 2)}
 
 
-def denoiser_rate(engine: Engine, batch: int, seconds: float = 1.0, student: bool = False) -> float:
+def denoiser_rate(engine: Engine, batch: int, seconds: float = 1.0, student: bool = False, eager: bool = False) -> float:
     """Denoiser calls per second at ``batch`` windows: the prior's call has 2x rows
-    (both guidance branches), the student's one row per window."""
+    (both guidance branches), the student's one row per window. ``eager``: the model's own
+    torch module, not the compiled package the engine runs."""
     cfg = engine.loaded.config
     body = np.zeros((batch, cfg.window_frames, cfg.num_body_joints, cfg.body_feat_dim), np.float32)
     hist = np.zeros((batch, cfg.history_frames, 32, 6), np.float32)
@@ -139,11 +143,14 @@ def denoiser_rate(engine: Engine, batch: int, seconds: float = 1.0, student: boo
     cond = engine.backend.batch([(c, k) for k in range(batch)], nulls=0 if student else batch)
     x = torch.randn(rows, cfg.window_frames, cfg.hand_dim)
     t = torch.full((rows,), 10, dtype=torch.long)
-    if student:
-        backend, g = engine.runner.student_backend, torch.full((rows,), DEFAULTS.guidance)
-        call = lambda: backend.denoise(x, t, cond, guidance=g)  # noqa: E731
+    backend = engine.runner.student_backend if student else engine.backend
+    g = torch.full((rows,), DEFAULTS.guidance) if student else None
+    if eager:
+        def call():
+            with torch.inference_mode():
+                return backend.model.denoise(x, t, cond, guidance=g)
     else:
-        call = lambda: engine.backend.denoise(x, t, cond)  # noqa: E731
+        call = lambda: backend.denoise(x, t, cond, guidance=g)  # noqa: E731
     for _ in range(3):
         call()
     n, t0 = 0, time.perf_counter()
@@ -244,19 +251,24 @@ def sampler_cases(engine: Engine, body, hierarchy: str, sampler: str, steps: int
     student = sampler == "distilled"
     passes = engine.student.steps if student else 2 * steps  # denoiser passes (rows per window) per window
     flops_call = denoiser_flops(engine.loaded.config, batch=1, guidance_input=student)
+    compiled = engine.compiled()["student" if student else "prior"]
     for b in (1, 16, 64, 128):
         # The peak again just before and after: this VM's peak moved between 100 and
         # 322 GFLOP/s over a day, sometimes within one run, so the share is taken
         # against the larger of the two adjacent peaks as well as the run's first.
+        # The eager module is measured between the same two peaks when the engine runs
+        # a compiled one, so the two shares compare within one machine state.
         before = matmul_peak_gflops(1.0)
         rate = denoiser_rate(engine, b, student=student)
+        eager = denoiser_rate(engine, b, student=student, eager=True) if compiled != "none" else rate
         adjacent = max(before, matmul_peak_gflops(1.0))
         rows = b if student else 2 * b
-        gflops = rate * rows * flops_call / 1e9
+        gflops, eager_gflops = rate * rows * flops_call / 1e9, eager * rows * flops_call / 1e9
         r.setdefault("denoiser", []).append({
-            "windows": b, "rows": rows, "calls_per_s": round(rate, 1), "gflops": round(gflops, 2),
+            "windows": b, "rows": rows, "compiled": compiled, "calls_per_s": round(rate, 1), "gflops": round(gflops, 2),
             "fraction_of_peak": round(gflops / peak, 3),
             "adjacent_peak_gflops": round(adjacent, 1), "fraction_of_adjacent_peak": round(gflops / adjacent, 3),
+            "eager_gflops": round(eager_gflops, 2), "eager_fraction_of_adjacent_peak": round(eager_gflops / adjacent, 3),
         })
     r["passes_per_window"] = passes
     r["flops_per_generated_frame"] = {c: int(passes * flops_call / c) for c in COMMITS[sampler]}
@@ -274,7 +286,9 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="write the results here")
     ap.add_argument("--controls", action="store_true", help="measure the control adapters' cost instead")
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (default: cores)")
-    ap.add_argument("--compile", action="store_true", help="torch.compile the denoisers (EngineConfig.compile)")
+    ap.add_argument("--compile", default="aot", choices=("none", "aot", "torch"),
+                    help="the denoisers the engine runs (EngineConfig.compile; default aot, what `handprior serve` "
+                         "runs once its packages are built: they are built first if missing)")
     args = ap.parse_args(argv)
 
     threads = set_cpu_threads(args.threads)
@@ -297,7 +311,7 @@ def main(argv=None) -> int:
                "backends": {}}
     for name in args.backends.split(","):
         engine = Engine(loaded, EngineConfig(backend=name, device="cpu", max_wait_ms=0.0, student=args.student,
-                                             compile=args.compile and name == "torch"))
+                                             compile=args.compile if name == "torch" else "none"))
         out = {}
         for sampler in args.samplers.split(","):
             if sampler == "distilled" and engine.student is None:
@@ -321,9 +335,10 @@ def main(argv=None) -> int:
                 print(f"{c['commit']:>6} {c['sessions']:>8} {c['fps_aggregate']:>9} {c['fps_per_session']:>9} "
                       f"{c['window_ms_p50']:>8} {c['window_ms_p99']:>8} {c['mean_batch']:>6}")
             for d in r["denoiser"]:
-                print(f"  denoiser, {d['windows']:>3} windows ({d['rows']:>3} rows)/call: {d['gflops']} GFLOP/s = "
-                      f"{100 * d['fraction_of_peak']:.0f}% of the run's peak, "
-                      f"{100 * d['fraction_of_adjacent_peak']:.0f}% of the adjacent peak ({d['adjacent_peak_gflops']})")
+                print(f"  denoiser ({d['compiled']}), {d['windows']:>3} windows ({d['rows']:>3} rows)/call: "
+                      f"{d['gflops']} GFLOP/s = {100 * d['fraction_of_peak']:.0f}% of the run's peak, "
+                      f"{100 * d['fraction_of_adjacent_peak']:.0f}% of the adjacent peak ({d['adjacent_peak_gflops']}); "
+                      f"eager {d['eager_gflops']} = {100 * d['eager_fraction_of_adjacent_peak']:.0f}%")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
         print(f"\nwrote {args.json}")

@@ -28,6 +28,7 @@ KNOWN_ERRORS: tuple[str, ...] = (
     "handprior_runtime.model.adapters.ControlError",
     "handprior_runtime.model.text_encoder.TextControlUnavailable",
     "handprior_runtime.engine.errors.SessionError",
+    "handprior_runtime.engine.aot.AotUnavailable",
     "handprior_runtime.eval.motion_embedding.MotionAEError",
     "handprior_client.client.HandpriorError",
     "handprior_server.workers.WorkerStartError",
@@ -123,7 +124,8 @@ def _train_student(args: argparse.Namespace) -> int:
 def _engine_config(args: argparse.Namespace):
     from handprior_runtime.engine.core import EngineConfig
 
-    return EngineConfig(device=args.device, backend=args.backend, student="none" if args.no_student else args.student)
+    return EngineConfig(device=args.device, backend=args.backend, student="none" if args.no_student else args.student,
+                        compile=args.compile)
 
 
 def _complete(args: argparse.Namespace) -> int:
@@ -161,6 +163,28 @@ def _control_request(args: argparse.Namespace):
     if request.empty and args.control_guidance is not None:
         raise ValueError("--control-guidance needs a control: --attribute NAME=LEVEL or --text PROMPT")
     return None if request.empty else request
+
+
+def _compile(args: argparse.Namespace) -> int:
+    import time
+
+    from handprior_runtime.engine import aot
+    from handprior_runtime.engine.backends import set_cpu_threads
+    from handprior_runtime.engine.core import BUNDLED_MODEL
+    from handprior_runtime.engine.student import load_student
+    from handprior_runtime.model.checkpoint import load_checkpoint
+
+    threads = set_cpu_threads(args.threads)
+    loaded = load_checkpoint(args.model or BUNDLED_MODEL)
+    models = [("prior", loaded)]
+    student = None if args.no_student else load_student(loaded, args.student)
+    if student is not None:
+        models.append(("student", student.loaded))
+    for name, m in models:
+        t0 = time.perf_counter()
+        compiled = aot.ensure(m.model, m.meta["checksum"])
+        print(f"{name}: {compiled.path} ({time.perf_counter() - t0:.0f} s, {threads} threads)")
+    return 0
 
 
 def _export_onnx(args: argparse.Namespace) -> int:
@@ -278,6 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="distilled student of the model for sampler 'distilled' / 'auto' "
                              "(default: the bundled one where it fits the model)")
         st.add_argument("--no-student", action="store_true", help="no distilled student ('auto' runs the model's own sampler)")
+        q.add_argument("--compile", choices=("none", "cached", "aot", "torch"), default="cached",
+                       help="compiled denoisers: 'cached' (default) uses those `handprior compile` built for this "
+                            "CPU, 'aot' builds missing ones first, 'none' runs eager torch")
 
     c = sub.add_parser("complete", help="complete the hands of a whole BVH clip")
     c.add_argument("input", help="input BVH")
@@ -306,6 +333,19 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     engine_args(c)
     c.set_defaults(func=_complete)
+
+    co = sub.add_parser("compile", help="build the compiled denoisers of a model and its student for this CPU",
+                        description="Compiles the denoisers ahead of time (AOTInductor, needs a C++ compiler) into "
+                                    "the cache (HANDPRIOR_CACHE_DIR, default ~/.cache/handprior), where `serve` and "
+                                    "`complete` find them. About a minute per denoiser on two cores; once per "
+                                    "model, torch version, CPU and thread count.")
+    co.add_argument("--model", default=None, help="checkpoint directory (default: the bundled model)")
+    co.add_argument("--student", default=None, metavar="DIR", help="its distilled student (default: the bundled one "
+                                                                 "where it fits the model)")
+    co.add_argument("--no-student", action="store_true", help="the model's denoiser only")
+    co.add_argument("--threads", type=int, default=None, help="the thread count to build for (default: cores; "
+                                                               "`serve --workers N` runs each worker on cores / N)")
+    co.set_defaults(func=_compile)
 
     ex = sub.add_parser("export", help="export the model").add_subparsers(dest="export_cmd", required=True)
     eo = ex.add_parser("onnx", help="ONNX graphs of the condition encoder and the denoise step")

@@ -35,6 +35,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                     help="distilled student of the model (handprior train student) for sampler 'distilled' / "
                          "'auto' (default: the bundled student where it fits the model)")
     st.add_argument("--no-student", action="store_true", help="no distilled student: 'auto' runs the model's own sampler")
+    p.add_argument("--compile", choices=("none", "cached", "aot", "auto", "torch"), default=None,
+                   help="compiled denoisers (default auto: those built for this CPU, missing ones built in the "
+                        "background while serving; 'aot': build before serving; see handprior compile)")
     p.add_argument("--max-sessions", type=int, default=None)
     p.add_argument("--workers", type=int, default=None,
                    help="server processes sharing the port (default 1); on a CPU, one per core for many "
@@ -54,7 +57,7 @@ def settings_from_args(args: argparse.Namespace):
         "max_sessions": args.max_sessions, "workers": args.workers, "allow_public": args.insecure_bind,
         "log_level": args.log_level,
         "adapters": () if args.no_adapters else tuple(args.adapters) if args.adapters else None,
-        "student": "none" if args.no_student else args.student,
+        "student": "none" if args.no_student else args.student, "compile": args.compile,
     }
     return Settings(**{k: v for k, v in given.items() if v is not None})
 

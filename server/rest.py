@@ -111,6 +111,9 @@ class ModelInfo(BaseModel):
     controls: dict[str, Any] | None = Field(None, description="the controls served: per kind whether it is "
                                                               "available (and why not), attribute names and ranges, "
                                                               "the prompt limit, the control guidance")
+    compiled: dict[str, str] | None = Field(None, description="per model (prior, student), which compiled denoiser "
+                                                              "runs now: none, aot or torch (compile 'auto' "
+                                                              "switches to aot once its background build is done)")
 
 
 class ModelList(BaseModel):
@@ -166,7 +169,8 @@ async def metrics(request: Request, m: MetricsDep) -> Response:
 @router.get("/v1/models", response_model=ModelList, summary="The loaded model, its config and licence",
             responses={401: _ERR, 503: _ERR})
 async def models(engine: EngineDep) -> dict:
-    return {"models": [engine.model_info]}
+    compiled = getattr(engine, "compiled", None)
+    return {"models": [dict(engine.model_info, **({"compiled": compiled()} if compiled else {}))]}
 
 
 _COMPLETE_BODY = {

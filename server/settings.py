@@ -52,6 +52,10 @@ class Settings(BaseSettings):
                           "unset: the bundled student where it fits the model; 'none': no student")
     device: Literal["auto", "cpu", "cuda"] = "auto"
     backend: Literal["auto", "torch", "onnx"] = "auto"
+    compile: Literal["none", "cached", "aot", "auto", "torch"] = Field(
+        "auto", description="compiled denoisers (README, speed): 'auto' loads the ones built for this model and "
+                            "CPU, and builds missing ones in a background process while serving eagerly; 'aot' "
+                            "builds them before serving; 'cached' never builds; 'none': eager torch")
     max_batch: int = Field(64, ge=1, le=4096, description="windows per batched denoiser call")
     max_wait_ms: float = Field(2.0, ge=0, le=1000, description="how long a window waits for others to batch")
     threads: int | None = Field(None, ge=1, le=1024, description="CPU threads for the model")

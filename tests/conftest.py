@@ -2,10 +2,19 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 import pytest
 import torch
+
+# Compiled denoisers (engine/aot.py) stay out of the suite unless a test builds one:
+# an empty package cache of its own, so a developer's packages do not change what the
+# tests compare, and servers started by tests (inheriting this environment) run eagerly
+# instead of building packages in the background beside the other tests.
+os.environ["HANDPRIOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="handprior-test-cache-")
+os.environ["HANDPRIOR_COMPILE"] = "none"
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data" / "bandai-namco"

@@ -47,6 +47,8 @@ def handprior() -> list[str]:
 def run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if not k.startswith("HANDPRIOR_")}
     env["OMP_NUM_THREADS"] = "1"
+    # The suite's own (empty) package cache, and no background compiles beside the tests.
+    env.update(HANDPRIOR_CACHE_DIR=os.environ["HANDPRIOR_CACHE_DIR"], HANDPRIOR_COMPILE="none")
     return subprocess.run(handprior() + [str(a) for a in args], cwd=cwd, env=env, capture_output=True, text=True,
                           timeout=100, stdin=subprocess.DEVNULL)
 

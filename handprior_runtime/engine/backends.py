@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 import warnings
 from pathlib import Path
 from typing import Any, Protocol, Sequence
@@ -92,7 +93,12 @@ class TorchBackend:
     name = "torch"
     supports_controls = True
 
-    def __init__(self, model: HandPrior, device: torch.device, half: bool = False, compile: bool = False) -> None:
+    def __init__(self, model: HandPrior, device: torch.device, half: bool = False, compile: str = "none",
+                 checksum: str | None = None, model_dir: Path | None = None) -> None:
+        """``compile``: one of engine/aot.py's modes; ``checksum`` / ``model_dir``: the checkpoint's,
+        which key a compiled package and let a background process build one."""
+        from handprior_runtime.engine import aot
+
         self.device = device
         self.model = model.to(device).eval()
         # Half precision only on CUDA: CPU float16 matmuls are slower, not faster.
@@ -100,7 +106,9 @@ class TorchBackend:
         if self.dtype != torch.float32:
             self.model = self.model.to(self.dtype)
         # Calls with control hooks stay eager (a hook is a Python callable per batch).
-        self._denoise = torch.compile(self.model.denoise, dynamic=True) if compile else self.model.denoise
+        self._switch_lock = threading.Lock()
+        self._denoise, self._building, self.compiled = aot.denoiser_for(self.model, compile, checksum, model_dir,
+                                                                        device, self.dtype)
         self._null: Condition | None = None
         self.adapters: dict = {}  # adapter kind -> ControlAdapter on this device (attach_adapters)
 
@@ -127,6 +135,38 @@ class TorchBackend:
             return h
 
         return hook
+
+    def _switch_when_built(self) -> None:
+        """Take the package a background build (compile 'auto') has finished: from the engine
+        thread between two calls, or from whoever asks which denoiser runs (an idle engine makes
+        no calls). The swap is one attribute; the lock keeps two askers from loading it twice."""
+        with self._switch_lock:
+            building = self._building
+            if building is None:
+                return
+            found = building.ready()
+            if found is False:
+                return
+            self._building = None
+            if found is not None:
+                self._denoise, self.compiled = found, "aot"
+
+    def compiled_now(self) -> str:
+        """Which denoiser runs ("none", "aot", "torch"), after taking a finished background build."""
+        if self._building is not None:
+            self._switch_when_built()
+        return self.compiled
+
+    def start(self) -> None:
+        """The engine starts serving: a missing package's background build (compile 'auto') begins."""
+        if self._building is not None:
+            self._building.start()
+
+    def close(self) -> None:
+        """Stop a background build that is still running."""
+        if self._building is not None:
+            self._building.cancel()
+            self._building = None
 
     @torch.inference_mode()
     def encode(self, body: np.ndarray, history: np.ndarray, has_history: np.ndarray) -> Condition:
@@ -157,6 +197,8 @@ class TorchBackend:
                 guidance: torch.Tensor | None = None) -> torch.Tensor:
         """``guidance`` (N,): the scales of a distilled student's rows (its input; None for a prior)."""
         g = None if guidance is None else guidance.to(self.device, torch.float32)
+        if self._building is not None:
+            self._switch_when_built()
         fn = self.model.denoise if controls is not None else self._denoise
         return fn(x_t.to(self.device, self.dtype), t.to(self.device), cond, adapter=controls, guidance=g).float().cpu()
 

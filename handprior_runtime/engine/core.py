@@ -52,9 +52,10 @@ class EngineConfig:
     max_wait_ms: float = 2.0  # how long a new window may wait for others to join
     threads: int | None = None  # CPU intra-op threads (default: cores)
     half: bool = False  # float16 on CUDA
-    # torch.compile the denoiser (inductor; needs a C++ compiler on the CPU): the
-    # first calls take tens of seconds to compile (benchmarks/throughput.py --compile).
-    compile: bool = False
+    # Compiled denoisers (engine/aot.py): none | cached | aot | auto | torch. A package
+    # built ahead of time by inductor runs the denoiser 1.3-1.9x faster on the CPU
+    # (README, speed); 'auto' builds a missing one in the background.
+    compile: str = "none"
     onnx_dir: str | None = None  # where ONNX graphs are cached (default: a temp dir per model hash)
     max_sessions: int = 256
     # Control adapter directories (engine/control_adapters.py): None, the bundled
@@ -228,7 +229,8 @@ def make_backend(loaded: LoadedModel, config: EngineConfig, name: str = "model")
         onnx_dir = config.onnx_dir or str(Path.home() / ".cache" / "handprior" / "onnx" / loaded.meta.get("checksum", name)[:16])
         return OnnxBackend(loaded.model, onnx_dir, threads=config.threads)
     if backend == "torch":
-        return TorchBackend(loaded.model, device, half=config.half, compile=config.compile)
+        return TorchBackend(loaded.model, device, half=config.half, compile=config.compile,
+                            checksum=loaded.meta.get("checksum"), model_dir=loaded.directory)
     raise ValueError(f"backend must be auto, torch or onnx, got {backend!r}")
 
 
@@ -413,6 +415,8 @@ class BatchEngine:
 
     def start(self) -> None:
         if self._thread is None:
+            for backend in self.backends():
+                getattr(backend, "start", lambda: None)()  # background compiles (compile 'auto')
             self._stop = False
             self._thread = threading.Thread(target=self._loop, name="handprior-engine", daemon=True)
             self._thread.start()
@@ -443,6 +447,18 @@ class BatchEngine:
             self._thread = None
         for sid in list(self.sessions):
             self.close_session(sid)
+        for backend in self.backends():
+            getattr(backend, "close", lambda: None)()  # a background compile still running
+
+    def backends(self) -> list[Backend]:
+        """The prior's backend and the student's (when there is one)."""
+        return [b for b in (self.backend, self.runner.student_backend) if b is not None]
+
+    def compiled(self) -> dict[str, str]:
+        """Which compiled denoisers run now ("none", "aot", "torch"), per model (compile 'auto' switches later)."""
+        names = ("prior", "student")
+        return {n: b.compiled_now() if hasattr(b, "compiled_now") else "none"
+                for n, b in zip(names, (self.backend, self.runner.student_backend)) if b is not None}
 
     def stats(self) -> dict:
         with self._cv:
@@ -493,7 +509,8 @@ class Engine(BatchEngine):
             student = load_student(loaded, config.student, backend.device)
             if student is not None:
                 student_backend = TorchBackend(student.loaded.model, backend.device, half=config.half,
-                                               compile=config.compile)
+                                               compile=config.compile, checksum=student.loaded.meta.get("checksum"),
+                                               model_dir=student.loaded.directory)
         super().__init__(backend, config, body_stats, info, student, student_backend)
         self.set_adapters(load_controls(loaded.meta["checksum"], config.adapters,
                                         getattr(self.backend, "supports_controls", False), self.backend.name))

@@ -51,6 +51,7 @@ class LoadedModel:
     config: PriorConfig
     stats: dict  # body_mean / body_std as float32 (22, 12) arrays, other keys as saved
     meta: dict  # the caller's ``extra`` (training info, licence, ...), plus "skeleton"
+    directory: Path | None = None  # where it was loaded from (a background compile reads it again)
 
 
 def _unwrap(model: torch.nn.Module) -> HandPrior:
@@ -155,4 +156,4 @@ def load_checkpoint(directory: str | Path, device: str | torch.device = "cpu") -
     meta = dict(doc.get("meta", {}))
     meta.setdefault("skeleton", doc.get("skeleton"))
     meta["checksum"] = actual  # verified above; keys caches (ONNX graphs) to these exact weights
-    return LoadedModel(model=model, config=config, stats=stats, meta=meta)
+    return LoadedModel(model=model, config=config, stats=stats, meta=meta, directory=directory)

@@ -709,6 +709,25 @@ class DenoiseStep(_ExportWrapper):
         return self.prior.denoise(x_t, t, Condition(hand_cond, history_tokens, cross_k, cross_v, gate_root, wrist_basis))
 
 
+class GuidedDenoiseStep(_ExportWrapper):
+    """Export wrapper: one call of a distilled student, its guidance scale an input."""
+
+    def forward(
+        self,
+        x_t: torch.Tensor,  # (B, L, 192)
+        t: torch.Tensor,  # (B,) int64
+        guidance: torch.Tensor,  # (B,) float32 guidance scales
+        hand_cond: torch.Tensor,
+        history_tokens: torch.Tensor,
+        cross_k: torch.Tensor,
+        cross_v: torch.Tensor,
+        gate_root: torch.Tensor,
+        wrist_basis: torch.Tensor,
+    ) -> torch.Tensor:  # (B, L, 192) guided x0_hat
+        cond = Condition(hand_cond, history_tokens, cross_k, cross_v, gate_root, wrist_basis)
+        return self.prior.denoise(x_t, t, cond, guidance=guidance)
+
+
 # --------------------------------------------------------------------------- cost
 
 

@@ -1,0 +1,276 @@
+"""Denoisers compiled ahead of time (AOTInductor): built once per model and CPU, loaded in milliseconds.
+
+Eager torch runs a denoiser call as about 150 separate ops, and at the batch sizes
+of streaming most of them are elementwise work (the KCCA's five softmaxes and their
+gate weights, the norms with their AdaLN, GELU, the gated residuals) that reads and
+writes whole tensors between the GEMMs. Inductor fuses that work into C++ loops
+around the GEMMs; torch.compile does the same, but traces and compiles in every new
+process (about 90 s on two cores), where an AOTInductor package is a shared library
+that a later process loads in 10 ms. Measured in README, "Speed".
+
+A package holds the weights and code of one denoiser for one CPU, so its cache key
+is the weights' checksum, the network's source, the torch version, the CPU's vector
+ISA and the thread count it was built for (inductor fixes its loops' thread count at
+build time). The cache is ``$HANDPRIOR_CACHE_DIR/aot`` (default ``~/.cache/handprior``).
+
+Modes (``EngineConfig.compile``, ``handprior serve --compile``):
+
+- ``none``: eager torch.
+- ``cached``: a package already built for this model and CPU, else eager (never builds).
+- ``aot``: build what is missing now (about 40 s per denoiser on two cores), then use it.
+- ``auto``: ``cached``, and a missing package is built by a background process at low
+  priority while the engine serves eagerly; the engine switches to it when it is ready.
+- ``torch``: ``torch.compile`` in this process.
+
+Calls with control adapters stay eager (their hooks are Python callables per batch),
+as do half precision and CUDA.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import fcntl
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+from handprior_runtime.model import network
+from handprior_runtime.model.network import CONDITION_BATCH_AXIS, Condition, DenoiseStep, GuidedDenoiseStep, HandPrior
+
+log = logging.getLogger("handprior.aot")
+
+COMPILE_MODES = ("none", "cached", "aot", "auto", "torch")
+MAX_BATCH = 4096  # rows a package accepts (the engine's calls are at most 2 x max_batch)
+
+
+class AotUnavailable(RuntimeError):
+    """A denoiser cannot be compiled here (no C++ compiler, not a CPU float32 model) or its build failed."""
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("HANDPRIOR_CACHE_DIR") or Path.home() / ".cache" / "handprior") / "aot"
+
+
+def compiler() -> str | None:
+    """The C++ compiler inductor will use (``$CXX``, else c++ / g++ / clang++ on PATH), or None."""
+    for name in (os.environ.get("CXX"), "c++", "g++", "clang++"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def package_path(checksum: str, guided: bool, threads: int | None = None) -> Path:
+    """Where the package of these weights (``checksum``) for this machine lives."""
+    h = hashlib.sha256()
+    parts = (checksum, "guided" if guided else "prior", torch.__version__, platform.machine(),
+             torch.backends.cpu.get_cpu_capability(), str(threads or torch.get_num_threads()))
+    for part in parts:
+        h.update(part.encode() + b"\0")
+    h.update(Path(network.__file__).read_bytes())  # the graph is traced from this code
+    return cache_dir() / f"{'student' if guided else 'prior'}-{h.hexdigest()[:24]}.pt2"
+
+
+def _example_inputs(model: HandPrior, batch: int = 2) -> tuple:
+    cfg = model.config
+    body = torch.zeros(batch, cfg.window_frames, cfg.num_body_joints, cfg.body_feat_dim)
+    cond = model.encode_condition(body, torch.zeros(batch, cfg.history_frames, cfg.hand_dim))
+    x = torch.zeros(batch, cfg.window_frames, cfg.hand_dim)
+    t = torch.full((batch,), 10, dtype=torch.long)
+    head = (x, t, torch.full((batch,), 1.5)) if cfg.guidance_input else (x, t)
+    return head, tuple(cond)
+
+
+def build(model: HandPrior, path: Path) -> Path:
+    """Export ``model``'s denoise step with a dynamic batch and compile it into the package ``path``
+    (written whole, then renamed, so a reader never sees half a file)."""
+    if compiler() is None:
+        raise AotUnavailable("no C++ compiler on PATH (install g++ or set CXX) to compile the denoiser")
+    model = model.eval().float()
+    head, cond = _example_inputs(model)
+    batch = torch.export.Dim("batch", min=1, max=MAX_BATCH)
+    shapes = [{0: batch}] * len(head) + [{CONDITION_BATCH_AXIS[k]: batch} for k in Condition._fields]
+    wrapper = (GuidedDenoiseStep if model.config.guidance_input else DenoiseStep)(model).eval()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(f".partial-{os.getpid()}-{path.name}")  # inductor wants the .pt2 suffix
+    try:
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # torch.export's and inductor's own chatter; our code raises none
+            exported = torch.export.export(wrapper, (*head, *cond), dynamic_shapes=shapes)
+            torch._inductor.aoti_compile_and_package(exported, package_path=str(partial))
+        os.replace(partial, path)
+    except Exception as exc:  # inductor raises many kinds; the caller decides whether eager is fine
+        raise AotUnavailable(f"compiling the denoiser failed: {type(exc).__name__}: {str(exc).splitlines()[0][:300]}") from exc
+    finally:
+        partial.unlink(missing_ok=True)
+    return path
+
+
+class CompiledDenoiser:
+    """A loaded package with :meth:`HandPrior.denoise`'s call signature (no adapter hooks)."""
+
+    def __init__(self, path: Path, guided: bool) -> None:
+        self.path, self.guided = path, guided
+        self._run = torch._inductor.aoti_load_package(str(path))
+
+    def __call__(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition, adapter=None,
+                 guidance: torch.Tensor | None = None) -> torch.Tensor:
+        if adapter is not None:
+            raise ValueError("a compiled denoiser runs without control hooks; controlled calls run eagerly")
+        # The package's kernels assume the strides it was traced with: dense row-major inputs.
+        head = (x_t, t.long(), guidance) if self.guided else (x_t, t.long())
+        return self._run(*(a.contiguous() for a in (*head, *cond)))
+
+
+def load(path: Path, guided: bool) -> CompiledDenoiser | None:
+    """The package at ``path``, or None if there is none or it does not load (a stale or broken
+    file is removed so that it is built again)."""
+    if not path.is_file():
+        return None
+    try:
+        return CompiledDenoiser(path, guided)
+    except Exception as exc:
+        log.warning("the compiled denoiser %s does not load (%s: %s); removing it, running eagerly", path,
+                    type(exc).__name__, exc)
+        path.unlink(missing_ok=True)
+        return None
+
+
+@contextlib.contextmanager
+def _build_lock(path: Path):
+    """One build per package across processes (the workers of one server start together)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(path.name + ".lock"), "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def ensure(model: HandPrior, checksum: str) -> CompiledDenoiser:
+    """The package of ``model`` for this machine, built first if it is missing."""
+    guided = model.config.guidance_input
+    path = package_path(checksum, guided)
+    with _build_lock(path):
+        found = load(path, guided)
+        if found is not None:
+            return found
+        t0 = time.perf_counter()
+        log.warning("compiling the %s denoiser for this CPU, once (about a minute on two cores) -> %s",
+                    "student's" if guided else "prior's", path)
+        build(model, path)
+        log.warning("compiled in %.0f s", time.perf_counter() - t0)
+    found = load(path, guided)
+    if found is None:
+        raise AotUnavailable(f"{path}: built but does not load")
+    return found
+
+
+class BackgroundBuild:
+    """A low-priority process building one missing package (mode ``auto``), started with the
+    engine (:meth:`start`: an engine that fails to start leaves nothing running); :meth:`ready`
+    polls it."""
+
+    def __init__(self, model_dir: Path, checksum: str, guided: bool, threads: int) -> None:
+        self.path, self.guided = package_path(checksum, guided, threads), guided
+        self.command = [sys.executable, "-m", "handprior_runtime.engine.aot", str(model_dir), "--threads",
+                        str(threads), "--checksum", checksum]
+        self.log_path = self.path.with_suffix(".log")
+        self.process: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        if self.process is not None:
+            return
+        log.warning("the %s denoiser is not compiled for this CPU yet: serving eagerly while a background process "
+                    "builds it (about a minute on two cores) -> %s", "student's" if self.guided else "prior's",
+                    self.path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        # Its output goes to a file, not a pipe that nobody reads while it builds.
+        with open(self.log_path, "wb") as out:
+            self.process = subprocess.Popen(self.command, stdin=subprocess.DEVNULL, stdout=out,
+                                            stderr=subprocess.STDOUT, preexec_fn=lambda: os.nice(10))
+
+    def ready(self) -> CompiledDenoiser | None | bool:
+        """False until started and while building; then the loaded package, or None if the build failed."""
+        if self.process is None or self.process.poll() is None:
+            return False
+        if self.process.returncode != 0:
+            lines = self.log_path.read_text(errors="replace").strip().splitlines() if self.log_path.is_file() else []
+            log.warning("background compile of %s failed (%s; log %s); staying eager", self.path,
+                        lines[-1] if lines else f"exit {self.process.returncode}", self.log_path)
+            return None
+        found = load(self.path, self.guided)
+        if found is not None:
+            log.info("switched to the compiled denoiser %s", self.path)
+        return found
+
+    def cancel(self) -> None:
+        if self.process is not None and self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+
+
+def denoiser_for(model: HandPrior, mode: str, checksum: str | None, model_dir: Path | None,
+                 device: torch.device, dtype: torch.dtype) -> tuple[Callable, BackgroundBuild | None, str]:
+    """(the denoise callable, a background build or None, the mode in effect) for ``mode``."""
+    if mode not in COMPILE_MODES:
+        raise ValueError(f"compile must be one of {', '.join(COMPILE_MODES)}, got {mode!r}")
+    if mode == "none":
+        return model.denoise, None, "none"
+    if mode == "torch":
+        return torch.compile(model.denoise, dynamic=True), None, "torch"
+    if device.type != "cpu" or dtype != torch.float32 or checksum is None:
+        if mode == "aot":
+            raise AotUnavailable("compile 'aot' is for float32 models on the CPU with a checksum "
+                                 f"(here: {device.type}, {dtype})")
+        return model.denoise, None, "none"
+    if mode == "aot":
+        return ensure(model, checksum), None, "aot"
+    found = load(package_path(checksum, model.config.guidance_input), model.config.guidance_input)
+    if found is not None:
+        return found, None, "aot"
+    if mode == "auto" and model_dir is not None and compiler() is not None:
+        return model.denoise, BackgroundBuild(model_dir, checksum, model.config.guidance_input,
+                                              torch.get_num_threads()), "none"
+    return model.denoise, None, "none"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The background build: ``python -m handprior_runtime.engine.aot MODEL_DIR --threads N``."""
+    from handprior_runtime.model.checkpoint import load_checkpoint
+
+    ap = argparse.ArgumentParser(description="compile a checkpoint's denoiser into the package cache")
+    ap.add_argument("model", help="checkpoint directory (a prior or a distilled student)")
+    ap.add_argument("--threads", type=int, required=True, help="the thread count the package is for")
+    ap.add_argument("--checksum", default=None, help="refuse a checkpoint whose weights are not these")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    loaded = load_checkpoint(args.model)
+    if args.checksum and loaded.meta["checksum"] != args.checksum:
+        print(f"{args.model}: its weights changed since the engine loaded them", file=sys.stderr)
+        return 1
+    try:
+        ensure(loaded.model, loaded.meta["checksum"])
+    except AotUnavailable as exc:
+        print(str(exc), file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
