@@ -243,9 +243,11 @@ COMMITS = {"distilled": (45, 15, 5, 2, 1), "ddim": (45, 15, 5)}
 def sampler_cases(engine: Engine, body, hierarchy: str, sampler: str, steps: int, counts: list[int], frames: int,
                   quick: bool, peak: float) -> dict:
     """One sampler on one engine: one stream, the session/commit grid, the denoiser's rate."""
-    one_stream(engine, body, hierarchy, steps, 90, sampler)  # warm up
-    r = {"one_stream": one_stream(engine, body, hierarchy, steps, 900 if quick else 2700, sampler), "cases": []}
-    for commit in COMMITS[sampler]:
+    r: dict = {"cases": []}
+    if counts:
+        one_stream(engine, body, hierarchy, steps, 90, sampler)  # warm up
+        r["one_stream"] = one_stream(engine, body, hierarchy, steps, 900 if quick else 2700, sampler)
+    for commit in COMMITS[sampler] if counts else ():
         for n in counts:
             r["cases"].append(run_case(engine, body, hierarchy, n, commit, steps, frames, sampler=sampler))
     student = sampler == "distilled"
@@ -254,21 +256,31 @@ def sampler_cases(engine: Engine, body, hierarchy: str, sampler: str, steps: int
     compiled = engine.compiled()["student" if student else "prior"]
     for b in (1, 16, 64, 128):
         # The peak again just before and after: this VM's peak moved between 100 and
-        # 322 GFLOP/s over a day, sometimes within one run, so the share is taken
-        # against the larger of the two adjacent peaks as well as the run's first.
-        # The eager module is measured between the same two peaks when the engine runs
-        # a compiled one, so the two shares compare within one machine state.
-        before = matmul_peak_gflops(1.0)
-        rate = denoiser_rate(engine, b, student=student)
-        eager = denoiser_rate(engine, b, student=student, eager=True) if compiled != "none" else rate
-        adjacent = max(before, matmul_peak_gflops(1.0))
+        # 322 GFLOP/s over a day, sometimes within seconds, so each round's share is
+        # taken against the larger of its two adjacent peaks, and the median of three
+        # rounds is reported. The eager module is measured between the same two peaks
+        # when the engine runs a compiled one, so both shares come from one machine state.
+        rounds = []
+        for _ in range(3):
+            before = matmul_peak_gflops(1.0)
+            rate = denoiser_rate(engine, b, student=student)
+            eager = denoiser_rate(engine, b, student=student, eager=True) if compiled != "none" else rate
+            rounds.append((rate, eager, max(before, matmul_peak_gflops(1.0))))
         rows = b if student else 2 * b
-        gflops, eager_gflops = rate * rows * flops_call / 1e9, eager * rows * flops_call / 1e9
+        gf = lambda calls: calls * rows * flops_call / 1e9  # noqa: E731
+        med = lambda xs: float(np.median(xs))  # noqa: E731
+        rate, eager = med([x[0] for x in rounds]), med([x[1] for x in rounds])
+        adjacent = med([x[2] for x in rounds])
         r.setdefault("denoiser", []).append({
-            "windows": b, "rows": rows, "compiled": compiled, "calls_per_s": round(rate, 1), "gflops": round(gflops, 2),
-            "fraction_of_peak": round(gflops / peak, 3),
-            "adjacent_peak_gflops": round(adjacent, 1), "fraction_of_adjacent_peak": round(gflops / adjacent, 3),
-            "eager_gflops": round(eager_gflops, 2), "eager_fraction_of_adjacent_peak": round(eager_gflops / adjacent, 3),
+            "windows": b, "rows": rows, "compiled": compiled, "calls_per_s": round(rate, 1), "gflops": round(gf(rate), 2),
+            "fraction_of_peak": round(gf(rate) / peak, 3),
+            "adjacent_peak_gflops": round(adjacent, 1),
+            "fraction_of_adjacent_peak": round(med([gf(x[0]) / x[2] for x in rounds]), 3),
+            "eager_gflops": round(gf(eager), 2),
+            "eager_fraction_of_adjacent_peak": round(med([gf(x[1]) / x[2] for x in rounds]), 3),
+            "speedup_over_eager": round(med([x[0] / x[1] for x in rounds]), 2),
+            "rounds": [{"gflops": round(gf(a), 2), "eager_gflops": round(gf(e), 2), "adjacent_peak_gflops": round(p, 1)}
+                       for a, e, p in rounds],
         })
     r["passes_per_window"] = passes
     r["flops_per_generated_frame"] = {c: int(passes * flops_call / c) for c in COMMITS[sampler]}
@@ -286,6 +298,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="write the results here")
     ap.add_argument("--controls", action="store_true", help="measure the control adapters' cost instead")
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (default: cores)")
+    ap.add_argument("--denoiser-only", action="store_true", help="only the batched denoiser's rate (a minute)")
     ap.add_argument("--compile", default="aot", choices=("none", "aot", "torch"),
                     help="the denoisers the engine runs (EngineConfig.compile; default aot, what `handprior serve` "
                          "runs once its packages are built: they are built first if missing)")
@@ -302,7 +315,7 @@ def main(argv=None) -> int:
     body, hierarchy = _clip()
     loaded = load_checkpoint(args.model)
     cfg = loaded.config
-    counts = [1, 4, 16] if args.quick else [1, 4, 16, 64]
+    counts = [] if args.denoiser_only else [1, 4, 16] if args.quick else [1, 4, 16, 64]
     frames = 180 if args.quick else 450
     peak = matmul_peak_gflops()
     results = {"machine": {"cpu": platform.processor() or platform.machine(), "threads": threads,
@@ -327,10 +340,12 @@ def main(argv=None) -> int:
           f"{denoiser_flops(cfg, batch=1) / 1e6:.1f} MFLOP per window-pass; prior sampler {args.steps} steps x 2 passes")
     for name, samplers in results["backends"].items():
         for sampler, r in samplers.items():
-            o = r["one_stream"]
-            print(f"\n[{name}, {sampler}: {r['passes_per_window']} passes/window] one stream (commit 45): {o['fps']} "
-                  f"frames/s, window p50 {o['window_ms_p50']} ms, p99 {o['window_ms_p99']} ms")
-            print(f"{'commit':>6} {'sessions':>8} {'agg fps':>9} {'per-sess':>9} {'p50 ms':>8} {'p99 ms':>8} {'batch':>6}")
+            print(f"\n[{name}, {sampler}: {r['passes_per_window']} passes/window]")
+            if "one_stream" in r:
+                o = r["one_stream"]
+                print(f"one stream (commit 45): {o['fps']} frames/s, window p50 {o['window_ms_p50']} ms, "
+                      f"p99 {o['window_ms_p99']} ms")
+                print(f"{'commit':>6} {'sessions':>8} {'agg fps':>9} {'per-sess':>9} {'p50 ms':>8} {'p99 ms':>8} {'batch':>6}")
             for c in r["cases"]:
                 print(f"{c['commit']:>6} {c['sessions']:>8} {c['fps_aggregate']:>9} {c['fps_per_session']:>9} "
                       f"{c['window_ms_p50']:>8} {c['window_ms_p99']:>8} {c['mean_batch']:>6}")
@@ -338,7 +353,8 @@ def main(argv=None) -> int:
                 print(f"  denoiser ({d['compiled']}), {d['windows']:>3} windows ({d['rows']:>3} rows)/call: "
                       f"{d['gflops']} GFLOP/s = {100 * d['fraction_of_peak']:.0f}% of the run's peak, "
                       f"{100 * d['fraction_of_adjacent_peak']:.0f}% of the adjacent peak ({d['adjacent_peak_gflops']}); "
-                      f"eager {d['eager_gflops']} = {100 * d['eager_fraction_of_adjacent_peak']:.0f}%")
+                      f"eager {d['eager_gflops']} = {100 * d['eager_fraction_of_adjacent_peak']:.0f}%; "
+                      f"{d['speedup_over_eager']}x (medians of 3 rounds)")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
         print(f"\nwrote {args.json}")

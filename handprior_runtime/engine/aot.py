@@ -11,7 +11,7 @@ that a later process loads in 10 ms. Measured in README, "Speed".
 A package holds the weights and code of one denoiser for one CPU, so its cache key
 is the weights' checksum, the network's source, the torch version, the CPU's vector
 ISA and the thread count it was built for (inductor fixes its loops' thread count at
-build time). The cache is ``$HANDPRIOR_CACHE_DIR/aot`` (default ``~/.cache/handprior``).
+build time). The packages live in ``aot/`` of the engine's cache (engine/cache.py).
 
 Modes (``EngineConfig.compile``, ``handprior serve --compile``):
 
@@ -45,6 +45,7 @@ from typing import Callable
 
 import torch
 
+from handprior_runtime.engine.cache import cache_root
 from handprior_runtime.model import network
 from handprior_runtime.model.network import CONDITION_BATCH_AXIS, Condition, DenoiseStep, GuidedDenoiseStep, HandPrior
 
@@ -59,7 +60,7 @@ class AotUnavailable(RuntimeError):
 
 
 def cache_dir() -> Path:
-    return Path(os.environ.get("HANDPRIOR_CACHE_DIR") or Path.home() / ".cache" / "handprior") / "aot"
+    return cache_root() / "aot"
 
 
 def compiler() -> str | None:
@@ -188,21 +189,28 @@ class BackgroundBuild:
                         str(threads), "--checksum", checksum]
         self.log_path = self.path.with_suffix(".log")
         self.process: subprocess.Popen | None = None
+        self.failed = False
 
     def start(self) -> None:
-        if self.process is not None:
+        if self.process is not None or self.failed:
             return
         log.warning("the %s denoiser is not compiled for this CPU yet: serving eagerly while a background process "
                     "builds it (about a minute on two cores) -> %s", "student's" if self.guided else "prior's",
                     self.path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        # Its output goes to a file, not a pipe that nobody reads while it builds.
-        with open(self.log_path, "wb") as out:
-            self.process = subprocess.Popen(self.command, stdin=subprocess.DEVNULL, stdout=out,
-                                            stderr=subprocess.STDOUT, preexec_fn=lambda: os.nice(10))
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            # Its output goes to a file, not a pipe that nobody reads while it builds.
+            with open(self.log_path, "wb") as out:
+                self.process = subprocess.Popen(self.command, stdin=subprocess.DEVNULL, stdout=out,
+                                                stderr=subprocess.STDOUT, preexec_fn=lambda: os.nice(10))
+        except OSError as exc:  # a read-only cache, no room for a process: serve eagerly, as without a compiler
+            log.warning("cannot build the compiled denoiser in the background (%s); staying eager", exc)
+            self.failed = True
 
     def ready(self) -> CompiledDenoiser | None | bool:
         """False until started and while building; then the loaded package, or None if the build failed."""
+        if self.failed:
+            return None
         if self.process is None or self.process.poll() is None:
             return False
         if self.process.returncode != 0:

@@ -27,6 +27,7 @@ from handprior_runtime.engine import control_batch, samplers
 from handprior_runtime.engine.control_adapters import EngineControls, load_controls
 from handprior_runtime.engine.controls import ControlRequest, ControlsAck, SessionControls, unchanged
 from handprior_runtime.engine.backends import Backend, OnnxBackend, TorchBackend, pick_device, set_cpu_threads
+from handprior_runtime.engine.cache import cache_root
 from handprior_runtime.engine.options import SessionOptions
 from handprior_runtime.engine.scheduler import Plan, Scheduler, SchedulerConfig
 from handprior_runtime.engine.student import Student, load_student, smooth_over_frames
@@ -226,7 +227,7 @@ def make_backend(loaded: LoadedModel, config: EngineConfig, name: str = "model")
     if backend == "onnx":
         if device.type != "cpu":
             raise ValueError("the ONNX backend runs on the CPU; use backend 'torch' for CUDA")
-        onnx_dir = config.onnx_dir or str(Path.home() / ".cache" / "handprior" / "onnx" / loaded.meta.get("checksum", name)[:16])
+        onnx_dir = config.onnx_dir or str(cache_root() / "onnx" / loaded.meta.get("checksum", name)[:16])
         return OnnxBackend(loaded.model, onnx_dir, threads=config.threads)
     if backend == "torch":
         return TorchBackend(loaded.model, device, half=config.half, compile=config.compile,

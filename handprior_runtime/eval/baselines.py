@@ -61,7 +61,8 @@ class Clip:
     hands: np.ndarray  # (T, 32, 6) hand state
     split: str
     mirrored: bool = False
-    hands_source: str = "unknown"  # "synthetic" | "captured"
+    wrists: str = "unknown"  # "captured" | "synthetic", as clips.json records each part
+    fingers: str = "unknown"
     content: str | None = None  # the clip's labels, where the data has them (the synthetic generator reads them)
     style: str | None = None
 
@@ -83,8 +84,8 @@ def load_clips(data_dir: str | Path, split: str | None = None) -> list[Clip]:
         if split is not None and c["split"] != split:
             continue
         a, b = int(c["start"]), int(c["start"]) + int(c["length"])
-        out.append(Clip(c["name"], body[a:b], hands[a:b], c["split"], bool(c.get("mirrored", False)), c.get("hands", "unknown"),
-                        c.get("content"), c.get("style")))
+        out.append(Clip(c["name"], body[a:b], hands[a:b], c["split"], bool(c.get("mirrored", False)),
+                        c.get("wrists", "unknown"), c.get("fingers", "unknown"), c.get("content"), c.get("style")))
     return out
 
 

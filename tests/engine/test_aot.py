@@ -137,3 +137,17 @@ def test_auto_builds_in_the_background_and_switches_between_calls(cache, tmp_pat
     assert backend.compiled == "aot" and engine.compiled() == {"prior": "aot"}
     torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-4)
     engine.shutdown()
+
+
+def test_auto_with_a_cache_it_cannot_write_serves_eagerly(tiny_checkpoint, tmp_path, monkeypatch):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("HANDPRIOR_CACHE_DIR", str(blocker / "cache"))  # mkdir under a file fails
+    engine = Engine(load_checkpoint(tiny_checkpoint), EngineConfig(backend="torch", student="none", compile="auto"))
+    engine.start()  # where the background build would begin
+    try:
+        assert engine.running and engine.compiled() == {"prior": "none"}
+        x, t, cond, _ = _call(engine.backend.model, 2)
+        assert engine.backend.denoise(x, t, cond).shape == x.shape
+    finally:
+        engine.shutdown()
