@@ -12,7 +12,7 @@ mkdir -p "$OUT"
 for t in 2 1; do
   $PY -m handprior_runtime.cli compile --threads $t >> "$OUT/compile.log" 2>&1
 done
-$PY benchmarks/throughput.py --quick --backends torch --json "$OUT/throughput.json" > "$OUT/throughput.log" 2>&1
+$PY benchmarks/throughput.py --quick --backends torch --compile-ab --json "$OUT/throughput.json" > "$OUT/throughput.log" 2>&1
 $PY benchmarks/frame_profile.py --sessions 16 --commit 5 --frames 150 --json "$OUT/frame_profile.json" > "$OUT/frame_profile.log" 2>&1
 $PY benchmarks/complete_long.py --json "$OUT/complete_long.json" > "$OUT/complete_long.log" 2>&1
 for n in 1 4 16; do

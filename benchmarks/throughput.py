@@ -287,6 +287,37 @@ def sampler_cases(engine: Engine, body, hierarchy: str, sampler: str, steps: int
     return r
 
 
+# The end-to-end cases the compiled denoisers are compared on (--compile-ab): the
+# student's one stream, and 1 and 16 sessions at commit 5 (the issue's real-time case).
+AB_CASES = ((1, 45, 900), (1, 5, 180), (16, 5, 180))
+
+
+def compile_ab(loaded, body, hierarchy: str, rounds: int = 3) -> dict:
+    """The same cases on an eager engine and on one running the compiled packages, alternating
+    in ``rounds`` rounds (this VM's speed drifts within minutes); medians and their ratio."""
+    engines = {mode: Engine(loaded, EngineConfig(backend="torch", device="cpu", max_wait_ms=0.0, compile=mode))
+               for mode in ("none", "aot")}
+    for e in engines.values():
+        one_stream(e, body, hierarchy, 1, 90, "distilled")  # warm up
+    fps: dict = {(mode, case): [] for mode in engines for case in AB_CASES}
+    for _ in range(rounds):
+        for case in AB_CASES:
+            for mode, e in engines.items():
+                n, commit, frames = case
+                fps[(mode, case)].append(run_case(e, body, hierarchy, n, commit, 1, frames,
+                                                  sampler="distilled")["fps_aggregate"])
+    out = []
+    print(f"\ncompiled against eager, the student, {rounds} alternating rounds (median aggregate frames/s)")
+    for case in AB_CASES:
+        n, commit, _ = case
+        eager, compiled = (float(np.median(fps[(m, case)])) for m in ("none", "aot"))
+        out.append({"sessions": n, "commit": commit, "eager_fps": round(eager, 1), "compiled_fps": round(compiled, 1),
+                    "ratio": round(compiled / eager, 2), "rounds": {m: fps[(m, case)] for m in engines}})
+        print(f"  {n:>2} sessions, commit {commit:>2}: eager {eager:8.1f}  compiled {compiled:8.1f}  "
+              f"{compiled / eager:.2f}x")
+    return {"compiled": engines["aot"].compiled(), "cases": out}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", default=str(BUNDLED_MODEL))
@@ -299,6 +330,8 @@ def main(argv=None) -> int:
     ap.add_argument("--controls", action="store_true", help="measure the control adapters' cost instead")
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (default: cores)")
     ap.add_argument("--denoiser-only", action="store_true", help="only the batched denoiser's rate (a minute)")
+    ap.add_argument("--compile-ab", action="store_true",
+                    help="also compare eager and compiled engines end to end, alternating (AB_CASES)")
     ap.add_argument("--compile", default="aot", choices=("none", "aot", "torch"),
                     help="the denoisers the engine runs (EngineConfig.compile; default aot, what `handprior serve` "
                          "runs once its packages are built: they are built first if missing)")
@@ -355,6 +388,8 @@ def main(argv=None) -> int:
                       f"{100 * d['fraction_of_adjacent_peak']:.0f}% of the adjacent peak ({d['adjacent_peak_gflops']}); "
                       f"eager {d['eager_gflops']} = {100 * d['eager_fraction_of_adjacent_peak']:.0f}%; "
                       f"{d['speedup_over_eager']}x (medians of 3 rounds)")
+    if args.compile_ab:
+        results["compile_ab"] = compile_ab(loaded, body, hierarchy)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
         print(f"\nwrote {args.json}")

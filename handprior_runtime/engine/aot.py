@@ -52,7 +52,7 @@ from handprior_runtime.model.network import CONDITION_BATCH_AXIS, Condition, Den
 log = logging.getLogger("handprior.aot")
 
 COMPILE_MODES = ("none", "cached", "aot", "auto", "torch")
-MAX_BATCH = 4096  # rows a package accepts (the engine's calls are at most 2 x max_batch)
+MAX_BATCH = 1 << 14  # rows a package accepts: the engine calls with at most 2 x max_batch (<= 4096)
 
 
 class AotUnavailable(RuntimeError):
@@ -74,7 +74,7 @@ def compiler() -> str | None:
 def package_path(checksum: str, guided: bool, threads: int | None = None) -> Path:
     """Where the package of these weights (``checksum``) for this machine lives."""
     h = hashlib.sha256()
-    parts = (checksum, "guided" if guided else "prior", torch.__version__, platform.machine(),
+    parts = (checksum, "guided" if guided else "prior", str(MAX_BATCH), torch.__version__, platform.machine(),
              torch.backends.cpu.get_cpu_capability(), str(threads or torch.get_num_threads()))
     for part in parts:
         h.update(part.encode() + b"\0")
