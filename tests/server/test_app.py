@@ -41,6 +41,7 @@ def test_health_ready_models(client):
     assert len(models) == 1
     m = models[0]
     assert m["parameters"] > 0 and "latent_dim" in m["config"] and m["licence"]
+    assert m["compiled"]["prior"] == "none"  # the suite runs eagerly (conftest: HANDPRIOR_COMPILE=none)
 
 
 def test_the_heap_of_startup_is_left_out_of_gc_passes(client):
