@@ -151,3 +151,14 @@ def test_auto_with_a_cache_it_cannot_write_serves_eagerly(tiny_checkpoint, tmp_p
         assert engine.backend.denoise(x, t, cond).shape == x.shape
     finally:
         engine.shutdown()
+
+
+def test_the_compile_command_builds_what_a_cached_engine_then_runs(cache, tiny_checkpoint, capsys):
+    from handprior_runtime.cli import main
+
+    threads = torch.get_num_threads()
+    assert main(["compile", "--model", str(tiny_checkpoint), "--no-student", "--threads", str(threads)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("prior: ") and str(cache) in out and f"{threads} threads" in out
+    engine = Engine(load_checkpoint(tiny_checkpoint), EngineConfig(backend="torch", student="none", compile="cached"))
+    assert engine.compiled() == {"prior": "aot"}
