@@ -109,12 +109,16 @@ def rollouts(loaded, data: str, clips: int, seeds: int, threads: int | None, sam
         rows["samples around their mean"].append(float(geodesic_deg(S, M[None]).mean()))
         rows["capture around its clip mean"].append(_angle(G, _mean_wrist(G)))
         twists.append((forearm_twist(G), forearm_twist(S[0])))
+    # The first 45 frames (1.5 s) of each clip: the twist from the body alone, before the
+    # stream's own history feeds back (README: the captured clips read high there).
+    first = {"twist about the forearm, first 1.5 s: generated": float(np.mean([p[:45].mean() for _, p in twists])),
+             "twist about the forearm, first 1.5 s: captured": float(np.mean([g[:45].mean() for g, _ in twists]))}
     tg, tp = (np.concatenate(t) for t in zip(*twists))  # (frames, 2): captured, seed 0's
     # The twist about the forearm (pronation) alone: how much of it the body tells.
     twist = {"twist about the forearm: one sample, |error|": float(np.abs(tp - tg).mean()),
              "twist about the forearm: training mean, |error|": float(np.abs(train_twist - tg).mean()),
              "twist about the forearm: correlation, one sample": float(np.mean([np.corrcoef(tg[:, h], tp[:, h])[0, 1] for h in range(2)]))}
-    return {k: float(np.mean(v)) for k, v in rows.items()} | twist | {"clips": len(test), "seeds": seeds}
+    return {k: float(np.mean(v)) for k, v in rows.items()} | twist | first | {"clips": len(test), "seeds": seeds}
 
 
 def captured_history_rollouts(loaded, data: str, clips: int, threads: int | None, sampler: str) -> float:

@@ -384,9 +384,16 @@ def evaluate_captured(engine, directory: str | Path, out_dir: str | Path, *, opt
     return doc
 
 
+# The first window's worth of template frames (30 FPS): the model's wrist from the body
+# alone, before its own history feeds back (a bias there is the body's reading, not drift).
+FIRST_FRAMES = 45
+
+
 def _twist_row(clip: CapturedClip, generated: np.ndarray) -> dict:
     captured, made = forearm_twist_deg(clip, clip.motion.rotations), forearm_twist_deg(clip, generated)
-    return {side: {"captured_deg": float(captured[side].mean()), "generated_deg": float(made[side].mean())} for side in SIDES}
+    return {side: {"captured_deg": float(captured[side].mean()), "generated_deg": float(made[side].mean()),
+                   "generated_first_deg": float(made[side][:FIRST_FRAMES].mean()),
+                   "generated_last_deg": float(made[side][-FIRST_FRAMES:].mean())} for side in SIDES}
 
 
 def _recorded_data_dir(engine) -> str | None:
@@ -510,10 +517,12 @@ def _wrist_split_lines(doc: dict) -> list[str]:
         "turned) and its swing (the hand pointing elsewhere), mean degrees; and the wrist's mean twist about the "
         "forearm on the template (deg, the same sign for mirror-image arms), captured, generated and over the "
         "training data (mean ± std). The body hardly shows the forearm's twist, so where a clip's palms turn "
-        "unlike the training data's, the model's wrist is off by about that difference.",
+        "unlike the training data's, the model's wrist is off by about that difference. The generated twist is "
+        f"also given over the first and the last {FIRST_FRAMES} frames (1.5 s): the first from the body alone, "
+        "before the model's own history feeds back.",
         "",
         "| clip | hand | model: twist / swing | straight: twist / swing | mean pose: twist / swing | "
-        "twist about the forearm: captured | generated | training data |",
+        "twist about the forearm: captured | generated (first / last 1.5 s) | training data |",
         "|---|---|---|---|---|---:|---:|---:|",
     ]
     for r in doc["per_clip"]:
@@ -522,8 +531,10 @@ def _wrist_split_lines(doc: dict) -> list[str]:
                      if m in r else "–" for m in ("model", base, mean)]
             tw = r["forearm_twist"][side]
             train = f"{tt[side]['mean_deg']:.1f} ± {tt[side]['std_deg']:.1f}" if tt else "–"
+            ends = (f" ({tw['generated_first_deg']:.0f} / {tw['generated_last_deg']:.0f})"
+                    if "generated_first_deg" in tw else "")
             lines.append(f"| {r['clip']} | {side} | {' | '.join(cells)} | {tw['captured_deg']:.1f} | "
-                         f"{tw['generated_deg']:.1f} | {train} |")
+                         f"{tw['generated_deg']:.1f}{ends} | {train} |")
     return lines
 
 

@@ -134,6 +134,8 @@ def test_evaluation_report_per_clip_and_overall(captured_dir, engine, tmp_path):
     assert "2 clips, 10.0 s" in md and "held (gen std" in md and "![waving](captured/waving.png)" in md
     assert "## Where the wrist error lies" in md and doc["training_twist"]["left"]["std_deg"] > 0
     assert all(set(r["forearm_twist"]) == {"left", "right"} for r in rows.values())
+    tw = rows["waving"]["forearm_twist"]["left"]  # also over the first and the last 1.5 s
+    assert {"generated_first_deg", "generated_last_deg"} <= set(tw) and "(first / last 1.5 s)" in md
     assert md == captured_markdown(json.loads((out / "captured.json").read_text()))
 
 
