@@ -54,8 +54,9 @@ class EngineConfig:
     threads: int | None = None  # CPU intra-op threads (default: cores)
     half: bool = False  # float16 on CUDA
     # Compiled denoisers (engine/aot.py): none | cached | aot | auto | torch. A package
-    # built ahead of time by inductor runs the denoiser 1.3-1.9x faster on the CPU
-    # (README, speed); 'auto' builds a missing one in the background.
+    # built ahead of time by inductor runs the denoiser 1.1-1.3x faster on the CPU at
+    # 16-128 windows a call and about 2x at one (README, speed); 'auto' builds a
+    # missing one in the background.
     compile: str = "none"
     onnx_dir: str | None = None  # where ONNX graphs are cached (default: a temp dir per model hash)
     max_sessions: int = 256
