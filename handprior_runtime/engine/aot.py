@@ -97,8 +97,9 @@ def build(model: HandPrior, path: Path) -> Path:
     (written whole, then renamed, so a reader never sees half a file)."""
     if compiler() is None:
         raise AotUnavailable("no C++ compiler on PATH (install g++ or set CXX) to compile the denoiser")
-    model = model.eval().float()
-    head, cond = _example_inputs(model)
+    model = model.eval()
+    with torch.no_grad():
+        head, cond = _example_inputs(model)
     batch = torch.export.Dim("batch", min=1, max=MAX_BATCH)
     shapes = [{0: batch}] * len(head) + [{CONDITION_BATCH_AXIS[k]: batch} for k in Condition._fields]
     wrapper = (GuidedDenoiseStep if model.config.guidance_input else DenoiseStep)(model).eval()
@@ -111,7 +112,8 @@ def build(model: HandPrior, path: Path) -> Path:
             torch._inductor.aoti_compile_and_package(exported, package_path=str(partial))
         os.replace(partial, path)
     except Exception as exc:  # inductor raises many kinds; the caller decides whether eager is fine
-        raise AotUnavailable(f"compiling the denoiser failed: {type(exc).__name__}: {str(exc).splitlines()[0][:300]}") from exc
+        first = (str(exc).splitlines() or [""])[0][:300]
+        raise AotUnavailable(f"compiling the denoiser failed: {type(exc).__name__}: {first}") from exc
     finally:
         partial.unlink(missing_ok=True)
     return path
