@@ -169,6 +169,8 @@ def ensure(model: HandPrior, checksum: str) -> CompiledDenoiser:
         found = load(path, guided)
         if found is not None:
             return found
+        if compiler() is None:  # said before the build is announced
+            raise AotUnavailable("no C++ compiler on PATH (install g++ or set CXX) to compile the denoiser")
         t0 = time.perf_counter()
         log.warning("compiling the %s denoiser for this CPU, once (about a minute on two cores) -> %s",
                     "student's" if guided else "prior's", path)
