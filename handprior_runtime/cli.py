@@ -181,9 +181,10 @@ def _compile(args: argparse.Namespace) -> int:
     if student is not None:
         models.append(("student", student.loaded))
     for name, m in models:
-        t0 = time.perf_counter()
-        compiled = aot.ensure(m.model, m.meta["checksum"])
-        print(f"{name}: {compiled.path} ({time.perf_counter() - t0:.0f} s, {threads} threads)")
+        for part in aot.PARTS:
+            t0 = time.perf_counter()
+            compiled = aot.ensure(m.model, m.meta["checksum"], part)
+            print(f"{name} {part}: {compiled.path} ({time.perf_counter() - t0:.0f} s, {threads} threads)")
     return 0
 
 

@@ -8,18 +8,22 @@ around the GEMMs; torch.compile does the same, but traces and compiles in every 
 process (about 90 s on two cores), where an AOTInductor package is a shared library
 that a later process loads in 10 ms. Measured in README, "Speed".
 
-A package holds the weights and code of one denoiser for one CPU, so its cache key
-is the weights' checksum, the network's source, the torch version, the CPU's vector
-ISA and the thread count it was built for (inductor fixes its loops' thread count at
-build time). The packages live in ``aot/`` of the engine's cache (engine/cache.py).
+Each model has two packages (``PARTS``): its denoise step, run every step, and its
+condition encoder, run once per window (the body tokens and every block's KCCA keys
+and values; after the denoiser, the largest cost of a streamed frame). A package
+holds the weights and code of one part for one CPU, so its cache key is the weights'
+checksum, the part, the network's source, the torch version, the CPU's vector ISA and
+the thread count it was built for (inductor fixes its loops' thread count at build
+time). The packages live in ``aot/`` of the engine's cache (engine/cache.py).
 
 Modes (``EngineConfig.compile``, ``handprior serve --compile``):
 
 - ``none``: eager torch.
 - ``cached``: a package already built for this model and CPU, else eager (never builds).
-- ``aot``: build what is missing now (about 40 s per denoiser on two cores), then use it.
-- ``auto``: ``cached``, and a missing package is built by a background process at low
-  priority while the engine serves eagerly; the engine switches to it when it is ready.
+- ``aot``: build what is missing now (15-55 s per package on two cores), then use it.
+- ``auto``: ``cached``, and a model whose denoiser package is missing has both built by
+  a background process at low priority while the engine serves eagerly; the engine
+  switches to them when they are ready.
 - ``torch``: ``torch.compile`` in this process.
 
 Calls with control adapters stay eager (their hooks are Python callables per batch),
@@ -47,7 +51,8 @@ import torch
 
 from handprior_runtime.engine.cache import cache_root
 from handprior_runtime.model import network
-from handprior_runtime.model.network import CONDITION_BATCH_AXIS, Condition, DenoiseStep, GuidedDenoiseStep, HandPrior
+from handprior_runtime.model.network import (CONDITION_BATCH_AXIS, Condition, ConditionEncoder, DenoiseStep,
+                                             GuidedDenoiseStep, HandPrior)
 
 log = logging.getLogger("handprior.aot")
 
@@ -71,15 +76,19 @@ def compiler() -> str | None:
     return None
 
 
-def package_path(checksum: str, guided: bool, threads: int | None = None) -> Path:
-    """Where the package of these weights (``checksum``) for this machine lives."""
+PARTS = ("denoiser", "encoder")  # the denoise step (every step) and the condition encoder (every window)
+
+
+def package_path(checksum: str, guided: bool, threads: int | None = None, part: str = "denoiser") -> Path:
+    """Where the package of ``part`` of these weights (``checksum``) for this machine lives."""
     h = hashlib.sha256()
-    parts = (checksum, "guided" if guided else "prior", str(MAX_BATCH), torch.__version__, platform.machine(),
-             torch.backends.cpu.get_cpu_capability(), str(threads or torch.get_num_threads()))
-    for part in parts:
-        h.update(part.encode() + b"\0")
+    fields = (checksum, "guided" if guided else "prior", part, str(MAX_BATCH), torch.__version__, platform.machine(),
+              torch.backends.cpu.get_cpu_capability(), str(threads or torch.get_num_threads()))
+    for field in fields:
+        h.update(field.encode() + b"\0")
     h.update(Path(network.__file__).read_bytes())  # the graph is traced from this code
-    return cache_dir() / f"{'student' if guided else 'prior'}-{h.hexdigest()[:24]}.pt2"
+    suffix = "" if part == "denoiser" else f"-{part}"
+    return cache_dir() / f"{'student' if guided else 'prior'}{suffix}-{h.hexdigest()[:24]}.pt2"
 
 
 def _example_inputs(model: HandPrior, batch: int = 2) -> tuple:
@@ -92,23 +101,36 @@ def _example_inputs(model: HandPrior, batch: int = 2) -> tuple:
     return head, tuple(cond)
 
 
-def build(model: HandPrior, path: Path) -> Path:
-    """Export ``model``'s denoise step with a dynamic batch and compile it into the package ``path``
+def _encoder_inputs(model: HandPrior, batch: int = 2) -> tuple:
+    cfg = model.config
+    return (torch.zeros(batch, cfg.window_frames, cfg.num_body_joints, cfg.body_feat_dim),
+            torch.zeros(batch, cfg.history_frames, cfg.hand_dim), torch.ones(batch, dtype=torch.bool),
+            torch.ones(batch, dtype=torch.bool))
+
+
+def build(model: HandPrior, path: Path, part: str = "denoiser") -> Path:
+    """Export ``part`` of ``model`` with a dynamic batch and compile it into the package ``path``
     (written whole, then renamed, so a reader never sees half a file)."""
     if compiler() is None:
         raise AotUnavailable("no C++ compiler on PATH (install g++ or set CXX) to compile the denoiser")
     model = model.eval()
-    with torch.no_grad():
-        head, cond = _example_inputs(model)
     batch = torch.export.Dim("batch", min=1, max=MAX_BATCH)
-    shapes = [{0: batch}] * len(head) + [{CONDITION_BATCH_AXIS[k]: batch} for k in Condition._fields]
-    wrapper = (GuidedDenoiseStep if model.config.guidance_input else DenoiseStep)(model).eval()
+    if part == "encoder":
+        inputs = _encoder_inputs(model)
+        shapes = [{0: batch}] * len(inputs)
+        wrapper = ConditionEncoder(model).eval()
+    else:
+        with torch.no_grad():
+            head, cond = _example_inputs(model)
+        inputs = (*head, *cond)
+        shapes = [{0: batch}] * len(head) + [{CONDITION_BATCH_AXIS[k]: batch} for k in Condition._fields]
+        wrapper = (GuidedDenoiseStep if model.config.guidance_input else DenoiseStep)(model).eval()
     path.parent.mkdir(parents=True, exist_ok=True)
     partial = path.with_name(f".partial-{os.getpid()}-{path.name}")  # inductor wants the .pt2 suffix
     try:
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # torch.export's and inductor's own chatter; our code raises none
-            exported = torch.export.export(wrapper, (*head, *cond), dynamic_shapes=shapes)
+            exported = torch.export.export(wrapper, inputs, dynamic_shapes=shapes)
             torch._inductor.aoti_compile_and_package(exported, package_path=str(partial))
         os.replace(partial, path)
     except Exception as exc:  # inductor raises many kinds; the caller decides whether eager is fine
@@ -135,13 +157,29 @@ class CompiledDenoiser:
         return self._run(*(a.contiguous() for a in (*head, *cond)))
 
 
-def load(path: Path, guided: bool) -> CompiledDenoiser | None:
+class CompiledEncoder:
+    """A loaded encoder package with :meth:`HandPrior.encode_condition`'s call signature."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._run = torch._inductor.aoti_load_package(str(path))
+
+    def __call__(self, body: torch.Tensor, history: torch.Tensor, keep: torch.Tensor | None = None,
+                 keep_history: torch.Tensor | None = None) -> Condition:
+        B = body.shape[0]
+        keep = torch.ones(B, dtype=torch.bool) if keep is None else keep.bool()
+        keep_history = keep if keep_history is None else keep_history.bool()
+        history = history.reshape(B, history.shape[1], -1)
+        return Condition(*self._run(*(a.contiguous() for a in (body, history, keep, keep_history))))
+
+
+def load(path: Path, guided: bool, part: str = "denoiser") -> CompiledDenoiser | CompiledEncoder | None:
     """The package at ``path``, or None if there is none or it does not load (a stale or broken
     file is removed so that it is built again)."""
     if not path.is_file():
         return None
     try:
-        return CompiledDenoiser(path, guided)
+        return CompiledEncoder(path) if part == "encoder" else CompiledDenoiser(path, guided)
     except Exception as exc:
         log.warning("the compiled denoiser %s does not load (%s: %s); removing it, running eagerly", path,
                     type(exc).__name__, exc)
@@ -161,22 +199,22 @@ def _build_lock(path: Path):
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
-def ensure(model: HandPrior, checksum: str) -> CompiledDenoiser:
-    """The package of ``model`` for this machine, built first if it is missing."""
+def ensure(model: HandPrior, checksum: str, part: str = "denoiser") -> CompiledDenoiser | CompiledEncoder:
+    """The package of ``part`` of ``model`` for this machine, built first if it is missing."""
     guided = model.config.guidance_input
-    path = package_path(checksum, guided)
+    path = package_path(checksum, guided, part=part)
     with _build_lock(path):
-        found = load(path, guided)
+        found = load(path, guided, part)
         if found is not None:
             return found
         if compiler() is None:  # said before the build is announced
             raise AotUnavailable("no C++ compiler on PATH (install g++ or set CXX) to compile the denoiser")
         t0 = time.perf_counter()
-        log.warning("compiling the %s denoiser for this CPU, once (about a minute on two cores) -> %s",
-                    "student's" if guided else "prior's", path)
-        build(model, path)
+        log.warning("compiling the %s %s for this CPU, once (about a minute on two cores) -> %s",
+                    "student's" if guided else "prior's", part, path)
+        build(model, path, part)
         log.warning("compiled in %.0f s", time.perf_counter() - t0)
-    found = load(path, guided)
+    found = load(path, guided, part)
     if found is None:
         raise AotUnavailable(f"{path}: built but does not load")
     return found
@@ -262,6 +300,19 @@ def denoiser_for(model: HandPrior, mode: str, checksum: str | None, model_dir: P
     return model.denoise, None, "none"
 
 
+def encoder_for(model: HandPrior, mode: str, checksum: str | None, device: torch.device,
+                dtype: torch.dtype) -> Callable:
+    """The condition encoder for ``mode``: a package where the denoiser's mode would run one
+    (built now for 'aot'; 'auto' builds it with the denoiser in the background), else eager."""
+    if mode in ("none", "torch") or device.type != "cpu" or dtype != torch.float32 or checksum is None:
+        return model.encode_condition
+    if mode == "aot":
+        return ensure(model, checksum, "encoder")
+    found = load(package_path(checksum, model.config.guidance_input, part="encoder"), model.config.guidance_input,
+                 "encoder")
+    return found if found is not None else model.encode_condition
+
+
 def main(argv: list[str] | None = None) -> int:
     """The background build: ``python -m handprior_runtime.engine.aot MODEL_DIR --threads N``."""
     from handprior_runtime.model.checkpoint import load_checkpoint
@@ -277,7 +328,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.model}: its weights changed since the engine loaded them", file=sys.stderr)
         return 1
     try:
-        ensure(loaded.model, loaded.meta["checksum"])
+        for part in PARTS:  # the denoiser first: the larger share of a streamed frame
+            ensure(loaded.model, loaded.meta["checksum"], part)
     except AotUnavailable as exc:
         print(str(exc), file=sys.stderr)
         return 1

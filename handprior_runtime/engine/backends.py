@@ -35,6 +35,7 @@ from typing import Any, Protocol, Sequence
 import numpy as np
 import torch
 
+from handprior_runtime.engine import aot
 from handprior_runtime.model.network import CONDITION_BATCH_AXIS, Condition, ConditionEncoder, DenoiseStep, HandPrior
 
 Rows = Sequence[tuple[Any, int]]  # (a condition from encode, one of its rows), in batch order
@@ -97,8 +98,6 @@ class TorchBackend:
                  checksum: str | None = None, model_dir: Path | None = None) -> None:
         """``compile``: one of engine/aot.py's modes; ``checksum`` / ``model_dir``: the checkpoint's,
         which key a compiled package and let a background process build one."""
-        from handprior_runtime.engine import aot
-
         self.device = device
         self.model = model.to(device).eval()
         # Half precision only on CUDA: CPU float16 matmuls are slower, not faster.
@@ -109,6 +108,9 @@ class TorchBackend:
         self._switch_lock = threading.Lock()
         self._denoise, self._building, self.compiled = aot.denoiser_for(self.model, compile, checksum, model_dir,
                                                                         device, self.dtype)
+        self._encode = aot.encoder_for(self.model, compile, checksum, device, self.dtype)
+        self._encoder_path = (aot.package_path(checksum, self.model.config.guidance_input, part="encoder")
+                              if self._building is not None else None)
         self._null: Condition | None = None
         self.adapters: dict = {}  # adapter kind -> ControlAdapter on this device (attach_adapters)
 
@@ -150,6 +152,9 @@ class TorchBackend:
             self._building = None
             if found is not None:
                 self._denoise, self.compiled = found, "aot"
+                encoder = aot.load(self._encoder_path, self.model.config.guidance_input, "encoder")
+                if encoder is not None:
+                    self._encode = encoder
 
     def compiled_now(self) -> str:
         """Which denoiser runs ("none", "aot", "torch"), after taking a finished background build."""
@@ -173,7 +178,9 @@ class TorchBackend:
         b = torch.from_numpy(np.ascontiguousarray(body)).to(self.device, self.dtype)
         h = torch.from_numpy(np.ascontiguousarray(history.reshape(len(history), history.shape[1], -1))).to(self.device, self.dtype)
         keep_h = torch.from_numpy(np.asarray(has_history, dtype=bool)).to(self.device)
-        return self.model.encode_condition(b, h, keep_history=keep_h)
+        if self._building is not None:
+            self._switch_when_built()
+        return self._encode(b, h, keep_history=keep_h)
 
     @torch.inference_mode()
     def _null_rows(self, n: int) -> Condition:

@@ -63,6 +63,19 @@ def test_a_package_equals_the_eager_denoiser_at_every_batch_and_is_built_once(ca
     stamp = compiled.path.stat().st_mtime_ns
     again = aot.ensure(model, checksum=f"test-{guided}")
     assert again.path == compiled.path and compiled.path.stat().st_mtime_ns == stamp
+    # The condition encoder's package: the same condition, history dropped where asked.
+    encoder = aot.ensure(model, checksum=f"test-{guided}", part="encoder")
+    assert encoder.path != compiled.path
+    g = torch.Generator().manual_seed(5)
+    cfg = model.config
+    for batch in (1, 5):
+        body = torch.randn(batch, cfg.window_frames, cfg.num_body_joints, cfg.body_feat_dim, generator=g)
+        hist = torch.randn(batch, cfg.history_frames, 32, 6, generator=g)
+        keep_h = torch.arange(batch) % 2 == 1
+        with torch.inference_mode():
+            want, got = model.encode_condition(body, hist, keep_history=keep_h), encoder(body, hist, keep_history=keep_h)
+        for name, a, b in zip(want._fields, got, want):
+            torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4, msg=lambda m, name=name: f"{name}: {m}")
 
 
 def test_the_package_key_names_the_weights_the_model_kind_and_the_threads():
@@ -89,6 +102,8 @@ def test_an_engine_streams_the_same_hands_compiled_or_not(cache, tiny_checkpoint
     eager = Engine(load_checkpoint(tiny_checkpoint), EngineConfig(backend="torch", student="none"))
     built = Engine(load_checkpoint(tiny_checkpoint), EngineConfig(backend="torch", student="none", compile="aot"))
     assert eager.compiled() == {"prior": "none"} and built.compiled() == {"prior": "aot"}
+    assert isinstance(built.backend._encode, aot.CompiledEncoder) and not isinstance(eager.backend._encode,
+                                                                                     aot.CompiledEncoder)
     # A later engine in 'cached' mode loads the package 'aot' built.
     cached = Engine(load_checkpoint(tiny_checkpoint), EngineConfig(backend="torch", student="none", compile="cached"))
     assert cached.compiled() == {"prior": "aot"}
@@ -135,6 +150,7 @@ def test_auto_builds_in_the_background_and_switches_between_calls(cache, tmp_pat
         time.sleep(1.0)
         got = backend.denoise(x, t, cond)  # the switch happens at a call
     assert backend.compiled == "aot" and engine.compiled() == {"prior": "aot"}
+    assert isinstance(backend._encode, aot.CompiledEncoder)  # built by the same background process
     torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-4)
     engine.shutdown()
 
@@ -159,6 +175,8 @@ def test_the_compile_command_builds_what_a_cached_engine_then_runs(cache, tiny_c
     threads = torch.get_num_threads()
     assert main(["compile", "--model", str(tiny_checkpoint), "--no-student", "--threads", str(threads)]) == 0
     out = capsys.readouterr().out
-    assert out.startswith("prior: ") and str(cache) in out and f"{threads} threads" in out
+    lines = out.splitlines()
+    assert [ln.split(":")[0] for ln in lines] == ["prior denoiser", "prior encoder"]
+    assert all(str(cache) in ln and f"{threads} threads" in ln for ln in lines)
     engine = Engine(load_checkpoint(tiny_checkpoint), EngineConfig(backend="torch", student="none", compile="cached"))
-    assert engine.compiled() == {"prior": "aot"}
+    assert engine.compiled() == {"prior": "aot"} and isinstance(engine.backend._encode, aot.CompiledEncoder)
