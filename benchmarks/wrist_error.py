@@ -43,6 +43,7 @@ from handprior_runtime.engine.options import SessionOptions  # noqa: E402
 from handprior_runtime.eval.baselines import chordal_mean, load_clips  # noqa: E402
 from handprior_runtime.eval.clips import select_clips  # noqa: E402
 from handprior_runtime.eval.generate import generate, make_engine  # noqa: E402
+from handprior_runtime.eval.captured import FIRST_FRAMES  # noqa: E402
 from handprior_runtime.eval.metrics import forearm_twist, geodesic_deg, wrist_local  # noqa: E402
 from handprior_runtime.eval.settings import EvalSettings  # noqa: E402
 from handprior_runtime.model.checkpoint import load_checkpoint  # noqa: E402
@@ -109,10 +110,12 @@ def rollouts(loaded, data: str, clips: int, seeds: int, threads: int | None, sam
         rows["samples around their mean"].append(float(geodesic_deg(S, M[None]).mean()))
         rows["capture around its clip mean"].append(_angle(G, _mean_wrist(G)))
         twists.append((forearm_twist(G), forearm_twist(S[0])))
-    # The first 45 frames (1.5 s) of each clip: the twist from the body alone, before the
+    # The first window of each clip (1.5 s): the twist from the body alone, before the
     # stream's own history feeds back (README: the captured clips read high there).
-    first = {"twist about the forearm, first 1.5 s: generated": float(np.mean([p[:45].mean() for _, p in twists])),
-             "twist about the forearm, first 1.5 s: captured": float(np.mean([g[:45].mean() for g, _ in twists]))}
+    first = {"twist about the forearm, first 1.5 s: generated":
+             float(np.mean([p[:FIRST_FRAMES].mean() for _, p in twists])),
+             "twist about the forearm, first 1.5 s: captured":
+             float(np.mean([g[:FIRST_FRAMES].mean() for g, _ in twists]))}
     tg, tp = (np.concatenate(t) for t in zip(*twists))  # (frames, 2): captured, seed 0's
     # The twist about the forearm (pronation) alone: how much of it the body tells.
     twist = {"twist about the forearm: one sample, |error|": float(np.abs(tp - tg).mean()),

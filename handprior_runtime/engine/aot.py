@@ -45,7 +45,7 @@ import sys
 import time
 import warnings
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import torch
 
@@ -110,9 +110,8 @@ def _encoder_inputs(model: HandPrior, batch: int = 2) -> tuple:
 
 def build(model: HandPrior, path: Path, part: str = "denoiser") -> Path:
     """Export ``part`` of ``model`` with a dynamic batch and compile it into the package ``path``
-    (written whole, then renamed, so a reader never sees half a file)."""
-    if compiler() is None:
-        raise AotUnavailable("no C++ compiler on PATH (install g++ or set CXX) to compile the denoiser")
+    (written whole, then renamed, so a reader never sees half a file). :func:`ensure` checks
+    for a compiler first."""
     model = model.eval()
     batch = torch.export.Dim("batch", min=1, max=MAX_BATCH)
     if part == "encoder":
@@ -181,7 +180,7 @@ def load(path: Path, guided: bool, part: str = "denoiser") -> CompiledDenoiser |
     try:
         return CompiledEncoder(path) if part == "encoder" else CompiledDenoiser(path, guided)
     except Exception as exc:
-        log.warning("the compiled denoiser %s does not load (%s: %s); removing it, running eagerly", path,
+        log.warning("the compiled package %s does not load (%s: %s); removing it, running eagerly", path,
                     type(exc).__name__, exc)
         path.unlink(missing_ok=True)
         return None
@@ -221,15 +220,16 @@ def ensure(model: HandPrior, checksum: str, part: str = "denoiser") -> CompiledD
 
 
 class BackgroundBuild:
-    """A low-priority process building one missing package (mode ``auto``), started with the
-    engine (:meth:`start`: an engine that fails to start leaves nothing running); :meth:`ready`
-    polls it."""
+    """A low-priority process building a model's missing packages, both parts (mode ``auto``),
+    started with the engine (:meth:`start`: an engine that fails to start leaves nothing
+    running); :meth:`ready` polls it."""
 
     def __init__(self, model_dir: Path, checksum: str, guided: bool, threads: int) -> None:
-        self.path, self.guided = package_path(checksum, guided, threads), guided
+        self.paths = {part: package_path(checksum, guided, threads, part) for part in PARTS}
+        self.guided = guided
         self.command = [sys.executable, "-m", "handprior_runtime.engine.aot", str(model_dir), "--threads",
                         str(threads), "--checksum", checksum]
-        self.log_path = self.path.with_suffix(".log")
+        self.log_path = self.paths["denoiser"].with_suffix(".log")
         self.process: subprocess.Popen | None = None
         self.failed = False
 
@@ -238,9 +238,9 @@ class BackgroundBuild:
             return
         log.warning("the %s denoiser is not compiled for this CPU yet: serving eagerly while a background process "
                     "builds it (about a minute on two cores) -> %s", "student's" if self.guided else "prior's",
-                    self.path)
+                    self.paths["denoiser"])
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.log_path.parent.mkdir(parents=True, exist_ok=True)
             # Its output goes to a file, not a pipe that nobody reads while it builds.
             with open(self.log_path, "wb") as out:
                 self.process = subprocess.Popen(self.command, stdin=subprocess.DEVNULL, stdout=out,
@@ -249,20 +249,23 @@ class BackgroundBuild:
             log.warning("cannot build the compiled denoiser in the background (%s); staying eager", exc)
             self.failed = True
 
-    def ready(self) -> CompiledDenoiser | None | bool:
-        """False until started and while building; then the loaded package, or None if the build failed."""
+    def ready(self) -> dict | None | bool:
+        """False until started and while building; then {part: loaded package} of the parts that
+        load (the denoiser among them), or None if the build failed."""
         if self.failed:
             return None
         if self.process is None or self.process.poll() is None:
             return False
         if self.process.returncode != 0:
             lines = self.log_path.read_text(errors="replace").strip().splitlines() if self.log_path.is_file() else []
-            log.warning("background compile of %s failed (%s; log %s); staying eager", self.path,
+            log.warning("background compile of %s failed (%s; log %s); staying eager", self.paths["denoiser"],
                         lines[-1] if lines else f"exit {self.process.returncode}", self.log_path)
             return None
-        found = load(self.path, self.guided)
-        if found is not None:
-            log.info("switched to the compiled denoiser %s", self.path)
+        found = {part: load(path, self.guided, part) for part, path in self.paths.items()}
+        found = {part: f for part, f in found.items() if f is not None}
+        if "denoiser" not in found:
+            return None
+        log.info("switched to the compiled packages %s", ", ".join(str(f.path) for f in found.values()))
         return found
 
     def cancel(self) -> None:
@@ -275,42 +278,41 @@ class BackgroundBuild:
                 self.process.wait()
 
 
-def denoiser_for(model: HandPrior, mode: str, checksum: str | None, model_dir: Path | None,
-                 device: torch.device, dtype: torch.dtype) -> tuple[Callable, BackgroundBuild | None, str]:
-    """(the denoise callable, a background build or None, the mode in effect) for ``mode``."""
+class Compiled(NamedTuple):
+    """What a backend runs for one model: its denoise and encode callables, a background build
+    still to come (or None) and the denoiser's mode in effect ("none", "aot", "torch")."""
+
+    denoise: Callable
+    encode: Callable
+    building: BackgroundBuild | None
+    mode: str
+
+
+def compiled_for(model: HandPrior, mode: str, checksum: str | None, model_dir: Path | None,
+                 device: torch.device, dtype: torch.dtype) -> Compiled:
+    """The denoiser and condition encoder that ``mode`` gives ``model`` here (module docstring)."""
     if mode not in COMPILE_MODES:
         raise ValueError(f"compile must be one of {', '.join(COMPILE_MODES)}, got {mode!r}")
+    eager = Compiled(model.denoise, model.encode_condition, None, "none")
     if mode == "none":
-        return model.denoise, None, "none"
+        return eager
     if mode == "torch":
-        return torch.compile(model.denoise, dynamic=True), None, "torch"
+        return eager._replace(denoise=torch.compile(model.denoise, dynamic=True), mode="torch")
     if device.type != "cpu" or dtype != torch.float32 or checksum is None:
         if mode == "aot":
             raise AotUnavailable("compile 'aot' is for float32 models on the CPU with a checksum "
                                  f"(here: {device.type}, {dtype})")
-        return model.denoise, None, "none"
+        return eager
     if mode == "aot":
-        return ensure(model, checksum), None, "aot"
-    found = load(package_path(checksum, model.config.guidance_input), model.config.guidance_input)
-    if found is not None:
-        return found, None, "aot"
+        return Compiled(ensure(model, checksum), ensure(model, checksum, "encoder"), None, "aot")
+    guided = model.config.guidance_input
+    denoiser, encoder = (load(package_path(checksum, guided, part=part), guided, part) for part in PARTS)
+    found = eager._replace(encode=encoder or model.encode_condition)
+    if denoiser is not None:
+        return found._replace(denoise=denoiser, mode="aot")
     if mode == "auto" and model_dir is not None and compiler() is not None:
-        return model.denoise, BackgroundBuild(model_dir, checksum, model.config.guidance_input,
-                                              torch.get_num_threads()), "none"
-    return model.denoise, None, "none"
-
-
-def encoder_for(model: HandPrior, mode: str, checksum: str | None, device: torch.device,
-                dtype: torch.dtype) -> Callable:
-    """The condition encoder for ``mode``: a package where the denoiser's mode would run one
-    (built now for 'aot'; 'auto' builds it with the denoiser in the background), else eager."""
-    if mode in ("none", "torch") or device.type != "cpu" or dtype != torch.float32 or checksum is None:
-        return model.encode_condition
-    if mode == "aot":
-        return ensure(model, checksum, "encoder")
-    found = load(package_path(checksum, model.config.guidance_input, part="encoder"), model.config.guidance_input,
-                 "encoder")
-    return found if found is not None else model.encode_condition
+        return found._replace(building=BackgroundBuild(model_dir, checksum, guided, torch.get_num_threads()))
+    return found
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -106,11 +106,8 @@ class TorchBackend:
             self.model = self.model.to(self.dtype)
         # Calls with control hooks stay eager (a hook is a Python callable per batch).
         self._switch_lock = threading.Lock()
-        self._denoise, self._building, self.compiled = aot.denoiser_for(self.model, compile, checksum, model_dir,
-                                                                        device, self.dtype)
-        self._encode = aot.encoder_for(self.model, compile, checksum, device, self.dtype)
-        self._encoder_path = (aot.package_path(checksum, self.model.config.guidance_input, part="encoder")
-                              if self._building is not None else None)
+        self._denoise, self._encode, self._building, self.compiled = aot.compiled_for(
+            self.model, compile, checksum, model_dir, device, self.dtype)
         self._null: Condition | None = None
         self.adapters: dict = {}  # adapter kind -> ControlAdapter on this device (attach_adapters)
 
@@ -151,10 +148,8 @@ class TorchBackend:
                 return
             self._building = None
             if found is not None:
-                self._denoise, self.compiled = found, "aot"
-                encoder = aot.load(self._encoder_path, self.model.config.guidance_input, "encoder")
-                if encoder is not None:
-                    self._encode = encoder
+                self._encode = found.get("encoder", self._encode)
+                self._denoise, self.compiled = found["denoiser"], "aot"
 
     def compiled_now(self) -> str:
         """Which denoiser runs ("none", "aot", "torch"), after taking a finished background build."""

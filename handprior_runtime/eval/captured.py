@@ -54,6 +54,7 @@ import numpy as np
 
 from handprior_runtime.core import rotations as rot
 from handprior_runtime.core.bvh import BvhData, parse_bvh, read_bvh
+from handprior_runtime.core.constants import L
 from handprior_runtime.core.kinematics import Motion
 from handprior_runtime.core.skeleton import HAND_JOINTS, TEMPLATE, hand_rot_joints, hand_subtree
 from handprior_runtime.eval.metrics import forearm_twist
@@ -386,7 +387,7 @@ def evaluate_captured(engine, directory: str | Path, out_dir: str | Path, *, opt
 
 # The first window's worth of template frames (30 FPS): the model's wrist from the body
 # alone, before its own history feeds back (a bias there is the body's reading, not drift).
-FIRST_FRAMES = 45
+FIRST_FRAMES = L
 
 
 def _twist_row(clip: CapturedClip, generated: np.ndarray) -> dict:
