@@ -26,6 +26,7 @@ from handprior_runtime.core.bvh import BvhData, read_bvh, write_bvh  # noqa: E40
 from handprior_runtime.engine.complete import complete_file  # noqa: E402
 from handprior_runtime.engine.core import EngineConfig, load_engine, runs_distilled  # noqa: E402
 from handprior_runtime.engine.options import BATCH_COMMIT, DEFAULTS  # noqa: E402
+from handprior_runtime.engine.precision import PRECISIONS  # noqa: E402
 from handprior_runtime.engine.session import SessionOptions  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "bandai-namco" / "dataset-1" / "data"
@@ -50,6 +51,9 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     ap.add_argument("--compile", default="cached", choices=("none", "cached", "aot"),
                     help="compiled denoisers (default cached: as `handprior complete`, those `handprior compile` built)")
+    ap.add_argument("--precision", default="auto", choices=PRECISIONS,
+                    help="what the engine computes in (default auto, as `handprior complete`: bfloat16 on a CPU "
+                         "with native bf16)")
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         src, dst = Path(tmp) / "long.bvh", Path(tmp) / "long_hands.bvh"
@@ -57,7 +61,8 @@ def main(argv=None) -> int:
         write_bvh(src, clip)
         warm = Path(tmp) / "warm.bvh"
         write_bvh(warm, BvhData(clip.joints, clip.frame_time, clip.motion[:200]))
-        engine = load_engine(args.model, EngineConfig(backend=args.backend, device="cpu", compile=args.compile))
+        engine = load_engine(args.model, EngineConfig(backend=args.backend, device="cpu", compile=args.compile,
+                                                      precision=args.precision))
         opts = SessionOptions(commit=BATCH_COMMIT, steps=args.steps, sampler=args.sampler)
         complete_file(engine, warm, dst, "bandai", opts, progress=False)  # warm-up (first-call allocations)
         t0 = time.perf_counter()

@@ -37,6 +37,7 @@ from handprior_runtime.engine.backends import set_cpu_threads  # noqa: E402
 from handprior_runtime.engine.core import BUNDLED_MODEL, Engine, EngineConfig  # noqa: E402
 from handprior_runtime.engine import frames as frames_mod  # noqa: E402
 from handprior_runtime.engine.options import DEFAULTS, SessionOptions  # noqa: E402
+from handprior_runtime.engine.precision import PRECISIONS  # noqa: E402
 from handprior_runtime.engine.session import RigSpec  # noqa: E402
 from handprior_runtime.model.checkpoint import load_checkpoint  # noqa: E402
 from server import protocol as P  # noqa: E402
@@ -156,12 +157,15 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     ap.add_argument("--compile", default="cached", choices=("none", "cached", "aot"),
                     help="compiled denoisers (default cached: as `handprior complete`, those `handprior compile` built)")
+    ap.add_argument("--precision", default="auto", choices=PRECISIONS,
+                    help="what the engine computes in (default auto, as `handprior complete`: bfloat16 on a CPU "
+                         "with native bf16)")
     args = ap.parse_args(argv)
     set_cpu_threads(args.threads)
     data = read_bvh(args.clip)
     header = args.clip.read_text().split("MOTION")[0]
     engine = Engine(load_checkpoint(args.model), EngineConfig(backend="torch", device="cpu", max_wait_ms=0.0,
-                                                            compile=args.compile))
+                                                            compile=args.compile, precision=args.precision))
     results = []
     for sampler in args.samplers.split(","):
         if sampler == "distilled" and engine.student is None:
@@ -177,7 +181,8 @@ def main(argv=None) -> int:
     print(f"{'total':<28}" + "".join(f"{r['total_us_per_frame']:>12.1f}" for r in results))
     print(f"{'frames/s':<28}" + "".join(f"{r['fps']:>12.1f}" for r in results))
     if args.json:
-        Path(args.json).write_text(json.dumps({"defaults": {"sampler": DEFAULTS.sampler}, "runs": results}, indent=1))
+        doc = {"defaults": {"sampler": DEFAULTS.sampler}, "precision": engine.model_info["precision"], "runs": results}
+        Path(args.json).write_text(json.dumps(doc, indent=1))
         print(f"wrote {args.json}")
     return 0
 

@@ -7,11 +7,13 @@ OUT=${1:?usage: benchmarks/speed_run.sh OUT_DIR}
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-.venv/bin/python}
 mkdir -p "$OUT"
-# The compiled denoisers the server runs by default (engine/aot.py), for two threads
-# (one process) and one (each of --workers 2): built once, a minute or two each if missing.
+# The compiled denoisers the server runs by default (engine/aot.py; in its default precision,
+# engine/precision.py), for two threads (one process) and one (each of --workers 2), and the
+# float32 ones throughput.py --compile-ab compares them with: built once, a minute or two each if missing.
 for t in 2 1; do
   $PY -m handprior_runtime.cli compile --threads $t >> "$OUT/compile.log" 2>&1
 done
+$PY -m handprior_runtime.cli compile --threads 2 --precision float32 >> "$OUT/compile.log" 2>&1
 $PY benchmarks/throughput.py --quick --backends torch --compile-ab --json "$OUT/throughput.json" > "$OUT/throughput.log" 2>&1
 $PY benchmarks/frame_profile.py --sessions 16 --commit 5 --frames 150 --json "$OUT/frame_profile.json" > "$OUT/frame_profile.log" 2>&1
 $PY benchmarks/complete_long.py --json "$OUT/complete_long.json" > "$OUT/complete_long.log" 2>&1

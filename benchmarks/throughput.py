@@ -38,6 +38,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from handprior_runtime.engine import precision  # noqa: E402
 from handprior_runtime.engine.backends import set_cpu_threads  # noqa: E402
 from handprior_runtime.core.bvh import read_bvh  # noqa: E402
 from handprior_runtime.model.checkpoint import load_checkpoint  # noqa: E402
@@ -49,9 +50,10 @@ from handprior_runtime.engine.session import RigSpec, SessionOptions  # noqa: E4
 DATA = ROOT.parent / "shared" / "data" / "bandai-namco" / "dataset-1" / "data"
 
 
-def matmul_peak_gflops(seconds: float = 1.5, n: int = 1024) -> float:
-    """Sustained fp32 GEMM rate of this machine with the engine's thread count."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
+def matmul_peak_gflops(seconds: float = 1.5, n: int = 1024, dtype: torch.dtype = torch.float32) -> float:
+    """Sustained GEMM rate of this machine with the engine's thread count: float32, the
+    denoiser's reference whatever it computes in (``dtype`` to measure another)."""
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
     for _ in range(3):
         a @ b
     reps, t0 = 0, time.perf_counter()
@@ -146,9 +148,11 @@ def denoiser_rate(engine: Engine, batch: int, seconds: float = 1.0, student: boo
     backend = engine.runner.student_backend if student else engine.backend
     g = torch.full((rows,), DEFAULTS.guidance) if student else None
     if eager:
+        x_in = x.to(backend.dtype)
+
         def call():
             with torch.inference_mode():
-                return backend.model.denoise(x, t, cond, guidance=g)
+                return backend.model.denoise(x_in, t, cond, guidance=g)
     else:
         call = lambda: backend.denoise(x, t, cond, guidance=g)  # noqa: E731
     for _ in range(3):
@@ -290,13 +294,19 @@ def sampler_cases(engine: Engine, body, hierarchy: str, sampler: str, steps: int
 # The end-to-end cases the compiled denoisers are compared on (--compile-ab): the
 # student's one stream, and 1 and 16 sessions at commit 5 (the issue's real-time case).
 AB_CASES = ((1, 45, 900), (1, 5, 180), (16, 5, 180))
+# The engines compared there: (compile, precision), the first the reference.
+AB_ENGINES = (("none", "float32"), ("aot", "float32"), ("aot", "bfloat16"))
 
 
 def compile_ab(loaded, body, hierarchy: str, rounds: int = 3) -> dict:
-    """The same cases on an eager engine and on one running the compiled packages, alternating
-    in ``rounds`` rounds (this VM's speed drifts within minutes); medians and their ratio."""
-    engines = {mode: Engine(loaded, EngineConfig(backend="torch", device="cpu", max_wait_ms=0.0, compile=mode))
-               for mode in ("none", "aot")}
+    """The same cases on an eager float32 engine, one running the compiled float32 packages and
+    one the compiled bfloat16 ones (AB_ENGINES; bfloat16 only where the CPU has native bf16),
+    alternating in ``rounds`` rounds (this VM's speed drifts within minutes); medians and
+    their ratios to the first."""
+    variants = [v for v in AB_ENGINES if v[1] != "bfloat16" or precision.cpu_has_native_bf16()]
+    engines = {f"{mode}/{prec}": Engine(loaded, EngineConfig(backend="torch", device="cpu", max_wait_ms=0.0,
+                                                              compile=mode, precision=prec))
+               for mode, prec in variants}
     for e in engines.values():
         one_stream(e, body, hierarchy, 1, 90, "distilled")  # warm up
     fps: dict = {(mode, case): [] for mode in engines for case in AB_CASES}
@@ -307,15 +317,18 @@ def compile_ab(loaded, body, hierarchy: str, rounds: int = 3) -> dict:
                 fps[(mode, case)].append(run_case(e, body, hierarchy, n, commit, 1, frames,
                                                   sampler="distilled")["fps_aggregate"])
     out = []
-    print(f"\ncompiled against eager, the student, {rounds} alternating rounds (median aggregate frames/s)")
+    ref = next(iter(engines))
+    print(f"\ncompiled (float32, bfloat16) against eager float32, the student, {rounds} alternating rounds "
+          f"(median aggregate frames/s)")
     for case in AB_CASES:
         n, commit, _ = case
-        eager, compiled = (float(np.median(fps[(m, case)])) for m in ("none", "aot"))
-        out.append({"sessions": n, "commit": commit, "eager_fps": round(eager, 1), "compiled_fps": round(compiled, 1),
-                    "ratio": round(compiled / eager, 2), "rounds": {m: fps[(m, case)] for m in engines}})
-        print(f"  {n:>2} sessions, commit {commit:>2}: eager {eager:8.1f}  compiled {compiled:8.1f}  "
-              f"{compiled / eager:.2f}x")
-    return {"compiled": engines["aot"].compiled(), "cases": out}
+        med = {name: float(np.median(fps[(name, case)])) for name in engines}
+        out.append({"sessions": n, "commit": commit, "fps": {k: round(v, 1) for k, v in med.items()},
+                    "ratio": {k: round(v / med[ref], 2) for k, v in med.items()},
+                    "rounds": {name: fps[(name, case)] for name in engines}})
+        print(f"  {n:>2} sessions, commit {commit:>2}: " + "  ".join(
+            f"{name} {v:8.1f} ({v / med[ref]:.2f}x)" for name, v in med.items()))
+    return {"compiled": {name: e.compiled() for name, e in engines.items()}, "cases": out}
 
 
 def main(argv=None) -> int:
@@ -335,6 +348,9 @@ def main(argv=None) -> int:
     ap.add_argument("--compile", default="aot", choices=("none", "aot", "torch"),
                     help="the denoisers the engine runs (EngineConfig.compile; default aot, what `handprior serve` "
                          "runs once its packages are built: they are built first if missing)")
+    ap.add_argument("--precision", default="auto", choices=precision.PRECISIONS,
+                    help="what the engine computes in (default auto, what `handprior serve` runs: bfloat16 on a "
+                         "CPU with native bf16); the matmul peak is float32's either way")
     args = ap.parse_args(argv)
 
     threads = set_cpu_threads(args.threads)
@@ -351,13 +367,18 @@ def main(argv=None) -> int:
     counts = [] if args.denoiser_only else [1, 4, 16] if args.quick else [1, 4, 16, 64]
     frames = 180 if args.quick else 450
     peak = matmul_peak_gflops()
+    # For the record: the bf16 GEMM peak where the CPU has native bf16 (about 4x float32's here).
+    peak_bf16 = matmul_peak_gflops(dtype=torch.bfloat16) if precision.cpu_has_native_bf16() else None
     results = {"machine": {"cpu": platform.processor() or platform.machine(), "threads": threads,
-                           "torch": torch.__version__, "matmul_peak_gflops": round(peak, 1)}, "compile": args.compile,
+                           "torch": torch.__version__, "matmul_peak_gflops": round(peak, 1),
+                           "matmul_peak_gflops_bfloat16": peak_bf16 and round(peak_bf16, 1)},
+               "compile": args.compile, "precision": args.precision,
                "model": {"config": cfg.to_dict(), "flops_per_denoise_per_window": denoiser_flops(cfg, batch=1)},
                "backends": {}}
     for name in args.backends.split(","):
         engine = Engine(loaded, EngineConfig(backend=name, device="cpu", max_wait_ms=0.0, student=args.student,
-                                             compile=args.compile if name == "torch" else "none"))
+                                             compile=args.compile if name == "torch" else "none",
+                                             precision=args.precision if name == "torch" else "float32"))
         out = {}
         for sampler in args.samplers.split(","):
             if sampler == "distilled" and engine.student is None:
@@ -368,8 +389,10 @@ def main(argv=None) -> int:
         if engine.student is not None:
             results["student"] = engine.model_info["student"]
         results["backends"][name] = out
+        results.setdefault("precisions", {})[name] = engine.model_info["precision"]
 
-    print(f"\nmatmul peak {peak:.1f} GFLOP/s ({threads} threads); prior denoiser "
+    print(f"\nmatmul peak {peak:.1f} GFLOP/s float32" + (f", {peak_bf16:.1f} bfloat16" if peak_bf16 else "") +
+          f" ({threads} threads); engine precision {results['precisions']}; prior denoiser "
           f"{denoiser_flops(cfg, batch=1) / 1e6:.1f} MFLOP per window-pass; prior sampler {args.steps} steps x 2 passes")
     for name, samplers in results["backends"].items():
         for sampler, r in samplers.items():

@@ -125,7 +125,7 @@ def _engine_config(args: argparse.Namespace):
     from handprior_runtime.engine.core import EngineConfig
 
     return EngineConfig(device=args.device, backend=args.backend, student="none" if args.no_student else args.student,
-                        compile=args.compile)
+                        compile=args.compile, precision=args.precision)
 
 
 def _complete(args: argparse.Namespace) -> int:
@@ -168,13 +168,16 @@ def _control_request(args: argparse.Namespace):
 def _compile(args: argparse.Namespace) -> int:
     import time
 
-    from handprior_runtime.engine import aot
+    import torch
+
+    from handprior_runtime.engine import aot, precision
     from handprior_runtime.engine.backends import set_cpu_threads
     from handprior_runtime.engine.core import BUNDLED_MODEL
     from handprior_runtime.engine.student import load_student
     from handprior_runtime.model.checkpoint import load_checkpoint
 
     threads = set_cpu_threads(args.threads)
+    dtype = precision.resolve(args.precision, torch.device("cpu"))
     loaded = load_checkpoint(args.model or BUNDLED_MODEL)
     models = [("prior", loaded)]
     student = None if args.no_student else load_student(loaded, args.student)
@@ -183,8 +186,9 @@ def _compile(args: argparse.Namespace) -> int:
     for name, m in models:
         for part in aot.PARTS:
             t0 = time.perf_counter()
-            compiled = aot.ensure(m.model, m.meta["checksum"], part)
-            print(f"{name} {part}: {compiled.path} ({time.perf_counter() - t0:.0f} s, {threads} threads)")
+            compiled = aot.ensure(m.model.to(dtype), m.meta["checksum"], part)
+            print(f"{name} {part}: {compiled.path} ({time.perf_counter() - t0:.0f} s, {threads} threads, "
+                  f"{precision.name_of(dtype)})")
     return 0
 
 
@@ -306,6 +310,17 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--compile", choices=("none", "cached", "aot", "torch"), default="cached",
                        help="compiled denoisers: 'cached' (default) uses those `handprior compile` built for this "
                             "CPU, 'aot' builds missing ones first, 'none' runs eager torch")
+        precision_arg(q)
+
+    def precision_arg(q):
+        import os
+
+        from handprior_runtime.engine.precision import PRECISIONS
+
+        # The environment's choice, as the server's (HANDPRIOR_PRECISION), else auto.
+        q.add_argument("--precision", choices=PRECISIONS, default=os.environ.get("HANDPRIOR_PRECISION", "auto"),
+                       help="what the denoiser computes in: 'auto' (default) is bfloat16 on a CPU with native bf16 "
+                            "(AVX512-BF16, AMX; 1.5-1.7x the float32 denoiser), else float32")
 
     c = sub.add_parser("complete", help="complete the hands of a whole BVH clip")
     c.add_argument("input", help="input BVH")
@@ -346,6 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--no-student", action="store_true", help="the model's denoiser only")
     co.add_argument("--threads", type=int, default=None, help="the thread count to build for (default: cores; "
                                                                "`serve --workers N` runs each worker on cores / N)")
+    precision_arg(co)
     co.set_defaults(func=_compile)
 
     ex = sub.add_parser("export", help="export the model").add_subparsers(dest="export_cmd", required=True)

@@ -41,7 +41,7 @@ def build_engine(settings: Settings) -> Any:
     config = EngineConfig(device=settings.device, backend=settings.backend, max_batch=settings.max_batch,
                           max_wait_ms=settings.max_wait_ms, threads=settings.threads,
                           max_sessions=max(256, settings.max_sessions + 16), adapters=settings.adapters,
-                          student=settings.student, compile=settings.compile)
+                          student=settings.student, compile=settings.compile, precision=settings.precision)
     return load_engine(settings.model, config)
 
 

@@ -38,6 +38,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--compile", choices=("none", "cached", "aot", "auto", "torch"), default=None,
                    help="compiled denoisers (default auto: those built for this CPU, missing ones built in the "
                         "background while serving; 'aot': build before serving; see handprior compile)")
+    p.add_argument("--precision", choices=("auto", "float32", "bfloat16", "float16"), default=None,
+                   help="what the denoiser computes in (default auto: bfloat16 on a CPU with native bf16, else "
+                        "float32)")
     p.add_argument("--max-sessions", type=int, default=None)
     p.add_argument("--workers", type=int, default=None,
                    help="server processes sharing the port (default 1); on a CPU, one per core for many "
@@ -58,6 +61,7 @@ def settings_from_args(args: argparse.Namespace):
         "log_level": args.log_level,
         "adapters": () if args.no_adapters else tuple(args.adapters) if args.adapters else None,
         "student": "none" if args.no_student else args.student, "compile": args.compile,
+        "precision": args.precision,
     }
     return Settings(**{k: v for k, v in given.items() if v is not None})
 

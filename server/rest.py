@@ -114,6 +114,7 @@ class ModelInfo(BaseModel):
     compiled: dict[str, str] | None = Field(None, description="per model (prior, student), which compiled denoiser "
                                                               "runs now: none, aot or torch (compile 'auto' "
                                                               "switches to aot once its background build is done)")
+    precision: str | None = Field(None, description="what the denoisers compute in: float32, bfloat16 or float16")
 
 
 class ModelList(BaseModel):

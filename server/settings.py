@@ -56,6 +56,10 @@ class Settings(BaseSettings):
         "auto", description="compiled denoisers (README, speed): 'auto' loads the ones built for this model and "
                             "CPU, and builds missing ones in a background process while serving eagerly; 'aot' "
                             "builds them before serving; 'cached' never builds; 'none': eager torch")
+    precision: Literal["auto", "float32", "bfloat16", "float16"] = Field(
+        "auto", description="what the denoiser computes in (README, speed): 'auto' is bfloat16 on a CPU with "
+                            "native bf16 (AVX512-BF16, AMX), 1.5-1.7x the float32 denoiser, else float32; "
+                            "float16 is for CUDA")
     max_batch: int = Field(64, ge=1, le=4096, description="windows per batched denoiser call")
     max_wait_ms: float = Field(2.0, ge=0, le=1000, description="how long a window waits for others to batch")
     threads: int | None = Field(None, ge=1, le=1024, description="CPU threads for the model")

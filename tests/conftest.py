@@ -15,6 +15,10 @@ import torch
 # instead of building packages in the background beside the other tests.
 os.environ["HANDPRIOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="handprior-test-cache-")
 os.environ["HANDPRIOR_COMPILE"] = "none"
+# Likewise float32 (engine/precision.py: the server's 'auto' is bfloat16 on a CPU with
+# native bf16), so that servers and CLIs started by tests give the hands the tests
+# compute in process; tests/engine/test_precision.py runs bfloat16 on purpose.
+os.environ["HANDPRIOR_PRECISION"] = "float32"
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data" / "bandai-namco"

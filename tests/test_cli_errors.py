@@ -48,7 +48,8 @@ def run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if not k.startswith("HANDPRIOR_")}
     env["OMP_NUM_THREADS"] = "1"
     # The suite's own (empty) package cache, and no background compiles beside the tests.
-    env.update(HANDPRIOR_CACHE_DIR=os.environ["HANDPRIOR_CACHE_DIR"], HANDPRIOR_COMPILE="none")
+    env.update(HANDPRIOR_CACHE_DIR=os.environ["HANDPRIOR_CACHE_DIR"], HANDPRIOR_COMPILE="none",
+               HANDPRIOR_PRECISION="float32")
     return subprocess.run(handprior() + [str(a) for a in args], cwd=cwd, env=env, capture_output=True, text=True,
                           timeout=100, stdin=subprocess.DEVNULL)
 
@@ -106,6 +107,9 @@ CASES = [
      ["steps must be an integer in [1, "]),  # checked before the (broken) model loads
     ("complete-unparsable-option", "complete", ["{odd_rig}", "-o", "{dir}/o.bvh", "--steps", "many"],
      ["argument --steps: invalid int value: 'many'"]),
+    ("complete-float16-on-the-cpu", "complete", ["{odd_rig}", "-o", "{dir}/o.bvh", "--model", "{good_model}",
+                                                 "--device", "cpu", "--precision", "float16"],
+     ["precision float16 runs on CUDA only"]),
     ("data-build-bad-folder", "data build", ["--bvh", "{dir}/no_folder", "--out", "{dir}/data"],
      ["no_folder", "not a BVH file or a folder"]),
     ("data-build-no-bvh", "data build", ["--bvh", "{empty}", "--out", "{dir}/data"], ["empty", "no .bvh files"]),

@@ -26,8 +26,8 @@ Modes (``EngineConfig.compile``, ``handprior serve --compile``):
   switches to them when they are ready.
 - ``torch``: ``torch.compile`` in this process.
 
-Calls with control adapters stay eager (their hooks are Python callables per batch),
-as do half precision and CUDA.
+A bfloat16 model (engine/precision.py) has packages of its own. Calls with control
+adapters stay eager (their hooks are Python callables per batch), as do float16 and CUDA.
 """
 
 from __future__ import annotations
@@ -49,6 +49,7 @@ from typing import Callable, NamedTuple
 
 import torch
 
+from handprior_runtime.engine import precision
 from handprior_runtime.engine.cache import cache_root
 from handprior_runtime.model import network
 from handprior_runtime.model.network import (CONDITION_BATCH_AXIS, Condition, ConditionEncoder, DenoiseStep,
@@ -61,7 +62,7 @@ MAX_BATCH = 1 << 14  # rows a package accepts: the engine calls with at most 2 x
 
 
 class AotUnavailable(RuntimeError):
-    """A denoiser cannot be compiled here (no C++ compiler, not a CPU float32 model) or its build failed."""
+    """A denoiser cannot be compiled here (no C++ compiler, not a CPU float32 / bfloat16 model) or its build failed."""
 
 
 def cache_dir() -> Path:
@@ -79,32 +80,39 @@ def compiler() -> str | None:
 PARTS = ("denoiser", "encoder")  # the denoise step (every step) and the condition encoder (every window)
 
 
-def package_path(checksum: str, guided: bool, threads: int | None = None, part: str = "denoiser") -> Path:
-    """Where the package of ``part`` of these weights (``checksum``) for this machine lives."""
+def package_path(checksum: str, guided: bool, threads: int | None = None, part: str = "denoiser",
+                 dtype: torch.dtype = torch.float32) -> Path:
+    """Where the package of ``part`` of these weights (``checksum``) in ``dtype`` for this machine lives."""
     h = hashlib.sha256()
     fields = (checksum, "guided" if guided else "prior", part, str(MAX_BATCH), torch.__version__, platform.machine(),
               torch.backends.cpu.get_cpu_capability(), str(threads or torch.get_num_threads()))
+    if dtype != torch.float32:  # float32 keys stay as they were: packages already built still load
+        fields += (str(dtype),)
     for field in fields:
         h.update(field.encode() + b"\0")
     h.update(Path(network.__file__).read_bytes())  # the graph is traced from this code
-    suffix = "" if part == "denoiser" else f"-{part}"
+    suffix = ("" if part == "denoiser" else f"-{part}") + ("" if dtype == torch.float32 else f"-{precision.name_of(dtype)}")
     return cache_dir() / f"{'student' if guided else 'prior'}{suffix}-{h.hexdigest()[:24]}.pt2"
 
 
+def _dtype(model: HandPrior) -> torch.dtype:
+    return model.in_proj.weight.dtype
+
+
 def _example_inputs(model: HandPrior, batch: int = 2) -> tuple:
-    cfg = model.config
-    body = torch.zeros(batch, cfg.window_frames, cfg.num_body_joints, cfg.body_feat_dim)
-    cond = model.encode_condition(body, torch.zeros(batch, cfg.history_frames, cfg.hand_dim))
-    x = torch.zeros(batch, cfg.window_frames, cfg.hand_dim)
+    cfg, dt = model.config, _dtype(model)
+    body = torch.zeros(batch, cfg.window_frames, cfg.num_body_joints, cfg.body_feat_dim, dtype=dt)
+    cond = model.encode_condition(body, torch.zeros(batch, cfg.history_frames, cfg.hand_dim, dtype=dt))
+    x = torch.zeros(batch, cfg.window_frames, cfg.hand_dim, dtype=dt)
     t = torch.full((batch,), 10, dtype=torch.long)
     head = (x, t, torch.full((batch,), 1.5)) if cfg.guidance_input else (x, t)
     return head, tuple(cond)
 
 
 def _encoder_inputs(model: HandPrior, batch: int = 2) -> tuple:
-    cfg = model.config
-    return (torch.zeros(batch, cfg.window_frames, cfg.num_body_joints, cfg.body_feat_dim),
-            torch.zeros(batch, cfg.history_frames, cfg.hand_dim), torch.ones(batch, dtype=torch.bool),
+    cfg, dt = model.config, _dtype(model)
+    return (torch.zeros(batch, cfg.window_frames, cfg.num_body_joints, cfg.body_feat_dim, dtype=dt),
+            torch.zeros(batch, cfg.history_frames, cfg.hand_dim, dtype=dt), torch.ones(batch, dtype=torch.bool),
             torch.ones(batch, dtype=torch.bool))
 
 
@@ -201,7 +209,7 @@ def _build_lock(path: Path):
 def ensure(model: HandPrior, checksum: str, part: str = "denoiser") -> CompiledDenoiser | CompiledEncoder:
     """The package of ``part`` of ``model`` for this machine, built first if it is missing."""
     guided = model.config.guidance_input
-    path = package_path(checksum, guided, part=part)
+    path = package_path(checksum, guided, part=part, dtype=_dtype(model))
     with _build_lock(path):
         found = load(path, guided, part)
         if found is not None:
@@ -224,11 +232,12 @@ class BackgroundBuild:
     started with the engine (:meth:`start`: an engine that fails to start leaves nothing
     running); :meth:`ready` polls it."""
 
-    def __init__(self, model_dir: Path, checksum: str, guided: bool, threads: int) -> None:
-        self.paths = {part: package_path(checksum, guided, threads, part) for part in PARTS}
+    def __init__(self, model_dir: Path, checksum: str, guided: bool, threads: int,
+                 dtype: torch.dtype = torch.float32) -> None:
+        self.paths = {part: package_path(checksum, guided, threads, part, dtype) for part in PARTS}
         self.guided = guided
         self.command = [sys.executable, "-m", "handprior_runtime.engine.aot", str(model_dir), "--threads",
-                        str(threads), "--checksum", checksum]
+                        str(threads), "--checksum", checksum, "--precision", precision.name_of(dtype)]
         self.log_path = self.paths["denoiser"].with_suffix(".log")
         self.process: subprocess.Popen | None = None
         self.failed = False
@@ -298,20 +307,20 @@ def compiled_for(model: HandPrior, mode: str, checksum: str | None, model_dir: P
         return eager
     if mode == "torch":
         return eager._replace(denoise=torch.compile(model.denoise, dynamic=True), mode="torch")
-    if device.type != "cpu" or dtype != torch.float32 or checksum is None:
+    if device.type != "cpu" or dtype not in (torch.float32, torch.bfloat16) or checksum is None:
         if mode == "aot":
-            raise AotUnavailable("compile 'aot' is for float32 models on the CPU with a checksum "
+            raise AotUnavailable("compile 'aot' is for float32 or bfloat16 models on the CPU with a checksum "
                                  f"(here: {device.type}, {dtype})")
         return eager
     if mode == "aot":
         return Compiled(ensure(model, checksum), ensure(model, checksum, "encoder"), None, "aot")
     guided = model.config.guidance_input
-    denoiser, encoder = (load(package_path(checksum, guided, part=part), guided, part) for part in PARTS)
+    denoiser, encoder = (load(package_path(checksum, guided, part=part, dtype=dtype), guided, part) for part in PARTS)
     found = eager._replace(encode=encoder or model.encode_condition)
     if denoiser is not None:
         return found._replace(denoise=denoiser, mode="aot")
     if mode == "auto" and model_dir is not None and compiler() is not None:
-        return found._replace(building=BackgroundBuild(model_dir, checksum, guided, torch.get_num_threads()))
+        return found._replace(building=BackgroundBuild(model_dir, checksum, guided, torch.get_num_threads(), dtype))
     return found
 
 
@@ -323,15 +332,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("model", help="checkpoint directory (a prior or a distilled student)")
     ap.add_argument("--threads", type=int, required=True, help="the thread count the package is for")
     ap.add_argument("--checksum", default=None, help="refuse a checkpoint whose weights are not these")
+    ap.add_argument("--precision", choices=("float32", "bfloat16"), default="float32")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     loaded = load_checkpoint(args.model)
     if args.checksum and loaded.meta["checksum"] != args.checksum:
         print(f"{args.model}: its weights changed since the engine loaded them", file=sys.stderr)
         return 1
+    model = loaded.model.to(precision.dtype_of(args.precision))
     try:
         for part in PARTS:  # the denoiser first: the larger share of a streamed frame
-            ensure(loaded.model, loaded.meta["checksum"], part)
+            ensure(model, loaded.meta["checksum"], part)
     except AotUnavailable as exc:
         print(str(exc), file=sys.stderr)
         return 1

@@ -10,8 +10,8 @@ back to ``batch`` with a row number, so it never learns the array format (a
 ``batch`` appends ``nulls`` rows of the null (unconditional) condition for the
 guidance branch. ``denoise`` takes and returns float32 CPU tensors.
 
-``TorchBackend`` runs the PyTorch module (CPU threads set, CUDA and half
-precision when present); ``OnnxBackend`` runs the two exported graphs
+``TorchBackend`` runs the PyTorch module (CPU threads set, CUDA, and bfloat16 or
+float16 where asked: engine/precision.py); ``OnnxBackend`` runs the two exported graphs
 (condition encoder, denoise step) in ONNX Runtime.
 
 Control adapters (engine/control_batch.py) add two calls, where a backend runs them::
@@ -25,6 +25,7 @@ prior alone, so controls need the torch backend.
 
 from __future__ import annotations
 
+import copy
 import logging
 import os
 import threading
@@ -94,16 +95,15 @@ class TorchBackend:
     name = "torch"
     supports_controls = True
 
-    def __init__(self, model: HandPrior, device: torch.device, half: bool = False, compile: str = "none",
-                 checksum: str | None = None, model_dir: Path | None = None) -> None:
-        """``compile``: one of engine/aot.py's modes; ``checksum`` / ``model_dir``: the checkpoint's,
-        which key a compiled package and let a background process build one."""
-        self.device = device
+    def __init__(self, model: HandPrior, device: torch.device, dtype: torch.dtype = torch.float32,
+                 compile: str = "none", checksum: str | None = None, model_dir: Path | None = None) -> None:
+        """``dtype``: what the model computes in (engine/precision.py); ``compile``: one of
+        engine/aot.py's modes; ``checksum`` / ``model_dir``: the checkpoint's, which key a
+        compiled package and let a background process build one."""
+        self.device, self.dtype = device, dtype
         self.model = model.to(device).eval()
-        # Half precision only on CUDA: CPU float16 matmuls are slower, not faster.
-        self.dtype = torch.float16 if (half and device.type == "cuda") else torch.float32
-        if self.dtype != torch.float32:
-            self.model = self.model.to(self.dtype)
+        if dtype != torch.float32:  # a copy: the loaded checkpoint stays float32 for other engines
+            self.model = copy.deepcopy(self.model).to(dtype)
         # Calls with control hooks stay eager (a hook is a Python callable per batch).
         self._switch_lock = threading.Lock()
         self._denoise, self._encode, self._building, self.compiled = aot.compiled_for(

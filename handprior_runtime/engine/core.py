@@ -27,6 +27,7 @@ from handprior_runtime.engine import control_batch, samplers
 from handprior_runtime.engine.control_adapters import EngineControls, load_controls
 from handprior_runtime.engine.controls import ControlRequest, ControlsAck, SessionControls, unchanged
 from handprior_runtime.engine.backends import Backend, OnnxBackend, TorchBackend, pick_device, set_cpu_threads
+from handprior_runtime.engine import precision
 from handprior_runtime.engine.cache import cache_root
 from handprior_runtime.engine.options import SessionOptions
 from handprior_runtime.engine.scheduler import Plan, Scheduler, SchedulerConfig
@@ -52,7 +53,9 @@ class EngineConfig:
     max_batch: int = 64  # windows per batched denoiser call
     max_wait_ms: float = 2.0  # how long a new window may wait for others to join
     threads: int | None = None  # CPU intra-op threads (default: cores)
-    half: bool = False  # float16 on CUDA
+    # float32 | bfloat16 | float16 (CUDA) | auto: bfloat16 on a CPU with native bf16
+    # (engine/precision.py; the denoiser 1.5-1.7x faster there, README, speed).
+    precision: str = "float32"
     # Compiled denoisers (engine/aot.py): none | cached | aot | auto | torch. A package
     # built ahead of time by inductor runs the denoiser 1.1-1.3x faster on the CPU at
     # 16-128 windows a call and about 2x at one (README, speed); 'auto' builds a
@@ -231,7 +234,7 @@ def make_backend(loaded: LoadedModel, config: EngineConfig, name: str = "model")
         onnx_dir = config.onnx_dir or str(cache_root() / "onnx" / loaded.meta.get("checksum", name)[:16])
         return OnnxBackend(loaded.model, onnx_dir, threads=config.threads)
     if backend == "torch":
-        return TorchBackend(loaded.model, device, half=config.half, compile=config.compile,
+        return TorchBackend(loaded.model, device, dtype=precision.resolve(config.precision, device), compile=config.compile,
                             checksum=loaded.meta.get("checksum"), model_dir=loaded.directory)
     raise ValueError(f"backend must be auto, torch or onnx, got {backend!r}")
 
@@ -251,6 +254,7 @@ class BatchEngine:
         self.runner = Runner(backend, student, student_backend)
         self.body_stats = body_stats
         self.model_info = dict(model_info or {}, backend=backend.name, device=str(backend.device),
+                               precision=precision.name_of(getattr(backend, "dtype", torch.float32)),
                                student=None if student is None else student.describe())
         self.set_adapters(EngineControls())
         self.sessions: dict[str, StreamSession] = {}
@@ -510,7 +514,7 @@ class Engine(BatchEngine):
         if backend.name == "torch":  # the exported ONNX graphs hold the prior alone
             student = load_student(loaded, config.student, backend.device)
             if student is not None:
-                student_backend = TorchBackend(student.loaded.model, backend.device, half=config.half,
+                student_backend = TorchBackend(student.loaded.model, backend.device, dtype=backend.dtype,
                                                compile=config.compile, checksum=student.loaded.meta.get("checksum"),
                                                model_dir=student.loaded.directory)
         super().__init__(backend, config, body_stats, info, student, student_backend)

@@ -544,7 +544,7 @@ def _wrist_split_lines(doc: dict) -> list[str]:
 
 def run_captured(model_dir: str | Path | None, captured_dir: str | Path, out_dir: str | Path, *,
                  data_dir: str | Path | None = None, options=None, device: str = "auto", threads: int = 1,
-                 plots: bool = True, log=print) -> dict:
+                 plots: bool = True, log=print, precision: str = "float32") -> dict:
     """Load the model (the bundled one unless ``model_dir``) and run :func:`evaluate_captured`."""
     import torch
     from threadpoolctl import threadpool_limits
@@ -555,7 +555,7 @@ def run_captured(model_dir: str | Path | None, captured_dir: str | Path, out_dir
     try:
         torch.set_num_threads(threads)
         with threadpool_limits(limits=threads):
-            engine = load_engine(model_dir, EngineConfig(device=device))
+            engine = load_engine(model_dir, EngineConfig(device=device, precision=precision))
             return evaluate_captured(engine, captured_dir, out_dir, options=options, data_dir=data_dir, plots=plots, log=log)
     finally:
         torch.set_num_threads(prev)

@@ -96,5 +96,6 @@ def make_engine(loaded: LoadedModel, settings: EvalSettings, max_sessions: int =
     from handprior_runtime.engine.core import Engine, EngineConfig
 
     cfg = EngineConfig(device=settings.device, backend="torch", max_wait_ms=0.0, max_batch=256,
-                       threads=settings.threads, max_sessions=max_sessions, student=settings.student)
+                       threads=settings.threads, max_sessions=max_sessions, student=settings.student,
+                       precision=settings.precision)
     return Engine(loaded, cfg)

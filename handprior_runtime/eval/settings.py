@@ -68,6 +68,8 @@ class EvalSettings:
     student: str | None = _setting(None, "the distilled student to evaluate (a `handprior train student` output's "
                                          "student/ directory; default: the bundled one where it fits the model)")
     device: str = _setting("auto", "auto, cpu, cuda")
+    precision: str = _setting("float32", "what the model computes in: float32 (the reference), bfloat16, float16 "
+                                         "(CUDA), auto (as the server: bfloat16 on a CPU with native bf16)")
     # Small models on a shared CPU run best on one thread.
     threads: int | None = _setting(None, "CPU threads", full=1, quick=1)
     sweep: bool = _setting(False, "also sampler / guidance / commit against speed (sweep.md)")

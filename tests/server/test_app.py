@@ -42,6 +42,7 @@ def test_health_ready_models(client):
     m = models[0]
     assert m["parameters"] > 0 and "latent_dim" in m["config"] and m["licence"]
     assert m["compiled"]["prior"] == "none"  # the suite runs eagerly (conftest: HANDPRIOR_COMPILE=none)
+    assert m["precision"] == "float32"  # and in float32 (conftest: HANDPRIOR_PRECISION)
 
 
 def test_the_heap_of_startup_is_left_out_of_gc_passes(client):
