@@ -13,6 +13,8 @@ import logging
 import socket
 from typing import Any, Callable
 
+from handprior_runtime.engine.precision import PRECISIONS
+
 
 def register(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
@@ -38,7 +40,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--compile", choices=("none", "cached", "aot", "auto", "torch"), default=None,
                    help="compiled denoisers (default auto: those built for this CPU, missing ones built in the "
                         "background while serving; 'aot': build before serving; see handprior compile)")
-    p.add_argument("--precision", choices=("auto", "float32", "bfloat16", "float16"), default=None,
+    p.add_argument("--precision", choices=PRECISIONS, default=None,
                    help="what the denoiser computes in (default auto: bfloat16 on a CPU with native bf16, else "
                         "float32)")
     p.add_argument("--max-sessions", type=int, default=None)

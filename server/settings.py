@@ -14,6 +14,7 @@ from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from handprior_runtime.core.constants import DIFFUSION_STEPS
+from handprior_runtime.engine.precision import PRECISIONS
 
 LOOPBACK_NAMES = {"localhost", "ip6-localhost", "ip6-loopback"}
 
@@ -56,7 +57,7 @@ class Settings(BaseSettings):
         "auto", description="compiled denoisers (README, speed): 'auto' loads the ones built for this model and "
                             "CPU, and builds missing ones in a background process while serving eagerly; 'aot' "
                             "builds them before serving; 'cached' never builds; 'none': eager torch")
-    precision: Literal["auto", "float32", "bfloat16", "float16"] = Field(
+    precision: Literal[PRECISIONS] = Field(
         "auto", description="what the denoiser computes in (README, speed): 'auto' is bfloat16 on a CPU with "
                             "native bf16 (AVX512-BF16, AMX), 1.5-1.7x the float32 denoiser, else float32; "
                             "float16 is for CUDA")

@@ -14,9 +14,10 @@ import torch
 
 from handprior_runtime.engine import aot
 from handprior_runtime.engine.core import Engine, EngineConfig
-from handprior_runtime.engine.session import RigSpec, SessionOptions
 from handprior_runtime.model.checkpoint import load_checkpoint, save_checkpoint
 from handprior_runtime.model.network import HandPrior, get_config
+
+from .streaming import stream_hands
 
 pytestmark = pytest.mark.skipif(aot.compiler() is None, reason="needs a C++ compiler")
 
@@ -85,18 +86,6 @@ def test_the_package_key_names_the_weights_the_model_kind_and_the_threads():
     assert aot.package_path("a", False, 2) == aot.package_path("a", False, 2)
 
 
-def _stream(engine: Engine, bvh_text: str) -> np.ndarray:
-    from handprior_runtime.core.bvh import parse_bvh
-
-    got = []
-    s = engine.open_session(RigSpec(preset="bandai", hierarchy=bvh_text.split("MOTION")[0]),
-                            SessionOptions(commit=15, steps=3, seed=2, sampler="ddim"), got.append)
-    s.push_channels(parse_bvh(bvh_text).motion[:60])
-    s.flush()
-    engine.run_until_idle()
-    return np.concatenate([f.rotations for f in got])
-
-
 def test_an_engine_streams_the_same_hands_compiled_or_not(cache, tiny_checkpoint, real_bvh):
     text = real_bvh.read_text()
     eager = Engine(load_checkpoint(tiny_checkpoint), EngineConfig(backend="torch", student="none"))
@@ -107,8 +96,8 @@ def test_an_engine_streams_the_same_hands_compiled_or_not(cache, tiny_checkpoint
     # A later engine in 'cached' mode loads the package 'aot' built.
     cached = Engine(load_checkpoint(tiny_checkpoint), EngineConfig(backend="torch", student="none", compile="cached"))
     assert cached.compiled() == {"prior": "aot"}
-    want = _stream(eager, text)
-    np.testing.assert_allclose(_stream(cached, text), want, atol=1e-4)
+    want = stream_hands(eager, text)
+    np.testing.assert_allclose(stream_hands(cached, text), want, atol=1e-4)
 
 
 def test_a_broken_package_is_removed_and_the_engine_runs_eagerly(cache, tiny_checkpoint):

@@ -10,9 +10,10 @@ import torch
 
 from handprior_runtime.engine import aot, precision
 from handprior_runtime.engine.core import BUNDLED_MODEL, Engine, EngineConfig
-from handprior_runtime.engine.session import RigSpec, SessionOptions
 from handprior_runtime.model.checkpoint import load_checkpoint
 from handprior_runtime.model.network import HandPrior, get_config
+
+from .streaming import stream_hands
 
 from ..server.helpers import TestClient, quiet_engine_factory
 from ..server.helpers import clip, model_dir  # noqa: F401  (fixtures)
@@ -35,18 +36,6 @@ def test_auto_is_bfloat16_exactly_where_the_cpu_has_native_bf16(monkeypatch):
     assert [precision.name_of(precision.dtype_of(n)) for n in precision.PRECISIONS[1:]] == list(precision.PRECISIONS[1:])
 
 
-def _stream(engine: Engine, bvh_text: str) -> np.ndarray:
-    from handprior_runtime.core.bvh import parse_bvh
-
-    got = []
-    s = engine.open_session(RigSpec(preset="bandai", hierarchy=bvh_text.split("MOTION")[0]),
-                            SessionOptions(commit=15, steps=3, seed=2, sampler="ddim"), got.append)
-    s.push_channels(parse_bvh(bvh_text).motion[:90])
-    s.flush()
-    engine.run_until_idle()
-    return np.concatenate([f.rotations for f in got])
-
-
 def _angles_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Angles between (..., 4) unit quaternions (a hand frame's rotations)."""
     dot = np.abs(np.sum(a.astype(np.float64) * b.astype(np.float64), axis=-1))
@@ -64,7 +53,7 @@ def test_a_bfloat16_engine_streams_the_float32_hands_within_a_degree(real_bvh):
     assert bf.backend.model.in_proj.weight.dtype == torch.bfloat16
     # The loaded checkpoint is copied, not cast in place: the float32 engine beside it is unchanged.
     assert loaded.model.in_proj.weight.dtype == torch.float32
-    want, got = _stream(ref, text), _stream(bf, text)
+    want, got = stream_hands(ref, text, 90), stream_hands(bf, text, 90)
     assert got.dtype == want.dtype and got.shape == want.shape
     assert want.shape[-1] == 4  # quaternions
     err = _angles_deg(got, want)
