@@ -132,6 +132,20 @@ def behaviour_phrase(clip: dict, a: int, b: int, words: list[str] | None) -> str
     return hand_state_phrase(words)
 
 
+def window_gestures(data_dir: str | Path, window_starts: np.ndarray, window_frames: int) -> list[frozenset[str]]:
+    """Per window (global first frame), the gestures the generator recorded for either hand
+    (clips.json segments covering at least half of it; empty for clips without segments)."""
+    clips = sorted(json.loads((Path(data_dir) / "clips.json").read_text()), key=lambda c: c["start"])
+    out = []
+    for w0 in np.asarray(window_starts, dtype=np.int64).tolist():
+        clip = _clip_of(clips, w0)
+        a = w0 - clip["start"]
+        b = a + window_frames
+        out.append(frozenset(s["gesture"] for s in clip.get("segments") or []
+                             if "gesture" in s and min(b, s["end"]) - max(a, s["start"]) >= window_frames / 2))
+    return out
+
+
 def _clip_of(clips: list[dict], frame: int) -> dict:
     starts = np.array([c["start"] for c in clips])
     i = int(np.searchsorted(starts, frame, side="right")) - 1

@@ -31,13 +31,16 @@ from handprior_runtime.eval import controllability as ctl
 from handprior_runtime.eval import report
 from handprior_runtime.eval.scoring import RESULT_COLUMNS, score
 
-# The controlled runs of the quality table: (label, request, the band of calibrated fist
-# tightness their hands ask for: the real windows they are compared with); guidance is the stage's.
-QUALITY_CONTROLS: tuple[tuple[str, dict, tuple[float, float]], ...] = (
-    ("fist 0.2", {"attributes": {"fist": 0.2}}, (0.1, 0.3)),
-    ("fist 0.8", {"attributes": {"fist": 0.8}}, (0.7, 0.9)),
-    ("text: clenches both hands into tight fists", {"text": "clenches both hands into tight fists"}, (0.5, 1.0)),
-    ("text: waves with the fingers spread open", {"text": "waves with the fingers spread open"}, (0.0, 0.5)),
+# The controlled runs of the quality table: (label, request, the kind of real windows their
+# hands ask for, which they are compared with: a band of calibrated fist tightness and, where the
+# request names a gesture, the generator's recorded gesture too); guidance is the stage's.
+QUALITY_CONTROLS: tuple[tuple[str, dict, tuple[float, float], tuple[str, ...] | None], ...] = (
+    ("fist 0.2", {"attributes": {"fist": 0.2}}, (0.1, 0.3), None),
+    ("fist 0.8", {"attributes": {"fist": 0.8}}, (0.7, 0.9), None),
+    ("text: clenches both hands into tight fists", {"text": "clenches both hands into tight fists"}, (0.5, 1.0),
+     None),
+    ("text: waves with the fingers spread open", {"text": "waves with the fingers spread open"}, (0.0, 0.5),
+     ("wave",)),
 )
 WITHIN = 0.10  # FID and jerk with a control applied: at most 10% worse than the prior's
 REFERENCE_WINDOWS = 4000  # real training windows the matched FID draws its reference from
@@ -50,26 +53,34 @@ class MatchedReference:
     windows of the kind it asked for: is it a realistic hand of that kind?"""
 
     def __init__(self, data_dir: Path, ae, calibration, seed: int) -> None:
+        from handprior_runtime.core.constants import L
         from handprior_runtime.data import attributes as attr
+        from handprior_runtime.data.captions import window_gestures
         from handprior_runtime.eval.motion_embedding import embed_windows
-        from handprior_runtime.eval.scoring import train_window_sample
+        from handprior_runtime.eval.scoring import train_window_sample_with_starts
 
         self.ae = ae
-        self.windows = train_window_sample(data_dir, REFERENCE_WINDOWS, seed)
+        self.windows, starts = train_window_sample_with_starts(data_dir, REFERENCE_WINDOWS, seed)
+        self.gestures = window_gestures(data_dir, starts, L)
         raw = attr.window_attribute("fist", self.windows).numpy()
         cal = calibration or attr.AttributeCalibration.fit("fist", raw)
         self.fist = cal(raw).mean(-1)  # (N,) both hands
         self.emb = embed_windows(ae, self.windows)
 
-    def fid(self, preds: list, band: tuple[float, float] = (0.0, 1.0), size: int | None = None) -> tuple[float, int]:
+    def fid(self, preds: list, band: tuple[float, float] = (0.0, 1.0), size: int | None = None,
+            gestures: tuple[str, ...] | None = None) -> tuple[float, int]:
         """(mean over seeds of the FID of ``preds[seed][clip]`` against the reference windows in
-        ``band``, how many there are). ``size``: a fixed random subset of that many instead (FID
-        grows as the reference shrinks, so rows are compared at the same reference size)."""
+        ``band`` and, given ``gestures``, recorded with one of them, how many there are). ``size``:
+        a fixed random subset of that many instead (FID grows as the reference shrinks, so rows
+        are compared at the same reference size)."""
         from handprior_runtime.eval import metrics as M
         from handprior_runtime.eval.motion_embedding import clip_windows, embed_windows
 
         lo, hi = band
-        ref = self.emb[(self.fist >= lo) & (self.fist <= hi)]
+        keep = (self.fist >= lo) & (self.fist <= hi)
+        if gestures is not None:
+            keep &= np.array([bool(g & set(gestures)) for g in self.gestures])
+        ref = self.emb[keep]
         if size is not None and size < len(ref):
             ref = ref[np.random.default_rng(0).choice(len(ref), size, replace=False)]
         if len(ref) < 2:
@@ -149,28 +160,30 @@ def run_stage(loaded, data_dir: Path, out: Path, st, clips, seeds, opts, ae, gt_
     frames = sum(c.num_frames for c in clips) * len(seeds)
     ref = MatchedReference(data_dir, ae, la.calibration.get("fist") if la is not None else None, st.seed)
 
-    def run(label: str, eng, controls=None, band=(0.0, 1.0)) -> list:
+    def run(label: str, eng, controls=None, band=(0.0, 1.0), gestures=None) -> list:
         preds, wall = generate(eng, clips, seeds, opts, controls=controls)
-        matched, n = ref.fid(preds, band)
+        matched, n = ref.fid(preds, band, gestures=gestures)
         rows[label] = {**score(preds, clips, ae, gt_emb), "fps": frames / wall, "fid_matched": matched,
-                       "matched_band": list(band), "matched_windows": n}
+                       "matched_band": list(band), "matched_gestures": list(gestures or ()), "matched_windows": n}
+        if gestures is not None:  # the same band without the gesture, as before gestures counted
+            rows[label]["fid_band_only"], rows[label]["band_only_windows"] = ref.fid(preds, band)
         log(f"quality, {label}: FID {rows[label]['fid']:.3f} (matched {matched:.3f}), jerk {rows[label]['jerk']:.4f}")
         return preds
 
     bare = run("prior, no adapter loaded", _engine(loaded, st, ()))
     off = run("prior, adapters loaded, control off", engine)
     doc["off_max_abs_difference"] = float(max(np.abs(a - b).max() for sa, sb in zip(bare, off) for a, b in zip(sa, sb)))
-    usable = [(label, fields, band) for label, fields, band in QUALITY_CONTROLS
+    usable = [(label, fields, band, gestures) for label, fields, band, gestures in QUALITY_CONTROLS
               if not ("text" in fields and lt is None or "attributes" in fields and la is None)]
-    for label, fields, band in usable:
-        run(f"control {label}", engine, ControlRequest(guidance=st.control_guidance, **fields), band)
+    for label, fields, band, gestures in usable:
+        run(f"control {label}", engine, ControlRequest(guidance=st.control_guidance, **fields), band, gestures)
     if st.end_to_end and lt is not None:  # the from-scratch model's quality, for the text table's last row
         e2e_engine = _engine(e2e_prior, st, (str(Path(st.end_to_end) / "adapter"),))
         run("end-to-end model, no control", e2e_engine)
-        for label, fields, band in usable:
+        for label, fields, band, gestures in usable:
             if "text" in fields:
                 run(f"end-to-end model, {label}", e2e_engine, ControlRequest(guidance=st.control_guidance, **fields),
-                    band)
+                    band, gestures)
     base = rows["prior, no adapter loaded"]
     for m in rows.values():
         # The prior's hands against as many reference windows (any kind) as the row's band holds.
@@ -264,7 +277,8 @@ def controllability_md(doc: dict) -> str:
             f"hands as no adapter at all (largest difference {doc['off_max_abs_difference']:.1e}). FID is against "
             "the test split, the data's own distribution, which a control moves away from on purpose when it asks "
             "for hands the data rarely shows; *matched FID* is against the real training windows of the kind the "
-            f"run asks for (calibrated fist tightness in the band shown, from {REFERENCE_WINDOWS} sampled windows; "
+            f"run asks for (calibrated fist tightness in the band shown, and where the request names a gesture, "
+            f"windows the generator recorded with it; from {REFERENCE_WINDOWS} sampled windows; "
             "all of them for runs without control); its ratio is to the prior's FID against as many reference "
             "windows of any kind (a small reference inflates FID). Within 10%: matched FID and jerk at most 10% "
             "above the prior's.",
@@ -275,10 +289,16 @@ def controllability_md(doc: dict) -> str:
         ]
         for label, m in q.items():
             lo, hi = m["matched_band"]
+            kind = ", ".join([f"{lo:g}-{hi:g}", *m.get("matched_gestures", [])])
             lines.append(f"| {label} | " + " | ".join(report.fmt(m.get(k), f) for k, _, f in cols)
-                         + f" | {_f(m['fid_matched'], '{:.3f}')} ({lo:g}-{hi:g}, {m['matched_windows']}) | "
+                         + f" | {_f(m['fid_matched'], '{:.3f}')} ({kind}, {m['matched_windows']}) | "
                          f"{_f(m['fid_vs_prior'])} | {_f(m['fid_matched_vs_prior'])} | {_f(m['jerk_vs_prior'])} | "
                          + ("yes" if m["within_10pct"] else "**no**") + " |")
+        lines.append("")
+        for label, m in q.items():
+            if "fid_band_only" in m:
+                lines.append(f"- {label}: against the band alone (any gesture, {m['band_only_windows']} windows) "
+                             f"its FID is {_f(m['fid_band_only'], '{:.3f}')}.")
         lines.append("")
     return "\n".join(lines)
 

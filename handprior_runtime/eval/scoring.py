@@ -98,7 +98,12 @@ def score_ground_truth(clips: list[EvalClip], ae, gt_emb: np.ndarray, train_wind
 
 def train_window_sample(data_dir: Path, n: int, seed: int) -> np.ndarray:
     """``n`` random L-frame hand windows of the train split (the FID floor's sample)."""
+    return train_window_sample_with_starts(data_dir, n, seed)[0]
+
+
+def train_window_sample_with_starts(data_dir: Path, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`train_window_sample` and each window's first frame (global, in hands.npy)."""
     ds = _Windows(data_dir, "train")
     rng = np.random.default_rng(seed)
-    idx = rng.choice(ds.starts.size, size=min(n, ds.starts.size), replace=False)
-    return ds.batch(np.sort(idx)).reshape(len(idx), L, 32, 6)
+    idx = np.sort(rng.choice(ds.starts.size, size=min(n, ds.starts.size), replace=False))
+    return ds.batch(idx).reshape(len(idx), L, 32, 6), ds.starts[idx]

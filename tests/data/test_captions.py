@@ -42,6 +42,15 @@ def test_captions_join_labels_and_recorded_hand_behaviour(data_dir):
     assert c[2].startswith("punches")  # frames 50..95 lie in the punch segment
 
 
+def test_window_gestures_are_the_recorded_segments_covering_half_a_window(data_dir):
+    got = cap.window_gestures(data_dir, np.array([0, 70, 90, 150, 210]), 45)
+    assert got[0] == {"punch"}
+    assert got[1] == {"punch"}  # frames 70..114: 30 in the punch, 15 in the wave and the idle hand
+    assert got[2] == {"wave", "idle"}  # frames 90..134: 10 in the punch, 35 in the other two
+    assert got[3] == {"wave", "idle"}
+    assert got[4] == frozenset()  # a clip without segments
+
+
 def test_clips_without_segments_are_described_by_the_attribute_functions(data_dir):
     (c,) = cap.window_captions(data_dir, np.array([210]), 10, 45)
     words = ("clenched in a fist", "curled", "relaxed", "open")

@@ -99,6 +99,10 @@ def test_adapters_loaded_and_off_are_the_prior_and_controls_are_scored(stage_run
     assert np.isfinite(bare["fid_matched"]) and bare["matched_windows"] > 2
     if "text" in KINDS:  # the end-to-end model is scored too
         assert {"end-to-end model, no control", "end-to-end model, text: waves with the fingers spread open"} <= set(q)
+        wave = q["control text: waves with the fingers spread open"]
+        # Compared with the data's waving open hands, and with its open hands of any gesture too.
+        assert wave["matched_gestures"] == ["wave"] and wave["band_only_windows"] >= wave["matched_windows"]
+        assert q["control fist 0.8"]["matched_gestures"] == [] and "fid_band_only" not in q["control fist 0.8"]
 
 
 def test_no_fitting_adapter_is_a_clear_error(trained_tiny, built_data, tmp_path):
