@@ -320,7 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
         # The environment's choice, as the server's (HANDPRIOR_PRECISION), else auto.
         q.add_argument("--precision", choices=PRECISIONS, default=os.environ.get("HANDPRIOR_PRECISION", "auto"),
                        help="what the denoiser computes in: 'auto' (default) is bfloat16 on a CPU with native bf16 "
-                            "(AVX512-BF16, AMX; 1.5-1.7x the float32 denoiser), else float32")
+                            "(AVX512-BF16, AMX; the denoiser about 2x float32's), else float32")
 
     c = sub.add_parser("complete", help="complete the hands of a whole BVH clip")
     c.add_argument("input", help="input BVH")

@@ -59,7 +59,7 @@ class Settings(BaseSettings):
                             "builds them before serving; 'cached' never builds; 'none': eager torch")
     precision: Literal[PRECISIONS] = Field(
         "auto", description="what the denoiser computes in (README, speed): 'auto' is bfloat16 on a CPU with "
-                            "native bf16 (AVX512-BF16, AMX), 1.5-1.7x the float32 denoiser, else float32; "
+                            "native bf16 (AVX512-BF16, AMX; the denoiser about 2x float32's), else float32; "
                             "float16 is for CUDA")
     max_batch: int = Field(64, ge=1, le=4096, description="windows per batched denoiser call")
     max_wait_ms: float = Field(2.0, ge=0, le=1000, description="how long a window waits for others to batch")

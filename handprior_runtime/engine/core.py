@@ -54,7 +54,7 @@ class EngineConfig:
     max_wait_ms: float = 2.0  # how long a new window may wait for others to join
     threads: int | None = None  # CPU intra-op threads (default: cores)
     # float32 | bfloat16 | float16 (CUDA) | auto: bfloat16 on a CPU with native bf16
-    # (engine/precision.py; the denoiser 1.5-1.7x faster there, README, speed).
+    # (engine/precision.py; the compiled denoiser about 2x faster there, README, speed).
     precision: str = "float32"
     # Compiled denoisers (engine/aot.py): none | cached | aot | auto | torch. A package
     # built ahead of time by inductor runs the denoiser 1.1-1.3x faster on the CPU at
@@ -234,8 +234,8 @@ def make_backend(loaded: LoadedModel, config: EngineConfig, name: str = "model")
         onnx_dir = config.onnx_dir or str(cache_root() / "onnx" / loaded.meta.get("checksum", name)[:16])
         return OnnxBackend(loaded.model, onnx_dir, threads=config.threads)
     if backend == "torch":
-        return TorchBackend(loaded.model, device, dtype=precision.resolve(config.precision, device), compile=config.compile,
-                            checksum=loaded.meta.get("checksum"), model_dir=loaded.directory)
+        return TorchBackend(loaded.model, device, dtype=precision.resolve(config.precision, device),
+                            compile=config.compile, checksum=loaded.meta.get("checksum"), model_dir=loaded.directory)
     raise ValueError(f"backend must be auto, torch or onnx, got {backend!r}")
 
 

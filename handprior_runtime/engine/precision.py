@@ -4,9 +4,10 @@
 - ``bfloat16``: weights and activations in bfloat16. On a CPU with native bf16 dot
   products (AVX512-BF16, AMX) its matmuls run about 4x as many FLOP/s as float32 ones
   (712 against 162 GFLOP/s at 1024 x 1024 on this project's 2-core AMD EPYC), and the
-  denoiser 1.5-1.7x faster (README, speed). The sampler's arithmetic stays float32:
-  each call's inputs are cast in and its x0 cast back out. The hands differ from
-  float32 ones by about a hundredth of a degree on average.
+  compiled denoiser about twice as fast at 16-128 windows a call (a little slower at
+  one; README, speed). The sampler's arithmetic stays float32: each call's inputs are
+  cast in and its x0 cast back out. The hands differ from float32 ones by 0.08 deg on
+  average (at most 0.8 deg on the captured clips).
 - ``float16``: CUDA only (CPU float16 matmuls are slower, not faster).
 - ``auto`` (the server's and ``handprior complete``'s default): bfloat16 on a CPU with
   native bf16, else float32. CUDA stays float32 under ``auto`` (not measured here).
