@@ -482,7 +482,8 @@ def start_server(model: str | None) -> tuple[subprocess.Popen, str]:
     env = dict(os.environ, HANDPRIOR_LOG_LEVEL="warning", HANDPRIOR_DEVICE="cpu", PYTHONWARNINGS="ignore")
     if model:
         env["HANDPRIOR_MODEL"] = model
-    proc = subprocess.Popen([sys.executable, "-m", "handprior_runtime.cli", "serve", "--port", str(port)],
+    # One process: with workers, /metrics gives the RSS of whichever worker answers, and the growth check needs one.
+    proc = subprocess.Popen([sys.executable, "-m", "handprior_runtime.cli", "serve", "--port", str(port), "--workers", "1"],
                             cwd=REPO, env=env)
     http = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 180

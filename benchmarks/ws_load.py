@@ -234,7 +234,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_server(model: str | None, device: str, max_sessions: int, workers: int = 1) -> tuple[subprocess.Popen, str]:
+def start_server(model: str | None, device: str, max_sessions: int, workers: int | None = None) -> tuple[subprocess.Popen, str]:
     import httpx
 
     port = _free_port()
@@ -242,8 +242,9 @@ def start_server(model: str | None, device: str, max_sessions: int, workers: int
                HANDPRIOR_DEVICE=device, PYTHONWARNINGS="ignore")
     if model:
         env["HANDPRIOR_MODEL"] = model
-    proc = subprocess.Popen([sys.executable, "-m", "server", "serve", "--port", str(port), "--workers", str(workers)],
-                            cwd=REPO, env=env)
+    # No --workers: the server's own default (one per core on a CPU), as `handprior serve` runs.
+    cmd = [sys.executable, "-m", "server", "serve", "--port", str(port)] + (["--workers", str(workers)] if workers else [])
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env)
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -269,7 +270,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--url", default=None, help="an existing server's websocket (default: start one)")
     p.add_argument("--model", default=None, help="model directory for the started server")
     p.add_argument("--device", default="auto")
-    p.add_argument("--workers", type=int, default=1, help="server processes of the started server (serve --workers)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="server processes of the started server (serve --workers; default: the server's own, one "
+                        "per core on a CPU)")
     p.add_argument("--clip", type=Path, default=DEFAULT_CLIP)
     p.add_argument("--api-key", default=os.environ.get("HANDPRIOR_API_KEY"))
     p.add_argument("--realtime-budget", type=float, default=None, help="added-latency p99 limit (s)")
@@ -296,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
                 proc.wait(30)
             except subprocess.TimeoutExpired:
                 proc.kill()
-    report["server_workers"] = args.workers if proc is not None else None
+    report["server_workers"] = (args.workers or "default") if proc is not None else None
     print(f"{report['clients']} clients x {args.seconds:g} s at {args.fps:g} FPS, commit {args.commit}, "
           f"sampler {args.sampler}, steps {args.steps}: {report['real_time_clients']}/{report['clients']} keep real time; "
           f"lost {report['lost']}, duplicated {report['duplicated']}")

@@ -45,8 +45,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                         "float32)")
     p.add_argument("--max-sessions", type=int, default=None)
     p.add_argument("--workers", type=int, default=None,
-                   help="server processes sharing the port (default 1); on a CPU, one per core for many "
-                        "streams; the session and completion limits are shared among them")
+                   help="server processes sharing the port (default: one per core, at most 4, on a CPU, for "
+                        "many streams past one process's GIL; 1 on CUDA); the session and completion limits are "
+                        "shared among them")
     p.add_argument("--insecure-bind", action="store_true", default=None,
                    help="allow a non-loopback host without an API key (HANDPRIOR_ALLOW_PUBLIC=1)")
     p.add_argument("--log-level", default=None, choices=("critical", "error", "warning", "info", "debug", "trace"))
@@ -83,6 +84,9 @@ def serve(settings) -> None:
     with ``settings.workers`` worker processes that this one hands the
     connections to (server/workers.py)."""
     # Bound first (not yet listening): a bad host or a port in use fails at once, not after the model loads.
+    from .workers import worker_count
+
+    settings = settings.model_copy(update={"workers": worker_count(settings)})
     sock = _listen(settings.host, settings.port)
     try:
         if settings.workers > 1:

@@ -64,9 +64,10 @@ class Settings(BaseSettings):
     max_batch: int = Field(64, ge=1, le=4096, description="windows per batched denoiser call")
     max_wait_ms: float = Field(2.0, ge=0, le=1000, description="how long a window waits for others to batch")
     threads: int | None = Field(None, ge=1, le=1024, description="CPU threads for the model")
-    workers: int = Field(1, ge=1, le=64, description="server processes sharing the port, each with its own engine "
-                         "and a share of the session and completion limits: on a CPU, one per core serves "
-                         "many streams past the GIL of one process (README, speed)")
+    workers: int | None = Field(None, ge=1, le=64, description="server processes sharing the port, each with its "
+                                "own engine and a share of the session and completion limits: on a CPU, one per "
+                                "core serves many streams past the GIL of one process (README, speed). Unset: one "
+                                "per core available to the server (at most 4) on a CPU, 1 on CUDA")
 
     # --- websocket limits -------------------------------------------------------------
     max_sessions: int = Field(64, ge=1, description="open sessions over all connections")

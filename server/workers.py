@@ -59,6 +59,23 @@ RESTART_DELAY_S = 1.0
 BACKLOG = 2048  # uvicorn's default
 
 
+AUTO_WORKERS_MAX = 4  # unset workers on a CPU: one per core up to this (each loads the models; measured on 2)
+
+
+def worker_count(settings) -> int:
+    """``settings.workers``, or where it is unset: one worker per core this process may run
+    on (its CPU affinity, which containers' cpusets narrow), at most AUTO_WORKERS_MAX, on a
+    CPU device; 1 on CUDA, where one engine batches every stream on the device."""
+    if settings.workers is not None:
+        return settings.workers
+    import torch
+
+    if settings.device == "cuda" or (settings.device == "auto" and torch.cuda.is_available()):
+        return 1
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(cores, AUTO_WORKERS_MAX))
+
+
 class WorkerStartError(RuntimeError):
     """A worker exited, or stayed silent, while starting (its own error is on stderr)."""
 
@@ -66,7 +83,7 @@ class WorkerStartError(RuntimeError):
 def worker_settings(settings):
     """The settings of one of ``settings.workers`` workers: its share of the limits
     and of the cores."""
-    n = settings.workers
+    n = worker_count(settings)
     share = {name: math.ceil(getattr(settings, name) / n)
              for name in ("max_sessions", "max_concurrent_completions", "max_queued_completions",
                           "max_outgoing_bytes_total")}
@@ -150,7 +167,7 @@ def supervise(settings, sock: socket.socket) -> None:
     sock.setblocking(False)
     selector = selectors.DefaultSelector()
     begun = time.monotonic()
-    workers = [_spawn(i, settings_json, metrics_dir) for i in range(settings.workers)]
+    workers = [_spawn(i, settings_json, metrics_dir) for i in range(worker_count(settings))]
     serving = False  # connections are accepted once every worker is ready; until then they wait in the backlog
     turn = 0
     try:

@@ -19,6 +19,8 @@ os.environ["HANDPRIOR_COMPILE"] = "none"
 # native bf16), so that servers and CLIs started by tests give the hands the tests
 # compute in process; tests/engine/test_precision.py runs bfloat16 on purpose.
 os.environ["HANDPRIOR_PRECISION"] = "float32"
+# And one server process unless a test asks for workers (the server's default is one per core).
+os.environ["HANDPRIOR_WORKERS"] = "1"
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data" / "bandai-namco"

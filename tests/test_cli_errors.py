@@ -49,7 +49,7 @@ def run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
     env["OMP_NUM_THREADS"] = "1"
     # The suite's own (empty) package cache, and no background compiles beside the tests.
     env.update(HANDPRIOR_CACHE_DIR=os.environ["HANDPRIOR_CACHE_DIR"], HANDPRIOR_COMPILE="none",
-               HANDPRIOR_PRECISION="float32")
+               HANDPRIOR_PRECISION="float32", HANDPRIOR_WORKERS="1")
     return subprocess.run(handprior() + [str(a) for a in args], cwd=cwd, env=env, capture_output=True, text=True,
                           timeout=100, stdin=subprocess.DEVNULL)
 

@@ -94,6 +94,22 @@ def test_each_worker_gets_its_share_of_the_limits():
     assert worker_settings(s.model_copy(update={"threads": 3})).threads == 3
 
 
+def test_unset_workers_are_one_per_core_on_a_cpu_and_one_on_cuda(monkeypatch):
+    import torch
+
+    from handprior_server.workers import AUTO_WORKERS_MAX, worker_count
+
+    assert worker_count(Settings(workers=3)) == 3  # given: kept
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    for cores, want in ((1, 1), (2, 2), (64, AUTO_WORKERS_MAX)):
+        monkeypatch.setattr(os, "sched_getaffinity", lambda pid, n=cores: set(range(n)))
+        assert worker_count(Settings(workers=None, device="auto")) == want
+    assert worker_count(Settings(workers=None, device="cuda")) == 1
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert worker_count(Settings(workers=None, device="auto")) == 1  # one engine batches every stream on the GPU
+    assert worker_count(Settings(workers=None, device="cpu")) == AUTO_WORKERS_MAX  # the CPU asked for: 64 cores
+
+
 def test_two_workers_share_the_connections_and_add_up_the_metrics(model_dir, tmp_path_factory, hierarchy, joints):
     srv = start_server(tmp_path_factory.mktemp("workers"), model_dir, args=["--workers", "2"])
     try:
