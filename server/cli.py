@@ -83,10 +83,11 @@ def serve(settings) -> None:
     """Bind the port, then serve on it until SIGINT/SIGTERM: in this process, or
     with ``settings.workers`` worker processes that this one hands the
     connections to (server/workers.py)."""
-    # Bound first (not yet listening): a bad host or a port in use fails at once, not after the model loads.
     from .workers import worker_count
 
+    # The worker count resolved once, here, for everything below (an unset one: per core on a CPU).
     settings = settings.model_copy(update={"workers": worker_count(settings)})
+    # Bound first (not yet listening): a bad host or a port in use fails at once, not after the model loads.
     sock = _listen(settings.host, settings.port)
     try:
         if settings.workers > 1:

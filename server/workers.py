@@ -82,8 +82,8 @@ class WorkerStartError(RuntimeError):
 
 def worker_settings(settings):
     """The settings of one of ``settings.workers`` workers: its share of the limits
-    and of the cores."""
-    n = worker_count(settings)
+    and of the cores (``settings.workers`` resolved: :func:`worker_count`)."""
+    n = settings.workers
     share = {name: math.ceil(getattr(settings, name) / n)
              for name in ("max_sessions", "max_concurrent_completions", "max_queued_completions",
                           "max_outgoing_bytes_total")}
@@ -167,7 +167,7 @@ def supervise(settings, sock: socket.socket) -> None:
     sock.setblocking(False)
     selector = selectors.DefaultSelector()
     begun = time.monotonic()
-    workers = [_spawn(i, settings_json, metrics_dir) for i in range(worker_count(settings))]
+    workers = [_spawn(i, settings_json, metrics_dir) for i in range(settings.workers)]
     serving = False  # connections are accepted once every worker is ready; until then they wait in the backlog
     turn = 0
     try:

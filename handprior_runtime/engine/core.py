@@ -23,11 +23,10 @@ import numpy as np
 import torch
 
 from handprior_runtime.core.constants import HAND_DIM, HAND_STATE_JOINTS, HISTORY_FRAMES, ROT6D, WINDOW_FRAMES
-from handprior_runtime.engine import control_batch, samplers
+from handprior_runtime.engine import control_batch, precision, samplers
 from handprior_runtime.engine.control_adapters import EngineControls, load_controls
 from handprior_runtime.engine.controls import ControlRequest, ControlsAck, SessionControls, unchanged
 from handprior_runtime.engine.backends import Backend, OnnxBackend, TorchBackend, pick_device, set_cpu_threads
-from handprior_runtime.engine import precision
 from handprior_runtime.engine.cache import cache_root
 from handprior_runtime.engine.options import SessionOptions
 from handprior_runtime.engine.scheduler import Plan, Scheduler, SchedulerConfig
