@@ -375,6 +375,8 @@ def evaluate_captured(engine, directory: str | Path, out_dir: str | Path, *, opt
         "clips": len(per_clip), "seconds": round(sum(r["seconds"] for r in per_clip), 2),
         "frames": int(sum(r["frames"] for r in per_clip)), "source": str(directory), "skipped": skipped,
         "options": {k: getattr(options, k) for k in ("commit", "steps", "sampler", "guidance", "seed")},
+        # The student that ran where the sampler picked it (None: the prior alone).
+        "student": None if getattr(engine, "student", None) is None else engine.student.source,
         "mean_pose_from": mean_source, "training_twist": train_twist, "per_clip": per_clip, "overall": _overall(per_clip),
         "hand_stats": {k: hand_stats.pooled(v) for k, v in stats.items()},
         "seconds_taken": round(time.perf_counter() - t0, 1),
@@ -544,8 +546,9 @@ def _wrist_split_lines(doc: dict) -> list[str]:
 
 def run_captured(model_dir: str | Path | None, captured_dir: str | Path, out_dir: str | Path, *,
                  data_dir: str | Path | None = None, options=None, device: str = "auto", threads: int = 1,
-                 plots: bool = True, log=print, precision: str = "float32") -> dict:
-    """Load the model (the bundled one unless ``model_dir``) and run :func:`evaluate_captured`."""
+                 plots: bool = True, log=print, precision: str = "float32", student: str | None = None) -> dict:
+    """Load the model (the bundled one unless ``model_dir``; its student: ``student``, as
+    ``EngineConfig.student`` takes it) and run :func:`evaluate_captured`."""
     import torch
     from threadpoolctl import threadpool_limits
 
@@ -555,7 +558,7 @@ def run_captured(model_dir: str | Path | None, captured_dir: str | Path, out_dir
     try:
         torch.set_num_threads(threads)
         with threadpool_limits(limits=threads):
-            engine = load_engine(model_dir, EngineConfig(device=device, precision=precision))
+            engine = load_engine(model_dir, EngineConfig(device=device, precision=precision, student=student))
             return evaluate_captured(engine, captured_dir, out_dir, options=options, data_dir=data_dir, plots=plots, log=log)
     finally:
         torch.set_num_threads(prev)

@@ -263,7 +263,8 @@ def _eval_command(args) -> int:
         st = settings.resolved()
         run_captured(args.model, settings.captured, args.out, data_dir=args.data,
                      options=replace(st.session_options(), seed=st.seed),
-                     device=st.device, threads=st.threads, plots=st.plots, precision=st.precision)
+                     device=st.device, threads=st.threads, plots=st.plots, precision=st.precision,
+                     student=st.student)
         print((Path(args.out) / "captured.md").read_text())
         return 0  # --data gave the mean-pose baseline; the split's evaluation is a run of its own
     if args.data is None:

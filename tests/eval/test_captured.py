@@ -147,6 +147,13 @@ def test_handprior_eval_captured_from_the_command_line(captured_dir, tiny_checkp
                  "--steps", "2", "--no-plots"]) == 0
     assert "# Generated hands against captured ones" in capsys.readouterr().out
     assert json.loads((out / "captured.json").read_text())["clips"] == 2
+    assert json.loads((out / "captured.json").read_text())["student"] is None  # the tiny prior has none
+    # The bundled prior runs its bundled student, unless --student names another (here: none).
+    for flag, want in (([], "default_student"), (["--student", "none"], None)):
+        assert main(["eval", "--captured", str(captured_dir), "--out", str(out), "--no-plots", *flag]) == 0
+        got = json.loads((out / "captured.json").read_text())["student"]
+        assert (got is None) if want is None else want in got
+    capsys.readouterr()
     assert main(["eval", "--model", str(tiny_checkpoint), "--captured", str(tmp_path / "nowhere"), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "nowhere" in err[0] and "no such folder" in err[0]
