@@ -124,7 +124,7 @@ def pose_changes(model, data: str, windows: int, seed: int = 0) -> dict:
     history = b["history"].reshape(B, ds.P, -1)  # (B, P, 192)
     with torch.no_grad():
         cond = model.encode_condition(b["body"], history)
-        both = type(cond).cat([cond, model.null_condition(B)])
+        both = type(cond).cat([cond, model.null_like(cond)])
         fn = samplers.guided(lambda x, t: model.denoise(x, t, both), 1.5)
         for name, opts in (("DDIM 8", SessionOptions(sampler="ddim", steps=8, guidance=1.5)),
                            ("DDPM 50", SessionOptions(sampler="ddpm", steps=50, guidance=1.5))):

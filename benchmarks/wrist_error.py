@@ -80,7 +80,7 @@ def teacher_forced(model, data: str, windows: int, seed: int) -> dict:
             cond = model.encode_condition(body, hist, keep_history=keep_history)
             x_T = torch.randn(B, ds.L, hist.shape[-1], generator=torch.Generator().manual_seed(seed))
             out[f"{name}: one pass from noise"] = err(model.denoise(x_T, torch.full((B,), T - 1), cond))
-            both = type(cond).cat([cond, model.null_condition(B)])
+            both = type(cond).cat([cond, model.null_like(cond)])
             fn = samplers.guided(lambda x, t: model.denoise(x, t, both), 1.5)
             opts = SessionOptions(sampler="ddim", steps=8, guidance=1.5)
             x0 = samplers.sample(fn, x_T.clone(), opts, torch.Generator().manual_seed(seed + 1),

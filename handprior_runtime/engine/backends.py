@@ -191,7 +191,12 @@ class TorchBackend:
         parts = [c if ks == list(range(c.batch_size)) else c.index_select(torch.tensor(ks, device=self.device))
                  for c, ks in runs(rows)]
         if nulls:
-            parts.append(self._null_rows(nulls))
+            null = self._null_rows(nulls)
+            if self.model.config.arm_aware_null:
+                # The null rows partner the first ``nulls`` rows: they take those rows' forearms.
+                rows_cond = parts[0] if len(parts) == 1 else Condition.cat(parts)
+                null = null.with_wrist_basis(rows_cond.wrist_basis[:nulls])
+            parts.append(null)
         return parts[0] if len(parts) == 1 else Condition.cat(parts or [self._null_rows(0)])
 
     @torch.inference_mode()
@@ -277,6 +282,7 @@ class OnnxBackend:
         cfg = model.config
         self._shape = (cfg.window_frames, cfg.num_body_joints, cfg.body_feat_dim, cfg.history_frames, cfg.hand_dim)
         self._null: dict | None = None
+        self._arm_aware_null = cfg.arm_aware_null
 
     def _run_encoder(self, body, history, cond_mask, history_mask) -> dict[str, np.ndarray]:
         outs = self.encoder.run(None, {"body": body.astype(np.float32), "history": history.astype(np.float32),
@@ -297,7 +303,11 @@ class OnnxBackend:
 
     def batch(self, rows: Rows, nulls: int) -> dict:
         parts = [{k: np.take(v, ks, axis=COND_BATCH_AXIS[k]) for k, v in c.items()} for c, ks in runs(rows)]
-        parts.append(self._null_rows(nulls))
+        null = self._null_rows(nulls)
+        if nulls and self._arm_aware_null:
+            # The null rows partner the first ``nulls`` rows: they take those rows' forearms.
+            null["wrist_basis"] = np.concatenate([p["wrist_basis"] for p in parts])[:nulls]
+        parts.append(null)
         return {k: np.concatenate([p[k] for p in parts], axis=COND_BATCH_AXIS[k]) for k in COND_OUTPUTS}
 
     def control_dims(self) -> dict[str, int]:

@@ -108,11 +108,11 @@ def _generate(prior, batches: list[dict], adapter, controls, opts: SessionOption
     B = batches[0]["body"].shape[0]
     dev = next(prior.parameters()).device
     g = torch.Generator().manual_seed(seed)
-    null = prior.null_condition(B, dev)
     history = batches[0]["history"].reshape(B, prior.P, -1).to(dev)
     out = []
     for batch in batches:
         cond = prior.encode_condition(batch["body"].to(dev), history)
+        null = prior.null_like(cond)
         fn = ad.adapted_denoiser(prior, cond, null, adapter, controls, opts.guidance, control_scale)
         x_T = torch.randn(B, prior.L, prior.config.hand_dim, generator=g).to(dev)
         x = sample(fn, x_T, opts, g)

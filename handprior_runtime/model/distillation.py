@@ -51,16 +51,23 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from handprior_runtime.dataclass_cli import add_fields, given
 from handprior_runtime.data.dataset import HandWindowDataset, batch_indices
+from handprior_runtime.dataclass_cli import add_fields, given
 from handprior_runtime.engine import samplers
-from handprior_runtime.engine.samplers import schedule_over
 from handprior_runtime.engine.options import DEFAULTS, SessionOptions
+from handprior_runtime.engine.samplers import schedule_over
 from handprior_runtime.model.checkpoint import LoadedModel, load_checkpoint, save_checkpoint
 from handprior_runtime.model.diffusion import CosineSchedule
 from handprior_runtime.model.network import Condition, HandPrior, hold_future, sample_condition_masks
 from handprior_runtime.model.train_state import check_run_dir, load_train_state, save_train_state
-from handprior_runtime.model.training import derived_seed, plot_loss_curve, truncate_log, window_batch
+from handprior_runtime.model.training import (
+    HistoryPredictor,
+    derived_seed,
+    own_history,
+    plot_loss_curve,
+    truncate_log,
+    window_batch,
+)
 
 STUDENT_DIR = "student"
 STATE_DIR = "state"
@@ -88,6 +95,12 @@ class DistillConfig:
     # which the third differences (jerk) amplify 20x; measured in README.
     derivative_weight: float = 0.0
     init: str = ""  # start from this student checkpoint (same teacher and architecture) instead of the teacher
+    # Fraction of windows whose history is the student's own: the frames a stream
+    # would have committed from the student's sampler (default guidance) on the
+    # window P to L frames earlier (training.own_history, as the prior's
+    # --own-history). The prior trained so follows the capture's flexion better;
+    # a student distilled on the captured history alone did not keep that.
+    own_history: float = 0.0
     seed: int = 0
     log_every: int = 25
     ckpt_every: int = 100
@@ -105,6 +118,8 @@ class DistillConfig:
             raise ValueError(f"need 0 <= guidance_lo <= guidance_hi, got {self.guidance_lo}, {self.guidance_hi}")
         if self.derivative_weight < 0:
             raise ValueError(f"derivative_weight must be >= 0, got {self.derivative_weight}")
+        if not 0 <= self.own_history <= 1:
+            raise ValueError(f"own_history must be in [0, 1], got {self.own_history}")
         if not self.lr > 0 or not 0 <= self.ema_decay < 1:
             raise ValueError(f"need lr > 0 and ema_decay in [0, 1), got {self.lr}, {self.ema_decay}")
 
@@ -210,6 +225,16 @@ def sample_with(teacher: Teacher, cond: Condition, null: Condition, x_T: torch.T
     return samplers.sample(lambda x, t: teacher.x0(x, t, cond, null, guidance), x_T, opts, schedule=teacher.schedule)
 
 
+def student_history(student: Teacher) -> HistoryPredictor:
+    """A student's own prediction of a window (``training.own_history``): its
+    sampler from the noise, at the default guidance, as a stream runs it."""
+    def predict(noise: torch.Tensor, prev: dict) -> torch.Tensor:
+        cond = student.model.encode_condition(prev["body"], prev["history"])
+        w = torch.full((noise.shape[0],), DEFAULTS.guidance, device=noise.device)
+        return sample_with(student, cond, cond, noise, w)  # a student has no null branch
+    return predict
+
+
 def distillation_loss(x0: torch.Tensor, target: torch.Tensor, derivative_weight: float = 0.0) -> torch.Tensor:
     """MSE to the target, plus ``derivative_weight`` times the MSE of the 1st, 2nd and
     3rd differences over the window's frames (axis 1)."""
@@ -297,7 +322,7 @@ def validate(student: Teacher, teacher: Teacher, ds: HandWindowDataset, config: 
     g = torch.Generator().manual_seed(config.seed + 12345)
     x_T = torch.randn(b["hands"].shape, generator=g).to(dev)
     cond = teacher.model.encode_condition(b["body"], b["history"])
-    null = teacher.model.null_condition(n, device=dev)
+    null = teacher.model.null_like(cond)
     w = torch.full((n,), DEFAULTS.guidance, device=dev)
     s = sample_with(student, cond, null, x_T, w)
     t = sample_with(teacher, cond, null, x_T, w)
@@ -385,6 +410,7 @@ def train_student(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | 
         sched = teacher.schedule
         r = n_teacher // c.steps
         student_sampler = Teacher(ema, student_timesteps(teacher.timesteps, c.steps), teacher.prior_checksum, "")
+        own = student_history(Teacher(student, student_sampler.timesteps, teacher.prior_checksum, ""))
         end = c.train_steps if stop_at is None else min(stop_at, c.train_steps)
         bar = tqdm(total=c.train_steps, initial=start, disable=not progress, desc="student", dynamic_ncols=True)
         acc, acc_n, last = 0.0, 0, None
@@ -401,10 +427,12 @@ def train_student(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | 
             entry = torch.randint(0, c.steps, (B,), generator=gen).to(dev)
             w = (c.guidance_lo + (c.guidance_hi - c.guidance_lo) * torch.rand(B, generator=gen)).to(dev)
             noise = torch.randn(b["hands"].shape, generator=gen).to(dev)
+            if c.own_history > 0:  # drawn after the others, so runs without it keep their trajectory
+                b["history"] = own_history(own, train_ds, idx, b["history"], c.own_history, gen, dev)
             with torch.no_grad():
                 cond = teacher.model.encode_condition(hold_future(b["body"], known), b["history"],
                                                       keep_history=keep_hist)
-                null = teacher.model.null_condition(B, device=dev)
+                null = teacher.model.null_like(cond)
                 teacher_entry = (entry + 1) * r - 1
                 x_t = sched.q_sample(b["hands"], teacher_entry, noise)
                 target = teacher_targets(teacher, cond, null, x_t, entry, w, c.steps)

@@ -98,6 +98,14 @@ class PriorConfig:
     # diffusion, the losses and everything outside the network are unchanged.
     body_rotations: str = "local"
     wrist_frame: str = "facing"
+    # null_wrist_frame: the frame a null (CFG) row predicts the wrist in, with
+    # wrist_frame="forearm". "facing": a null row knows no arm (the identity), so
+    # guidance extrapolates the local wrist away from a facing-frame orientation
+    # and a rollout's history carries that on (README, "Where the prior's wrist
+    # error comes from"). "forearm": a null row takes its window's forearm frame
+    # like a conditional one, so guidance moves the wrist away from the local
+    # wrist marginal. It changes no weight: a "facing" checkpoint fine-tunes into it.
+    null_wrist_frame: str = "facing"
     # A distilled student (model/distillation.py): the classifier-free guidance
     # scale is an input of the denoiser, so one pass gives the guided x0 that the
     # teacher needs a conditional and an unconditional pass for.
@@ -118,10 +126,17 @@ class PriorConfig:
             raise ValueError(f"body_rotations must be one of {BODY_ROTATIONS}, got {self.body_rotations!r}")
         if self.wrist_frame not in WRIST_FRAMES:
             raise ValueError(f"wrist_frame must be one of {WRIST_FRAMES}, got {self.wrist_frame!r}")
+        if self.null_wrist_frame not in WRIST_FRAMES:
+            raise ValueError(f"null_wrist_frame must be one of {WRIST_FRAMES}, got {self.null_wrist_frame!r}")
         for name in ("p_uncond", "p_drop_history", "p_truncate_future", "dropout"):
             v = getattr(self, name)
             if not 0.0 <= v < 1.0:
                 raise ValueError(f"{name} must be in [0, 1), got {v}")
+
+    @property
+    def arm_aware_null(self) -> bool:
+        """True when a null (CFG) row predicts the wrist in its window's forearm frame."""
+        return self.wrist_frame == "forearm" and self.null_wrist_frame == "forearm"
 
     @property
     def head_dim(self) -> int:
@@ -154,13 +169,22 @@ class PriorConfig:
     def replace(self, **changes) -> "PriorConfig":
         return replace(self, **changes)
 
+    def architecture(self) -> dict:
+        """The fields that shape the weights: two configs equal here share checkpoints."""
+        return {k: v for k, v in self.to_dict().items() if k not in TRAINING_FIELDS}
+
+
+# PriorConfig fields that change how the network is trained or run, not its weights:
+# a checkpoint of one setting fine-tunes into another (``train prior --init``).
+TRAINING_FIELDS = frozenset({"dropout", "p_uncond", "p_drop_history", "p_truncate_future", "null_wrist_frame"})
+
 
 # The wrist relative to its forearm and body orientations in the facing frame:
 # 900-step runs on the captured-wrist build gave a wrist error of 21.2 deg
 # (forearm, local or global body rotations alike) against 29.5 for the paper's
 # facing-frame wrist and 33.0 for a straight wrist; global body rotations had the
 # lowest validation loss (0.1123 / 0.1133 / 0.1443). README "Wrist representation".
-_REPRESENTATION = {"wrist_frame": "forearm", "body_rotations": "global"}
+_REPRESENTATION = {"wrist_frame": "forearm", "body_rotations": "global", "null_wrist_frame": "forearm"}
 
 CONFIGS: dict[str, PriorConfig] = {
     # The paper's configuration (latent 256).
@@ -281,6 +305,10 @@ class Condition(NamedTuple):
     def index_select(self, index: torch.Tensor) -> "Condition":
         """Rows ``index`` (1-D long) of the batch."""
         return Condition(*(v.index_select(CONDITION_BATCH_AXIS[name], index) for name, v in zip(Condition._fields, self)))
+
+    def with_wrist_basis(self, basis: torch.Tensor) -> "Condition":
+        """The same rows predicting their wrists in ``basis`` (B, L, 2, 3, 3)."""
+        return self._replace(wrist_basis=basis.to(self.wrist_basis.dtype))
 
     def repeat(self, n: int) -> "Condition":
         """Each stream ``n`` times in a row (batch b -> rows b*n .. b*n+n-1)."""
@@ -557,8 +585,10 @@ class HandPrior(nn.Module):
             orient = compose_chain(body_rotation_matrices(body))  # (B, L, 22, 3, 3)
         eye = torch.eye(3, dtype=body.dtype, device=dev).expand(B, self.L, 2, 3, 3)
         if cfg.wrist_frame == "forearm":
-            # A null (CFG) row knows no forearm: it predicts in the facing frame.
-            wrist_basis = torch.where(keep[:, None, None, None, None], orient[:, :, list(_FOREARMS)], eye)
+            forearms = orient[:, :, list(_FOREARMS)]
+            # A null row keeps its window's forearm frame (arm_aware_null) or
+            # predicts in the facing frame.
+            wrist_basis = forearms if cfg.arm_aware_null else torch.where(keep[:, None, None, None, None], forearms, eye)
             # The history frames' own forearms are not part of the condition; the
             # window's first frame stands in for them (exact at the seam).
             history = rotate_wrists(history, wrist_basis[:, :1].expand(-1, history.shape[1], -1, -1, -1), inverse=True)
@@ -588,14 +618,26 @@ class HandPrior(nn.Module):
         ks, vs, gs = zip(*(blk.cross.project_memory(memory) for blk in self.blocks))
         return Condition(hand_cond, history_tokens, torch.stack(ks), torch.stack(vs), torch.stack(gs), wrist_basis)
 
-    def null_condition(self, batch: int, device=None) -> Condition:
-        """The unconditional (CFG null) condition for ``batch`` streams."""
+    def null_condition(self, batch: int, device=None, wrist_basis: torch.Tensor | None = None) -> Condition:
+        """The unconditional (CFG null) condition for ``batch`` streams.
+
+        wrist_basis: (batch, L, 2, 3, 3) the rows' forearm frames, taken by an
+        ``arm_aware_null`` model (None there: the identity, no arm known); every
+        other model ignores it. :meth:`null_like` passes a condition's own."""
         cfg = self.config
         device = device if device is not None else self.pos_emb.device
         dtype = self.in_proj.weight.dtype
         body = torch.zeros(batch, self.L, cfg.num_body_joints, cfg.body_feat_dim, device=device, dtype=dtype)
         hist = torch.zeros(batch, self.P, cfg.hand_dim, device=device, dtype=dtype)
-        return self.encode_condition(body, hist, keep=torch.zeros(batch, dtype=torch.bool, device=device))
+        null = self.encode_condition(body, hist, keep=torch.zeros(batch, dtype=torch.bool, device=device))
+        if cfg.arm_aware_null:
+            basis = wrist_basis if wrist_basis is not None else torch.eye(3, dtype=dtype, device=device).expand_as(null.wrist_basis)
+            null = null.with_wrist_basis(basis)
+        return null
+
+    def null_like(self, cond: Condition) -> Condition:
+        """The null condition for the rows of ``cond``: the CFG partner of each row."""
+        return self.null_condition(cond.batch_size, cond.hand_cond.device, wrist_basis=cond.wrist_basis)
 
     # ------------------------------------------------------------------ denoiser
 

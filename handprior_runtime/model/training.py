@@ -32,21 +32,22 @@ import math
 import os
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from handprior_runtime.data.dataset import HandWindowDataset, batch_indices
 from handprior_runtime.engine import samplers
 from handprior_runtime.engine.options import SessionOptions
 from handprior_runtime.model.checkpoint import load_checkpoint, save_checkpoint
-from handprior_runtime.data.dataset import HandWindowDataset, batch_indices
-from handprior_runtime.model.train_state import check_run_dir, load_train_state, save_train_state
 from handprior_runtime.model.diffusion import CosineSchedule
 from handprior_runtime.model.losses import REC_NORMS, hand_joint_positions, prior_loss
 from handprior_runtime.model.network import (
     CONFIGS,
+    WRIST_FRAMES,
     Condition,
     HandPrior,
     PriorConfig,
@@ -54,6 +55,11 @@ from handprior_runtime.model.network import (
     get_config,
     hold_future,
     sample_condition_masks,
+)
+from handprior_runtime.model.train_state import (
+    check_run_dir,
+    load_train_state,
+    save_train_state,
 )
 
 STATE_DIR = "state"
@@ -63,6 +69,9 @@ LOG_FILE = "train_log.jsonl"
 CURVE_FILE = "loss_curve.png"
 CONFIG_FILE = "train_config.json"
 AMP_MODES = ("auto", "bf16", "fp16", "off")
+TRAIN_PARAMS = ("all", "null")  # TrainConfig.train_params
+# The null (CFG) embeddings: what train_params="null" trains.
+NULL_PARAMS = frozenset({"null_body", "null_history"})
 
 
 def _knob(default, help: str, *, fixed: bool = True, choices: tuple | None = None, cli: bool = True):
@@ -111,8 +120,18 @@ class TrainConfig:
                                 "assume), or l2-fingers (l2 on the fingers, l1 on the wrists); README, 'Hands "
                                 "that hold one pose'. Validation reports the paper's L1",
                           choices=REC_NORMS)
-    init: str | None = _knob(None, "start from this checkpoint's weights (fine-tuning; its model config must be "
-                                   "the run's); the optimiser, the schedule and the EMA start afresh")
+    null_wrist_frame: str | None = _knob(None, "the frame a null (CFG) row predicts its wrist in, overriding the "
+                                               "model config's (PriorConfig.null_wrist_frame): forearm (its "
+                                               "window's forearm, the default configs') or facing (the identity, "
+                                               "as the bundled prior's first stages were trained)",
+                                         choices=WRIST_FRAMES)
+    train_params: str = _knob("all", "which weights train: all, or null (the null (CFG) embeddings alone, every "
+                                     "window given the null condition; validation too): the conditional branch "
+                                     "stays bit-identical, for a change of how the null row works (PriorConfig "
+                                     "null_wrist_frame) on an --init checkpoint", choices=TRAIN_PARAMS)
+    init: str | None = _knob(None, "start from this checkpoint's weights (fine-tuning; its architecture must be "
+                                   "the run's, its training-only fields such as null_wrist_frame may differ); "
+                                   "the optimiser, the schedule and the EMA start afresh")
     amp: str = _knob("auto", "mixed precision: auto (bf16, or fp16 with loss scaling, on CUDA; off on CPU)",
                      fixed=False, choices=AMP_MODES)
     val_every: int = _knob(500, "validation period in steps (rank 0, test split; also at the end)", fixed=False)
@@ -146,12 +165,15 @@ class TrainConfig:
                              f"{self.min_lr_ratio}, {self.ema_decay}")
         if self.amp not in AMP_MODES:
             raise ValueError(f"amp must be one of {', '.join(AMP_MODES)}, got {self.amp!r}")
+        if self.train_params not in TRAIN_PARAMS:
+            raise ValueError(f"train_params must be one of {', '.join(TRAIN_PARAMS)}, got {self.train_params!r}")
         if self.rec_norm not in REC_NORMS:
             raise ValueError(f"rec_norm must be one of {', '.join(REC_NORMS)}, got {self.rec_norm!r}")
 
     @property
     def prior_config(self) -> PriorConfig:
-        return get_config(self.config)
+        cfg = get_config(self.config)
+        return cfg if self.null_wrist_frame is None else cfg.replace(null_wrist_frame=self.null_wrist_frame)
 
     @property
     def config_label(self) -> str:
@@ -265,7 +287,8 @@ def _resolve_amp(amp, device: torch.device) -> torch.dtype | None:
 def _param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
     decay, no_decay = [], []
     for name, p in model.named_parameters():
-        (decay if p.dim() >= 2 and "null" not in name else no_decay).append(p)
+        if p.requires_grad:
+            (decay if p.dim() >= 2 and "null" not in name else no_decay).append(p)
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
 
 
@@ -284,14 +307,34 @@ def _on_device(b: dict[str, torch.Tensor], ds: HandWindowDataset, device: torch.
     }
 
 
-def own_history(model: HandPrior, ds: HandWindowDataset, idx: np.ndarray, history: torch.Tensor, fraction: float,
-                g: torch.Generator, device: torch.device) -> torch.Tensor:
+HistoryPredictor = Callable[[torch.Tensor, dict], torch.Tensor]  # (noise (n, L, D), batch of n windows) -> x0
+
+
+def one_pass(model: HandPrior) -> HistoryPredictor:
+    """A prior's prediction of a window from its body and captured history: one
+    pass from noise (its conditional mean), in eval mode, without gradient."""
+    def predict(noise: torch.Tensor, prev: dict) -> torch.Tensor:
+        n = noise.shape[0]
+        ones = torch.ones(n, dtype=torch.bool, device=noise.device)
+        t = torch.full((n,), model.config.diffusion_steps - 1, dtype=torch.long, device=noise.device)
+        was_training = model.training
+        model.eval()
+        with torch.no_grad():
+            x0 = model(noise, t, prev["body"], prev["history"], ones, ones)
+        model.train(was_training)
+        return x0
+    return predict
+
+
+def own_history(predict: HistoryPredictor, ds: HandWindowDataset, idx: np.ndarray, history: torch.Tensor,
+                fraction: float, g: torch.Generator, device: torch.device) -> torch.Tensor:
     """``history`` (B, P, D) with a ``fraction`` of its windows' history replaced
     by what a stream would have fed the model: the frames [c - P, c) of its own
     prediction for the window c frames earlier (c uniform in [P, L], the commits
-    whose history comes from one window), made from that window's body and
-    captured history in one pass from noise (its conditional mean). Windows
-    whose earlier window would leave their clip keep the captured history."""
+    whose history comes from one window), made by ``predict`` (a prior:
+    :func:`one_pass`; a student: its sampler) from that window's body and
+    captured history. Windows whose earlier window would leave their clip keep
+    the captured history."""
     B, P, L = len(idx), ds.P, ds.L
     pick = torch.rand(B, generator=g) < fraction
     back = torch.randint(P, L + 1, (B,), generator=g)
@@ -301,14 +344,7 @@ def own_history(model: HandPrior, ds: HandWindowDataset, idx: np.ndarray, histor
     if rows.size == 0:
         return history
     prev = _on_device(ds.batch_at(earlier[rows]), ds, device)
-    n = rows.size
-    ones = torch.ones(n, dtype=torch.bool, device=device)
-    t = torch.full((n,), model.config.diffusion_steps - 1, dtype=torch.long, device=device)
-    was_training = model.training
-    model.eval()
-    with torch.no_grad():
-        x0 = model(noise[rows].to(device), t, prev["body"], prev["history"], ones, ones)
-    model.train(was_training)
+    x0 = predict(noise[rows].to(device), prev)
     frames = (back[rows, None] - P + torch.arange(P)).to(device)  # (n, P) rows of the earlier window
     out = history.clone()
     out[torch.as_tensor(rows, device=device)] = torch.gather(x0, 1, frames[..., None].expand(-1, -1, x0.shape[-1]))
@@ -384,11 +420,13 @@ def evaluate(
     device: torch.device,
     sample_windows: int = 0,
     cfg_scale: float = 1.0,
+    null_rows: bool = False,
 ) -> dict[str, float]:
-    """Deterministic validation: the training loss (condition kept) on the first
-    ``num_batches`` batches of ``ds``, and, with ``sample_windows`` > 0, full
-    DDPM samples of that many windows: mean |r6d| error and mean joint position
-    error (cm) against the ground truth."""
+    """Deterministic validation: the training loss (condition kept, or with
+    ``null_rows`` the null condition) on the first ``num_batches`` batches of
+    ``ds``, and, with ``sample_windows`` > 0, full DDPM samples of that many
+    windows: mean |r6d| error and mean joint position error (cm) against the
+    ground truth."""
     was_training = model.training
     model.eval()
     sums: dict[str, float] = {}
@@ -403,7 +441,7 @@ def evaluate(
         g = torch.Generator().manual_seed(derived_seed(seed, 7, i))
         t = torch.randint(0, schedule.num_steps, (B,), generator=g).to(device)
         noise = torch.randn(b["hands"].shape, generator=g).to(device)
-        keep = torch.ones(B, dtype=torch.bool, device=device)
+        keep = torch.full((B,), not null_rows, dtype=torch.bool, device=device)
         x0_hat = model(schedule.q_sample(b["hands"], t, noise), t, b["body"], b["history"], keep)
         total, terms = prior_loss(x0_hat, b["hands"], b["wrist"])
         for k, v in {"loss": total, **terms}.items():
@@ -416,7 +454,7 @@ def evaluate(
         B = idx.size
         cond = model.encode_condition(b["body"], b["history"])
         if cfg_scale != 1.0:
-            cond = Condition.cat([cond, model.null_condition(B, device)])
+            cond = Condition.cat([cond, model.null_like(cond)])
         g = torch.Generator().manual_seed(derived_seed(seed, 11))
         x0 = _ddpm_samples(lambda x, t: model.denoise(x, t, cond), b["hands"].shape, schedule, g, cfg_scale, device)
         out["sample_l1"] = float((x0 - b["hands"]).abs().mean())
@@ -538,7 +576,8 @@ def _run_config(out_dir: Path, config: TrainConfig | None, resume: bool) -> Trai
 def _load_init(model: HandPrior, path: str) -> None:
     """``model`` takes the weights of the checkpoint at ``path``, whose config must be its own."""
     loaded = load_checkpoint(path)
-    theirs, ours = loaded.config.to_dict(), model.config.to_dict()
+    # Training-only fields (CFG dropout, the null row's wrist frame) may differ.
+    theirs, ours = loaded.config.architecture(), model.config.architecture()
     if theirs != ours:
         diff = ", ".join(f"{k}: {theirs.get(k)!r} there, {ours.get(k)!r} here" for k in ours if theirs.get(k) != ours[k])
         raise ValueError(f"{path}: --init needs a checkpoint of the run's model config ({diff})")
@@ -586,6 +625,9 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
     if c.ema_decay > 0 and is_main:
         ema = copy.deepcopy(model).eval()
         ema.requires_grad_(False)
+    if c.train_params == "null":
+        for name, p in model.named_parameters():
+            p.requires_grad_(name in NULL_PARAMS)
     opt = torch.optim.AdamW(_param_groups(model, c.weight_decay), lr=c.lr, betas=(0.9, 0.99), eps=1e-8)
     scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16) if dev.type == "cuda" else None
     schedule = CosineSchedule(cfg.diffusion_steps).to(dev)
@@ -662,7 +704,7 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
             return None
         res = evaluate(
             ema if ema is not None else model, test_ds, schedule, c.batch_size, c.val_batches, c.seed, dev,
-            sample_windows=c.sample_eval_windows, cfg_scale=c.cfg_scale,
+            sample_windows=c.sample_eval_windows, cfg_scale=c.cfg_scale, null_rows=c.train_params == "null",
         )
         log({"kind": "val", "step": step, **res})
         if best_val is None or res["loss"] < best_val:
@@ -693,10 +735,12 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
             t = torch.randint(0, schedule.num_steps, (B,), generator=g).to(dev)
             noise = torch.randn(b["hands"].shape, generator=g).to(dev)
             keep, keep_hist, known = sample_condition_masks(cfg, B, g, dev)
+            if c.train_params == "null":
+                keep = torch.zeros_like(keep)
             if c.history_noise > 0:  # drawn after the others, so runs without it keep their trajectory
                 b["history"] = b["history"] + c.history_noise * torch.randn(b["history"].shape, generator=g).to(dev)
             if c.own_history > 0:  # drawn after the others too
-                b["history"] = own_history(model, train_ds, idx, b["history"], c.own_history, g, dev)
+                b["history"] = own_history(one_pass(model), train_ds, idx, b["history"], c.own_history, g, dev)
             body = hold_future(b["body"], known)
             x_t = schedule.q_sample(b["hands"], t, noise)
             with autocast():

@@ -7,14 +7,16 @@ from __future__ import annotations
 import argparse
 import json
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
 
-from handprior_runtime.data.dataset import make_synthetic_dataset
+from handprior_runtime.data.dataset import HandWindowDataset, make_synthetic_dataset
 from handprior_runtime.model import distillation as ds
 from handprior_runtime.model.checkpoint import load_checkpoint
 from handprior_runtime.model.network import Condition
+from handprior_runtime.model.training import window_batch
 
 CFG = ds.DistillConfig(steps=2, teacher_steps=4, train_steps=6, batch_size=4, log_every=2, ckpt_every=3, val_every=3,
                        val_windows=4, threads=1, lr=1e-3)
@@ -147,3 +149,25 @@ def test_a_run_can_start_from_an_earlier_student(tiny_checkpoint, data_dir, tmp_
     with pytest.raises(ValueError, match="not a student"):
         ds.train_student(tiny_checkpoint, data_dir, tmp_path / "c", ds.DistillConfig(
             **{**CFG.__dict__, "init": str(tiny_checkpoint)}), progress=False)
+
+
+def test_own_history_feeds_the_students_own_prediction(tiny_checkpoint, data_dir, tmp_path, one_thread):
+    teacher, _ = ds.load_teacher(tiny_checkpoint, 4, torch.device("cpu"))
+    student = ds.Teacher(ds.make_student(teacher.model).eval(), ds.student_timesteps(teacher.timesteps, 1), "", "")
+    predict = ds.student_history(student)
+    b = window_batch(HandWindowDataset(data_dir, "train"), np.arange(3), torch.device("cpu"))
+    noise = torch.randn(3, student.model.L, 192, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        x0 = predict(noise, b)
+        cond = student.model.encode_condition(b["body"], b["history"])
+        one = student.model.denoise(noise, torch.full((3,), student.timesteps[-1]), cond,
+                                    guidance=torch.full((3,), 1.5))
+    torch.testing.assert_close(x0, one)  # one entry: the student's single pass at the default guidance
+    runs = {name: ds.train_student(tiny_checkpoint, data_dir, tmp_path / name, ds.DistillConfig(
+        **{**CFG.__dict__, "train_steps": 2, "log_every": 1, "own_history": x}), progress=False)
+        for name, x in (("plain", 0.0), ("own", 1.0), ("again", 1.0))}
+    losses = {n: [json.loads(line)["loss"] for line in (r.out_dir / ds.LOG_FILE).read_text().splitlines()
+                  if json.loads(line)["kind"] == "train"] for n, r in runs.items()}
+    assert losses["own"] == losses["again"] and losses["own"] != losses["plain"]
+    with pytest.raises(ValueError, match="own_history"):
+        ds.DistillConfig(own_history=1.5)

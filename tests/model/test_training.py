@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from handprior_runtime.core import skeleton as sk
-from handprior_runtime.model.checkpoint import load_checkpoint
+from handprior_runtime.core.features import normalize_body
 from handprior_runtime.data.dataset import (
     HandWindowDataset,
     batch_indices,
@@ -22,9 +22,14 @@ from handprior_runtime.data.dataset import (
     load_stats,
     make_synthetic_dataset,
 )
-from handprior_runtime.core.features import normalize_body
+from handprior_runtime.model.checkpoint import load_checkpoint
 from handprior_runtime.model.network import CONFIGS
-from handprior_runtime.model.training import TrainConfig, load_train_config, lr_at, train_prior
+from handprior_runtime.model.training import (
+    TrainConfig,
+    load_train_config,
+    lr_at,
+    train_prior,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 FAST = dict(config="tiny", val_batches=1, sample_eval_windows=0, log_every=1)
@@ -221,6 +226,15 @@ def test_init_starts_from_a_checkpoint_and_refuses_another_config(data_dir, tmp_
                     config=CONFIGS["tiny"].replace(num_layers=3))
     with pytest.raises(ValueError, match="num_layers"):
         train_prior(data_dir, tmp_path / "d", other, progress=False)
+    # Training-only fields (here the null row's wrist frame) may differ from the init's.
+    arm_aware = replace(TrainConfig(steps=1, batch_size=4, lr=1e-12, ema_decay=0.0, init=str(first.checkpoint_dir),
+                                    **FAST), config=CONFIGS["tiny"].replace(null_wrist_frame="forearm", p_uncond=0.2))
+    e = load_checkpoint(train_prior(data_dir, tmp_path / "e", arm_aware, progress=False).checkpoint_dir)
+    assert e.config.null_wrist_frame == "forearm"
+    assert all(torch.allclose(a[k], e.model.state_dict()[k], atol=1e-6) for k in a)
+    # The flag sets the null row's wrist frame over the named config's.
+    assert replace(arm_aware, null_wrist_frame="facing").prior_config.null_wrist_frame == "facing"
+    assert TrainConfig(config="default").prior_config.null_wrist_frame == "forearm"
 
 
 def test_history_noise_changes_the_run_and_keeps_it_reproducible(data_dir, tmp_path):
@@ -255,15 +269,15 @@ def test_earlier_starts_stay_inside_the_clip(data_dir, tmp_path):
 
 def test_own_history_is_the_models_prediction_for_the_earlier_window(data_dir):
     from handprior_runtime.model.network import HandPrior
-    from handprior_runtime.model.training import own_history, window_batch
+    from handprior_runtime.model.training import one_pass, own_history, window_batch
 
     torch.manual_seed(0)
     model = HandPrior(CONFIGS["tiny"]).train()
     ds = HandWindowDataset(data_dir, "train")
     idx = np.arange(len(ds) - 6, len(ds))  # late windows: their earlier windows are in the clip
     b = window_batch(ds, idx, torch.device("cpu"))
-    assert torch.equal(own_history(model, ds, idx, b["history"], 0.0, torch.Generator().manual_seed(1), "cpu"), b["history"])
-    out = own_history(model, ds, idx, b["history"], 1.0, torch.Generator().manual_seed(1), "cpu")
+    assert torch.equal(own_history(one_pass(model), ds, idx, b["history"], 0.0, torch.Generator().manual_seed(1), "cpu"), b["history"])
+    out = own_history(one_pass(model), ds, idx, b["history"], 1.0, torch.Generator().manual_seed(1), "cpu")
     assert model.training  # put back in training mode
     # The same draws, in the order own_history makes them.
     g = torch.Generator().manual_seed(1)
@@ -284,7 +298,7 @@ def test_own_history_is_the_models_prediction_for_the_earlier_window(data_dir):
     # A window at its clip's first frame has no earlier window: its captured history stays.
     first = np.array([0])
     b0 = window_batch(ds, first, torch.device("cpu"))
-    assert torch.equal(own_history(model, ds, first, b0["history"], 1.0, torch.Generator().manual_seed(1), "cpu"),
+    assert torch.equal(own_history(one_pass(model), ds, first, b0["history"], 1.0, torch.Generator().manual_seed(1), "cpu"),
                        b0["history"])
 
 
@@ -296,3 +310,16 @@ def test_own_history_changes_the_run_and_keeps_it_reproducible(data_dir, tmp_pat
     assert own == again and own != plain
     with pytest.raises(ValueError, match="own_history"):
         TrainConfig(own_history=1.5)
+
+
+def test_training_the_null_alone_keeps_the_conditional_branch(data_dir, tmp_path):
+    first = train_prior(data_dir, tmp_path / "a", TrainConfig(steps=2, batch_size=4, **FAST), progress=False)
+    cfg = replace(TrainConfig(steps=3, batch_size=4, lr=1e-2, ema_decay=0.0, init=str(first.checkpoint_dir),
+                              train_params="null", **FAST), config=CONFIGS["tiny"].replace(null_wrist_frame="forearm"))
+    tuned = train_prior(data_dir, tmp_path / "b", cfg, progress=False)
+    a = load_checkpoint(first.checkpoint_dir).model.state_dict()
+    b = load_checkpoint(tuned.checkpoint_dir).model.state_dict()
+    moved = {k for k in a if not torch.equal(a[k], b[k])}
+    assert moved == {"null_body", "null_history"}
+    with pytest.raises(ValueError, match="train_params"):
+        TrainConfig(train_params="fingers")

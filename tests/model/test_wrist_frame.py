@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from handprior_runtime.core import rotations as rot
@@ -69,16 +70,44 @@ def test_a_null_row_predicts_in_the_facing_frame():
     assert torch.allclose(model.null_condition(1).wrist_basis, torch.eye(3).expand(1, 45, 2, 3, 3))
 
 
-def test_onnx_runs_the_forearm_frame_as_torch_does(tmp_path):
+@pytest.mark.parametrize("null_wrist_frame", ["facing", "forearm"])
+def test_onnx_runs_the_forearm_frame_as_torch_does(tmp_path, null_wrist_frame):
     torch.manual_seed(1)
-    model = HandPrior(FOREARM).eval()
+    model = HandPrior(FOREARM.replace(null_wrist_frame=null_wrist_frame)).eval()
     _, body, hands = _motion_features()
     body = body.float().numpy().repeat(2, axis=0)
+    body[1] = np.flip(body[1], 0)  # another arm motion in row 1: the null rows partner rows 1 and 0
     hist = hands[:, :10].float().numpy().reshape(1, 10, 32, 6).repeat(2, axis=0)
     has = np.array([True, False])
     tb, ob = TorchBackend(model, torch.device("cpu")), OnnxBackend(model, tmp_path / "onnx")
-    tc = tb.batch([(tb.encode(body, hist, has), k) for k in (0, 1)], nulls=2)
-    oc = ob.batch([(ob.encode(body, hist, has), k) for k in (0, 1)], nulls=2)
+    tc = tb.batch([(tb.encode(body, hist, has), k) for k in (1, 0)], nulls=2)
+    oc = ob.batch([(ob.encode(body, hist, has), k) for k in (1, 0)], nulls=2)
     x = torch.randn(4, 45, 192)
     t = torch.tensor([40, 3, 40, 3])
     np.testing.assert_allclose(ob.denoise(x, t, oc).numpy(), tb.denoise(x, t, tc).numpy(), atol=1e-4)
+
+
+ARM_AWARE = FOREARM.replace(null_wrist_frame="forearm")
+
+
+def test_an_arm_aware_null_row_keeps_its_forearm_in_training_and_in_the_engine():
+    torch.manual_seed(0)
+    model = HandPrior(ARM_AWARE).eval()
+    _, body, hands = _motion_features()
+    body, hist = body.float().expand(2, -1, -1, -1), hands[:, :10].float().expand(2, -1, -1)
+    cond = model.encode_condition(body, hist)
+    # Training's dropped rows (keep False) are the null condition the samplers pair with each row.
+    dropped = model.encode_condition(body, hist, keep=torch.tensor([False, False]))
+    for name, a, b in zip(cond._fields, dropped, model.null_like(cond)):
+        torch.testing.assert_close(a, b, msg=name)
+    torch.testing.assert_close(dropped.wrist_basis, cond.wrist_basis)
+    assert not torch.allclose(cond.wrist_basis, torch.eye(3).expand_as(cond.wrist_basis), atol=1e-3)
+    # The engine's null rows take the forearms of the rows they partner, in torch and ONNX Runtime alike.
+    b2 = body.numpy().copy()
+    b2[1] = np.flip(b2[1], 0)  # another arm motion in row 1
+    tb = TorchBackend(model, torch.device("cpu"))
+    enc = tb.encode(b2, hist.numpy().reshape(2, 10, 32, 6), np.array([True, True]))
+    both = tb.batch([(enc, 1), (enc, 0)], nulls=2)
+    torch.testing.assert_close(both.wrist_basis[2:], both.wrist_basis[:2])
+    torch.testing.assert_close(both.wrist_basis[2], enc.wrist_basis[1])
+
