@@ -56,11 +56,7 @@ from handprior_runtime.model.network import (
     hold_future,
     sample_condition_masks,
 )
-from handprior_runtime.model.train_state import (
-    check_run_dir,
-    load_train_state,
-    save_train_state,
-)
+from handprior_runtime.model.train_state import check_run_dir, load_train_state, save_train_state
 
 STATE_DIR = "state"
 CHECKPOINT_DIR = "checkpoint"

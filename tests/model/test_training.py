@@ -24,12 +24,7 @@ from handprior_runtime.data.dataset import (
 )
 from handprior_runtime.model.checkpoint import load_checkpoint
 from handprior_runtime.model.network import CONFIGS
-from handprior_runtime.model.training import (
-    TrainConfig,
-    load_train_config,
-    lr_at,
-    train_prior,
-)
+from handprior_runtime.model.training import TrainConfig, load_train_config, lr_at, train_prior
 
 REPO = Path(__file__).resolve().parents[2]
 FAST = dict(config="tiny", val_batches=1, sample_eval_windows=0, log_every=1)
