@@ -136,9 +136,10 @@ def window_gestures(data_dir: str | Path, window_starts: np.ndarray, window_fram
     """Per window (global first frame), the gestures the generator recorded for either hand
     (clips.json segments covering at least half of it; empty for clips without segments)."""
     clips = sorted(json.loads((Path(data_dir) / "clips.json").read_text()), key=lambda c: c["start"])
+    starts = _clip_starts(clips)
     out = []
     for w0 in np.asarray(window_starts, dtype=np.int64).tolist():
-        clip = _clip_of(clips, w0)
+        clip = _clip_of(clips, starts, w0)
         a = w0 - clip["start"]
         b = a + window_frames
         out.append(frozenset(s["gesture"] for s in clip.get("segments") or []
@@ -146,8 +147,12 @@ def window_gestures(data_dir: str | Path, window_starts: np.ndarray, window_fram
     return out
 
 
-def _clip_of(clips: list[dict], frame: int) -> dict:
-    starts = np.array([c["start"] for c in clips])
+def _clip_starts(clips: list[dict]) -> np.ndarray:
+    """The first frames of ``clips`` (sorted by start), for :func:`_clip_of`: built once per call, not per window."""
+    return np.array([c["start"] for c in clips])
+
+
+def _clip_of(clips: list[dict], starts: np.ndarray, frame: int) -> dict:
     i = int(np.searchsorted(starts, frame, side="right")) - 1
     if i < 0 or frame >= clips[i]["start"] + clips[i]["length"]:
         raise ValueError(f"frame {frame} lies in no clip of clips.json")
@@ -179,9 +184,10 @@ def window_caption_variants(data_dir: str | Path, starts: np.ndarray, history_fr
         codes = np.concatenate([
             hand_state_classes(np.stack([hands_arr[w : w + window_frames] for w in w0s[i : i + 256]]))
             for i in range(0, len(w0s), 256)])
+    clip_starts = _clip_starts(all_clips)
     out = []
     for w0, code in zip(w0s.tolist(), codes):
-        clip = _clip_of(all_clips, w0)
+        clip = _clip_of(all_clips, clip_starts, w0)
         a, b = w0 - clip["start"], w0 - clip["start"] + window_frames
         user = [u for u in by_clip.get(clip["name"], []) if min(b, u.end) - max(a, u.start) >= window_frames / 2]
         if user:

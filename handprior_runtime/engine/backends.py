@@ -194,8 +194,7 @@ class TorchBackend:
             null = self._null_rows(nulls)
             if self.model.config.arm_aware_null:
                 # The null rows partner the first ``nulls`` rows: they take those rows' forearms.
-                rows_cond = parts[0] if len(parts) == 1 else Condition.cat(parts)
-                null = null.with_wrist_basis(rows_cond.wrist_basis[:nulls])
+                null = null.with_wrist_basis(torch.cat([p.wrist_basis for p in parts])[:nulls])
             parts.append(null)
         return parts[0] if len(parts) == 1 else Condition.cat(parts or [self._null_rows(0)])
 
