@@ -229,7 +229,8 @@ def controls_cost(model: str, steps: int, quick: bool) -> dict:
     for d in denoiser:
         d["cost_vs_none"] = round(d["ms"] / next(e["ms"] for e in denoiser
                                                  if e["windows"] == d["windows"] and e["controls"] == "none"), 3)
-    print(f"\ncontrols (torch, {steps} steps, control guidance {served['guidance']['default']:g}, body guidance "
+    defaults = ", ".join(f"{k} {v:g}" for k, v in served["guidance"]["default"].items())
+    print(f"\ncontrols (torch, {steps} steps, control guidance by default {defaults}, body guidance "
           f"{SessionOptions().guidance:g}); cost = time per frame against no controls; best of {rounds} rounds")
     print(f"{'commit':>6} {'sessions':>8} {'controls':<46} {'agg fps':>9} {'cost':>6}")
     for c in cases:

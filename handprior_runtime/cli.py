@@ -345,7 +345,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--control-guidance", type=float, default=None, metavar="X",
                    help=f"guidance scale of the controls, separate from --guidance, in "
                         f"[{C.CONTROL_GUIDANCE_RANGE[0]:g}, {C.CONTROL_GUIDANCE_RANGE[1]:g}] "
-                        f"(default {C.DEFAULT_CONTROL_GUIDANCE:g})")
+                        f"(default {C.DEFAULT_CONTROL_GUIDANCE['attribute']:g}, with --text "
+                        f"{C.DEFAULT_CONTROL_GUIDANCE['text']:g})")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     engine_args(c)
     c.set_defaults(func=_complete)

@@ -109,7 +109,8 @@ class _ControlFields(_Msg):
     text: str | None = Field(None, description="a prompt naming the hands' behaviour (at most "
                                                "hello.controls.text.max_chars characters)")
     guidance: Num | None = Field(None, description="control guidance scale, separate from the body 'guidance' "
-                                                   "(null: hello.controls.guidance.default)")
+                                                   "(null: hello.controls.guidance.default: its "
+                                                   "'text' entry with a prompt, else 'attribute')")
 
     def request(self) -> ControlRequest:
         return ControlRequest.from_fields(self.attributes, self.text, self.guidance)

@@ -54,7 +54,8 @@ CompleteQuery = create_model(
                                                           "repeatable: ?attribute=fist=0.8&attribute=spread=0.2")),
     text=(str | None, Field(None, description="a text control: a prompt naming the hands' behaviour")),
     control_guidance=(float | None, Field(None, description="guidance scale of the controls (default: "
-                                                             "/v1/models controls.guidance.default)")))
+                                                             "/v1/models controls.guidance.default: 'text' with a prompt, else "
+                                                             "'attribute')")))
 
 
 def query_controls(query: BaseModel) -> ControlRequest | None:

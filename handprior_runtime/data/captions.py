@@ -147,6 +147,14 @@ def window_gestures(data_dir: str | Path, window_starts: np.ndarray, window_fram
     return out
 
 
+def clips_with_gestures(data_dir: str | Path, gestures: tuple[str, ...], split: str | None = None) -> set[str]:
+    """Names of the clips (of ``split``) for which the generator recorded one of ``gestures``
+    for either hand (clips.json segments)."""
+    return {c["name"] for c in json.loads((Path(data_dir) / "clips.json").read_text())
+            if (split is None or c.get("split") == split)
+            and any(s.get("gesture") in gestures for s in c.get("segments") or [])}
+
+
 def _clip_starts(clips: list[dict]) -> np.ndarray:
     """The first frames of ``clips`` (sorted by start), for :func:`_clip_of`: built once per call, not per window."""
     return np.array([c["start"] for c in clips])

@@ -100,7 +100,7 @@ class EngineControls:
 
         lo, hi = CONTROL_GUIDANCE_RANGE
         out: dict = {"available": self.any_available,
-                     "guidance": {"default": DEFAULT_CONTROL_GUIDANCE, "range": [lo, hi]}}
+                     "guidance": {"default": dict(DEFAULT_CONTROL_GUIDANCE), "range": [lo, hi]}}
         for kind in ad.KINDS:
             entry: dict = {"available": self.available(kind)}
             if kind in self.unavailable:

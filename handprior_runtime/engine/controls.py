@@ -33,10 +33,14 @@ import numpy as np
 
 from handprior_runtime.engine.errors import SessionError
 
-# Control guidance s_control of x = x_u + s_body (x_body - x_u) + s_control (x_control - x_body):
-# 2 by measurement (README "Control": the attribute adapter's level means rank
-# perfectly at 2, not at 1), within the same bounds as the body guidance.
-DEFAULT_CONTROL_GUIDANCE = 2.0
+# Control guidance s_control of x = x_u + s_body (x_body - x_u) + s_control (x_control - x_body),
+# within the same bounds as the body guidance. Its default differs per kind, by
+# measurement (README "Control"): attributes 2 (the requested fist levels are
+# tracked best at 2, not at 1 or 1.5); text 1.5, where the prompts' hands stay as
+# near the data's hands of their kind as the prior's are (at 2 the clenched
+# prompt's are 1.3 times as far, the wave prompt's twice on bodies that wave).
+# A request with a prompt takes the text default: its realism is what binds.
+DEFAULT_CONTROL_GUIDANCE: dict[str, float] = {"attribute": 2.0, "text": 1.5}
 CONTROL_GUIDANCE_RANGE = (0.0, 20.0)
 MAX_ATTRIBUTE_KEYS = 16  # more keys than any adapter's attributes x sides: a malformed request
 
@@ -60,15 +64,21 @@ class ControlRequest:
 
     attributes: Mapping[str, float] | None = None  # attribute (or attribute_left / _right) -> level in [0, 1]
     text: str | None = None  # a prompt naming the hands' behaviour
-    guidance: float | None = None  # control guidance scale; None: DEFAULT_CONTROL_GUIDANCE
+    guidance: float | None = None  # control guidance scale; None: the default of its kind (default_guidance)
 
     @property
     def empty(self) -> bool:
         return not self.attributes and self.text is None
 
+    @property
+    def default_guidance(self) -> float:
+        """The control guidance a request without one runs at: the text default where it has
+        a prompt, else the attribute default (DEFAULT_CONTROL_GUIDANCE)."""
+        return DEFAULT_CONTROL_GUIDANCE["text" if self.text is not None else "attribute"]
+
     def checked_guidance(self) -> float:
         """The control guidance scale, or ``bad_control`` naming its range."""
-        g = DEFAULT_CONTROL_GUIDANCE if self.guidance is None else self.guidance
+        g = self.default_guidance if self.guidance is None else self.guidance
         lo, hi = CONTROL_GUIDANCE_RANGE
         if isinstance(g, bool) or not isinstance(g, Real) or not math.isfinite(g) or not lo <= g <= hi:
             raise bad_control(f"control guidance must be a number in [{lo:g}, {hi:g}], got {g!r}")

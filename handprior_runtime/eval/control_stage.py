@@ -16,7 +16,9 @@ Three measurements, written to ``controllability.json``, ``controllability.md`` 
    streaming path: with no adapter loaded, with the adapters loaded and every
    session's control off (the hands must be identical), and with controls applied
    (FID and jerk against the prior's; FID also against the real windows of the kind
-   asked for, :class:`MatchedReference`); the end-to-end model's likewise.
+   asked for, :class:`MatchedReference`); the end-to-end model's likewise. A request
+   that names a gesture runs again on the test bodies the generator gave that gesture
+   (:func:`gesture_bodies`), next to the prior on the same bodies.
 """
 
 from __future__ import annotations
@@ -26,9 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from handprior_runtime.engine.controls import ControlRequest
+from handprior_runtime.engine.controls import DEFAULT_CONTROL_GUIDANCE, ControlRequest
 from handprior_runtime.eval import controllability as ctl
 from handprior_runtime.eval import report
+from handprior_runtime.eval.motion_embedding import clip_windows, embed_windows
 from handprior_runtime.eval.scoring import RESULT_COLUMNS, score
 
 # The controlled runs of the quality table: (label, request, the kind of real windows their
@@ -90,6 +93,19 @@ class MatchedReference:
         return float(np.mean(per_seed)), len(ref)
 
 
+def gesture_bodies(data_dir: Path, gestures: tuple[str, ...], limit: int, max_frames: int | None) -> list:
+    """Up to ``limit`` test clips whose hands the generator gave one of ``gestures``, as the
+    evaluation's clips (:func:`clips.select_clips`). The data shows a gesture's hands only on
+    such bodies (its waves are raised arms), so only there can a request naming it be held
+    against real hands of its kind."""
+    from handprior_runtime.data.captions import clips_with_gestures
+    from handprior_runtime.eval import baselines as BL
+    from handprior_runtime.eval.clips import select_clips
+
+    names = clips_with_gestures(data_dir, gestures, "test")
+    return select_clips([c for c in BL.load_clips(data_dir, "test") if c.name in names], limit, max_frames)
+
+
 def _engine(loaded, st, adapters):
     from handprior_runtime.engine.core import Engine, EngineConfig
 
@@ -117,17 +133,20 @@ def run_stage(loaded, data_dir: Path, out: Path, st, clips, seeds, opts, ae, gt_
     check(loaded, st)
     engine = _engine(loaded, st, tuple(st.adapters) or None)
     served = engine.controls
-    doc: dict = {"adapters": served.files, "control_guidance": st.control_guidance, "windows": st.control_windows}
+    # --control-guidance, else each kind's default (engine/controls.py)
+    guidance = {kind: default if st.control_guidance is None else float(st.control_guidance)
+                for kind, default in DEFAULT_CONTROL_GUIDANCE.items()}
+    doc: dict = {"adapters": served.files, "control_guidance": guidance, "windows": st.control_windows}
 
     # 1. attributes
     la = served.adapters.get("attribute")
     if la is not None:
-        scales = sorted({1.0, float(opts.guidance), float(st.control_guidance)})  # 1, the body's, the chosen
+        scales = sorted({1.0, float(opts.guidance), guidance["attribute"]})  # 1, the body's, the chosen
         fist = [ctl.attribute_controllability(loaded.model, la, data_dir, "fist", num_windows=st.control_windows,
                                               opts=opts, control_scale=s, seed=st.seed, rollout=st.control_rollout)
                 for s in scales]
         spread = ctl.attribute_controllability(loaded.model, la, data_dir, "spread", num_windows=st.control_windows,
-                                               opts=opts, control_scale=st.control_guidance, seed=st.seed,
+                                               opts=opts, control_scale=guidance["attribute"], seed=st.seed,
                                                rollout=st.control_rollout)
         doc["attribute"] = [r.to_dict() for r in fist + [spread]]
         if st.plots:
@@ -139,13 +158,13 @@ def run_stage(loaded, data_dir: Path, out: Path, st, clips, seeds, opts, ae, gt_
     lt = served.adapters.get("text") if served.available("text") else None
     if lt is not None:
         text = ctl.text_controllability(loaded.model, lt, data_dir, num_windows=st.control_windows, opts=opts,
-                                        control_scale=st.control_guidance, seed=st.seed, rollout=st.control_rollout)
+                                        control_scale=guidance["text"], seed=st.seed, rollout=st.control_rollout)
         doc["text"] = text.to_dict()
         if st.end_to_end:
             e2e_prior = load_checkpoint(Path(st.end_to_end) / "prior")
             e2e_adapter = ad.load_adapter(Path(st.end_to_end) / "adapter", e2e_prior.meta["checksum"])
             e2e = ctl.text_controllability(e2e_prior.model, e2e_adapter, data_dir, num_windows=st.control_windows,
-                                           opts=opts, control_scale=st.control_guidance, seed=st.seed,
+                                           opts=opts, control_scale=guidance["text"], seed=st.seed,
                                            rollout=st.control_rollout)
             doc["text_end_to_end"] = dict(e2e.to_dict(), run=str(st.end_to_end), step=e2e_adapter.meta.get("step"))
         log(f"text: match rate {text.adapter_match_rate:.2f} (prior alone {text.prior_match_rate:.2f})")
@@ -157,26 +176,43 @@ def run_stage(loaded, data_dir: Path, out: Path, st, clips, seeds, opts, ae, gt_
         opts = replace(opts, sampler="ddim")
     doc["sampler"] = {"sampler": opts.sampler, "steps": opts.steps, "guidance": opts.guidance}
     rows: dict[str, dict] = {}
-    frames = sum(c.num_frames for c in clips) * len(seeds)
     ref = MatchedReference(data_dir, ae, la.calibration.get("fist") if la is not None else None, st.seed)
 
-    def run(label: str, eng, controls=None, band=(0.0, 1.0), gestures=None) -> list:
-        preds, wall = generate(eng, clips, seeds, opts, controls=controls)
+    def run(label: str, eng, controls=None, band=(0.0, 1.0), gestures=None, on=None, reference=None) -> list:
+        """One row; ``on``: (clips, their ground-truth embeddings) other than the evaluation's;
+        ``reference``: the prior's row on those clips, which the row's ratios are to."""
+        run_clips, run_gt = on or (clips, gt_emb)
+        preds, wall = generate(eng, run_clips, seeds, opts, controls=controls)
         matched, n = ref.fid(preds, band, gestures=gestures)
-        rows[label] = {**score(preds, clips, ae, gt_emb), "fps": frames / wall, "fid_matched": matched,
+        rows[label] = {**score(preds, run_clips, ae, gt_emb if on is None else run_gt),
+                       "fps": sum(c.num_frames for c in run_clips) * len(seeds) / wall, "fid_matched": matched,
                        "matched_band": list(band), "matched_gestures": list(gestures or ()), "matched_windows": n}
-        if gestures is not None:  # the same band without the gesture, as before gestures counted
+        if on is not None:
+            rows[label]["bodies"] = len(run_clips)
+        if reference is not None:
+            rows[label]["reference"] = reference
+        if gestures is not None and on is None:  # the same band without the gesture, as before gestures counted
             rows[label]["fid_band_only"], rows[label]["band_only_windows"] = ref.fid(preds, band)
         log(f"quality, {label}: FID {rows[label]['fid']:.3f} (matched {matched:.3f}), jerk {rows[label]['jerk']:.4f}")
         return preds
 
-    bare = run("prior, no adapter loaded", _engine(loaded, st, ()))
+    bare_engine = _engine(loaded, st, ())
+    bare = run("prior, no adapter loaded", bare_engine)
     off = run("prior, adapters loaded, control off", engine)
     doc["off_max_abs_difference"] = float(max(np.abs(a - b).max() for sa, sb in zip(bare, off) for a, b in zip(sa, sb)))
     usable = [(label, fields, band, gestures) for label, fields, band, gestures in QUALITY_CONTROLS
               if not ("text" in fields and lt is None or "attributes" in fields and la is None)]
     for label, fields, band, gestures in usable:
         run(f"control {label}", engine, ControlRequest(guidance=st.control_guidance, **fields), band, gestures)
+    for label, fields, band, gestures in usable:
+        bodies = gesture_bodies(data_dir, gestures, len(clips), st.max_frames) if gestures else []
+        if not bodies:
+            continue
+        on = (bodies, embed_windows(ae, np.concatenate([clip_windows(c.hands) for c in bodies])))
+        where = f"on {len(bodies)} test bodies that {' / '.join(gestures)}"
+        run(f"prior {where}", bare_engine, band=band, gestures=gestures, on=on)
+        run(f"control {label}, {where}", engine, ControlRequest(guidance=st.control_guidance, **fields), band,
+            gestures, on=on, reference=f"prior {where}")
     if st.end_to_end and lt is not None:  # the from-scratch model's quality, for the text table's last row
         e2e_engine = _engine(e2e_prior, st, (str(Path(st.end_to_end) / "adapter"),))
         run("end-to-end model, no control", e2e_engine)
@@ -184,13 +220,20 @@ def run_stage(loaded, data_dir: Path, out: Path, st, clips, seeds, opts, ae, gt_
             if "text" in fields:
                 run(f"end-to-end model, {label}", e2e_engine, ControlRequest(guidance=st.control_guidance, **fields),
                     band, gestures)
-    base = rows["prior, no adapter loaded"]
     for m in rows.values():
-        # The prior's hands against as many reference windows (any kind) as the row's band holds.
-        m["prior_fid_same_size"], _ = ref.fid(bare, size=m["matched_windows"])
+        if "bodies" in m and "reference" not in m:  # the prior on a gesture's bodies: the reference of the next row
+            m["within_10pct"] = None
+            continue
+        if "reference" in m:  # the prior's hands on the same bodies, against the same real windows
+            base = rows[m["reference"]]
+            m["prior_fid_matched"] = base["fid_matched"]
+            m["fid_matched_vs_prior"] = m["fid_matched"] / base["fid_matched"] if base["fid_matched"] else float("nan")
+        else:  # the prior's hands against as many reference windows (any kind) as the row's band holds
+            base = rows["prior, no adapter loaded"]
+            m["prior_fid_same_size"], _ = ref.fid(bare, size=m["matched_windows"])
+            m["fid_matched_vs_prior"] = (m["fid_matched"] / m["prior_fid_same_size"] if m["prior_fid_same_size"]
+                                         else float("nan"))
         m["fid_vs_prior"] = m["fid"] / base["fid"] if base["fid"] else float("nan")
-        m["fid_matched_vs_prior"] = (m["fid_matched"] / m["prior_fid_same_size"] if m["prior_fid_same_size"]
-                                     else float("nan"))
         m["jerk_vs_prior"] = m["jerk"] / base["jerk"] if base["jerk"] else float("nan")
         m["within_10pct"] = bool(m["fid_matched_vs_prior"] <= 1 + WITHIN and m["jerk_vs_prior"] <= 1 + WITHIN)
     doc["quality"] = rows
@@ -202,6 +245,18 @@ def run_stage(loaded, data_dir: Path, out: Path, st, clips, seeds, opts, ae, gt_
 def _sampler_words(doc: dict) -> str:
     s = doc["sampler"]
     return f"{s['sampler']} {s['steps']} steps, body guidance {s['guidance']:g}"
+
+
+def _guidance_words(guidance) -> str:
+    if not isinstance(guidance, dict):  # a report written before the per-kind defaults
+        return f"{guidance:g}"
+    if len(set(guidance.values())) == 1:
+        return f"{next(iter(guidance.values())):g}"
+    return ", ".join(f"{v:g} for {k}" for k, v in guidance.items())
+
+
+def _verdict(within: bool | None) -> str:
+    return "– (the next row's reference)" if within is None else "yes" if within else "**no**"
 
 
 def _f(v, pattern: str = "{:.2f}") -> str:
@@ -273,15 +328,17 @@ def controllability_md(doc: dict) -> str:
             "",
             "The prior's evaluation (the test clips and seeds of results.md) through the engine's streaming path, "
             f"every row on the prior's own sampler ({_sampler_words(doc)}: controlled windows always run on it, the "
-            f"student has no adapters), control guidance {doc['control_guidance']:g}. The adapters loaded with every control off give the same "
+            f"student has no adapters), control guidance {_guidance_words(doc['control_guidance'])}. The adapters loaded with every control off give the same "
             f"hands as no adapter at all (largest difference {doc['off_max_abs_difference']:.1e}). FID is against "
             "the test split, the data's own distribution, which a control moves away from on purpose when it asks "
             "for hands the data rarely shows; *matched FID* is against the real training windows of the kind the "
             f"run asks for (calibrated fist tightness in the band shown, and where the request names a gesture, "
             f"windows the generator recorded with it; from {REFERENCE_WINDOWS} sampled windows; "
             "all of them for runs without control); its ratio is to the prior's FID against as many reference "
-            "windows of any kind (a small reference inflates FID). Within 10%: matched FID and jerk at most 10% "
-            "above the prior's.",
+            "windows of any kind (a small reference inflates FID). A request naming a gesture also runs on the "
+            "test bodies the generator gave that gesture (the data has such hands only on such bodies: its waves "
+            "are raised arms); there every ratio is to the prior's hands on the same bodies, against the same "
+            "real windows. Within 10%: matched FID and jerk at most 10% above the prior's.",
             "",
             "| Run | " + " | ".join(c[1] for c in cols) + " | matched FID ↓ (band, windows) | FID / prior | "
             "matched FID / prior | jerk / prior | within 10% |",
@@ -292,8 +349,8 @@ def controllability_md(doc: dict) -> str:
             kind = ", ".join([f"{lo:g}-{hi:g}", *m.get("matched_gestures", [])])
             lines.append(f"| {label} | " + " | ".join(report.fmt(m.get(k), f) for k, _, f in cols)
                          + f" | {_f(m['fid_matched'], '{:.3f}')} ({kind}, {m['matched_windows']}) | "
-                         f"{_f(m['fid_vs_prior'])} | {_f(m['fid_matched_vs_prior'])} | {_f(m['jerk_vs_prior'])} | "
-                         + ("yes" if m["within_10pct"] else "**no**") + " |")
+                         f"{_f(m.get('fid_vs_prior'))} | {_f(m.get('fid_matched_vs_prior'))} | "
+                         f"{_f(m.get('jerk_vs_prior'))} | " + _verdict(m["within_10pct"]) + " |")
         lines.append("")
         for label, m in q.items():
             if "fid_band_only" in m:

@@ -89,8 +89,10 @@ class EvalSettings:
                                            full=32, quick=8)
     control_rollout: int = _setting(3, "windows streamed per test body of --controllability (the first continues "
                                        "the ground-truth history and is not measured when more than 1)")
-    control_guidance: float = _setting(DEFAULT_CONTROL_GUIDANCE, "control guidance of the controlled runs, "
-                                                                 "separate from --guidance (--controllability)")
+    control_guidance: float | None = _setting(None, "control guidance of the controlled runs, separate from "
+                                                    "--guidance (--controllability; default: each kind's, "
+                                                    + ", ".join(f"{k} {v:g}" for k, v in DEFAULT_CONTROL_GUIDANCE.items())
+                                                    + ")")
     end_to_end: str | None = _setting(None, "a run directory of `handprior train adapter --control text "
                                             "--end-to-end`: its text match rate joins the table (the paper's "
                                             "'Ours (end-to-end)' row)")
@@ -107,7 +109,8 @@ class EvalSettings:
             if "resolve" in f.metadata and value is not None and (isinstance(value, bool) or value < 1):
                 raise ValueError(f"{f.name} must be an integer >= 1, got {value!r}")
         self.session_options().validate()
-        ControlRequest(guidance=self.control_guidance).checked_guidance()
+        if self.control_guidance is not None:
+            ControlRequest(guidance=self.control_guidance).checked_guidance()
         if isinstance(self.control_rollout, bool) or self.control_rollout < 1:
             raise ValueError(f"control_rollout must be an integer >= 1, got {self.control_rollout!r}")
 

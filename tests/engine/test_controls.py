@@ -196,6 +196,19 @@ def test_attribute_flags_parse():
             parse_attribute_flags([bad])
 
 
+def test_the_control_guidance_defaults_per_kind(engine):
+    from handprior_runtime.engine.controls import DEFAULT_CONTROL_GUIDANCE
+
+    # Measured (README "Control"): attributes track their level best at 2, prompts keep real hands at 1.5.
+    assert DEFAULT_CONTROL_GUIDANCE == {"attribute": 2.0, "text": 1.5}
+    assert ControlRequest({"fist": 0.5}).checked_guidance() == 2.0
+    assert engine.resolve_controls(ControlRequest({"fist": 0.5})).guidance == 2.0
+    assert ControlRequest(text="waves").checked_guidance() == 1.5
+    assert ControlRequest({"fist": 0.5}, text="waves").checked_guidance() == 1.5  # a prompt takes text's
+    assert ControlRequest(text="waves", guidance=3.0).checked_guidance() == 3.0
+    assert engine.model_info["controls"]["guidance"]["default"] == DEFAULT_CONTROL_GUIDANCE
+
+
 @pytest.mark.requires_cuda
 def test_controlled_sessions_on_cuda_match_the_cpu(tiny_checkpoint, adapter_dirs, rig, clip):
     outs = []

@@ -51,16 +51,23 @@ def e2e_run(trained_tiny, built_data, tmp_path_factory):
     return str(out)
 
 
+# A request naming a gesture the tiny data has (its clips bow): it runs again on the test bodies that bow.
+BOWING = ("fist 0.2 while bowing", {"attributes": {"fist": 0.2}}, (0.0, 0.5), ("bow",))
+
+
 @pytest.fixture(scope="module")
 def stage_run(trained_tiny, built_data, adapters, e2e_run, tmp_path_factory):
+    from handprior_runtime.eval import control_stage
+
     out = tmp_path_factory.mktemp("ctlrun") / "eval"
     flags = ["eval", "--model", str(trained_tiny), "--data", str(built_data), "--out", str(out), "--quick",
              "--baselines", "none", "--seeds", "2", "--max-frames", "60", "--steps", "2", "--ae-steps", "15",
              "--device", "cpu", "--controllability", "--control-windows", "3", "--control-rollout", "1", "--adapters", ",".join(adapters)]
     if e2e_run:
         flags += ["--end-to-end", e2e_run]
-    with contextlib.redirect_stdout(io.StringIO()) as printed:  # `handprior eval` itself, flags and all
-        rc = main(flags)
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(io.StringIO()) as printed:
+        mp.setattr(control_stage, "QUALITY_CONTROLS", control_stage.QUALITY_CONTROLS + (BOWING,))
+        rc = main(flags)  # `handprior eval` itself, flags and all
     return rc, out, printed.getvalue()
 
 
@@ -90,8 +97,8 @@ def test_adapters_loaded_and_off_are_the_prior_and_controls_are_scored(stage_run
     for k in ("fid", "jerk", "mpjpe_cm", "root_err_deg", "diversity"):
         assert off[k] == bare[k], k
     assert off["fid_vs_prior"] == 1.0 and off["within_10pct"]
-    controlled = [k for k in q if k.startswith("control ")]
-    assert "control fist 0.8" in controlled and len(controlled) == 2 * len(KINDS)
+    controlled = [k for k in q if k.startswith("control ") and "bodies" not in q[k]]
+    assert "control fist 0.8" in controlled and len(controlled) == 2 * len(KINDS) + 1
     for k in controlled:
         assert np.isfinite(q[k]["fid"]) and np.isfinite(q[k]["jerk_vs_prior"])
     assert q["control fist 0.8"]["fid"] != bare["fid"]  # the gates are open: a control changes the hands
@@ -115,3 +122,23 @@ def test_no_fitting_adapter_is_a_clear_error(trained_tiny, built_data, tmp_path)
         run_eval(trained_tiny, built_data, tmp_path / "e", st)
     with pytest.raises(Exception, match="control guidance"):
         replace(st, control_guidance=-1.0)
+
+
+def test_a_gesture_request_is_also_held_against_the_prior_on_bodies_with_that_gesture(stage_run, built_data):
+    from handprior_runtime.data.captions import clips_with_gestures
+
+    _, out, _ = stage_run
+    q = json.loads((out / "controllability.json").read_text())["quality"]
+    bowing = sorted(clips_with_gestures(built_data, ("bow",), "test"))
+    assert bowing and not clips_with_gestures(built_data, ("no such gesture",), "test")
+    where = [k for k in q if "bodies" in q[k]]
+    prior = next(k for k in where if k.startswith("prior on "))
+    control = next(k for k in where if k.startswith("control fist 0.2 while bowing, on "))
+    assert 1 <= q[prior]["bodies"] == q[control]["bodies"] <= len(bowing)
+    assert q[control]["reference"] == prior and q[control]["matched_gestures"] == ["bow"]
+    assert q[prior]["within_10pct"] is None and isinstance(q[control]["within_10pct"], bool)
+    # Its ratios are to the prior's hands on the same bodies, against the same real windows.
+    assert q[control]["prior_fid_matched"] == q[prior]["fid_matched"]
+    assert q[control]["fid_matched_vs_prior"] == pytest.approx(q[control]["fid_matched"] / q[prior]["fid_matched"])
+    assert q[control]["jerk_vs_prior"] == pytest.approx(q[control]["jerk"] / q[prior]["jerk"])
+    assert control in (out / "controllability.md").read_text()

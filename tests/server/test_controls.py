@@ -77,7 +77,7 @@ def test_hello_and_models_report_the_controls(server):
     assert info["available"] and info["attribute"]["available"] and info["text"]["available"]
     assert info["attribute"]["attributes"]["fist"]["range"] == [0.0, 1.0]
     assert "fist_left" in info["attribute"]["attributes"]["fist"]["keys"]
-    assert info["guidance"]["default"] > 0 and info["text"]["max_chars"] > 0
+    assert info["guidance"]["default"] == {"attribute": 2.0, "text": 1.5} and info["text"]["max_chars"] > 0
 
     async def hello():
         async with Client.connect(server.ws) as client:
