@@ -154,8 +154,16 @@ ADDON_OPTIONS: tuple[str, ...] = ("steps", "guidance", "seed", "sampler", "commi
 
 
 def addon_schema() -> dict[str, dict]:
-    """The add-on's options: whole clips, so commit defaults to BATCH_COMMIT."""
-    return option_schema(ADDON_OPTIONS, commit=BATCH_COMMIT)
+    """The add-on's options: whole clips, so commit defaults to BATCH_COMMIT; and its
+    controls' guidance (engine/controls.py), whose default depends on the control kind."""
+    from handprior_runtime.engine.controls import CONTROL_GUIDANCE_RANGE, DEFAULT_CONTROL_GUIDANCE
+
+    out = option_schema(ADDON_OPTIONS, commit=BATCH_COMMIT)
+    lo, hi = CONTROL_GUIDANCE_RANGE
+    out["control_guidance"] = {"default": dict(DEFAULT_CONTROL_GUIDANCE), "lo": lo, "hi": hi,
+                               "doc": "guidance scale of the controls, separate from the body guidance; "
+                                      "by default each kind's (a prompt takes 'text')"}
+    return out
 
 
 if __name__ == "__main__":

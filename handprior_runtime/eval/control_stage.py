@@ -184,7 +184,7 @@ def run_stage(loaded, data_dir: Path, out: Path, st, clips, seeds, opts, ae, gt_
         run_clips, run_gt = on or (clips, gt_emb)
         preds, wall = generate(eng, run_clips, seeds, opts, controls=controls)
         matched, n = ref.fid(preds, band, gestures=gestures)
-        rows[label] = {**score(preds, run_clips, ae, gt_emb if on is None else run_gt),
+        rows[label] = {**score(preds, run_clips, ae, run_gt),
                        "fps": sum(c.num_frames for c in run_clips) * len(seeds) / wall, "fid_matched": matched,
                        "matched_band": list(band), "matched_gestures": list(gestures or ()), "matched_windows": n}
         if on is not None:

@@ -3,7 +3,7 @@ imports a BVH with Blender's own importer, completes its hands with the add-on's
 operator, and writes what happened as JSON for test_blender.py to judge.
 
     python blender_job.py --zip ADDON.zip --bvh CLIP.bvh --out report.json --url http://127.0.0.1:PORT
-                          [--local PYTHON] [--bad-url http://127.0.0.1:1]
+                          [--local PYTHON] [--bad-url http://127.0.0.1:1] [--controls]
 """
 
 import argparse
@@ -63,6 +63,22 @@ def roundtrip(source, keys) -> float:
     return worst
 
 
+def finger_bend(obj) -> float:
+    """Mean rotation (rad) of the finger bones from their rest pose over the action: the
+    tighter the fist, the larger."""
+    import re
+
+    bones = [b for b in obj.pose.bones if re.search("thumb|index|middle|ring|pinky", b.name, re.I)]
+    first, last = (int(f) for f in obj.animation_data.action.frame_range)
+    total, n = 0.0, 0
+    for f in range(first, last + 1):
+        bpy.context.scene.frame_set(f)
+        for b in bones:
+            total += b.matrix_basis.to_quaternion().angle
+            n += 1
+    return total / max(n, 1)
+
+
 def main() -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--zip", required=True)
@@ -71,6 +87,7 @@ def main() -> int:
     p.add_argument("--url", required=True)
     p.add_argument("--local", default=None, help="a Python with handprior: also run the local-package mode")
     p.add_argument("--bad-url", default=None)
+    p.add_argument("--controls", action="store_true", help="also complete with the fist controlled (tight / open)")
     args = p.parse_args(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:])
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -85,10 +102,15 @@ def main() -> int:
     report["fps"] = bpy.context.scene.render.fps / bpy.context.scene.render.fps_base
 
     report["roundtrip_rad"] = roundtrip(source, keys)
-    runs = [("server", args.url, None)] + ([("local", None, args.local)] if args.local else [])
+    # (name, server, local python, fist tightness asked for)
+    runs = [("server", args.url, None, None)] + ([("local", None, args.local, None)] if args.local else [])
+    if args.controls:
+        runs += [("server, fist 1", args.url, None, 1.0), ("server, fist 0", args.url, None, 0.0)]
+        if args.local:
+            runs.append(("local, fist 1", None, args.local, 1.0))
     if args.bad_url:
-        runs.append(("unreachable", args.bad_url, None))
-    for name, url, python in runs:
+        runs.append(("unreachable", args.bad_url, None, None))
+    for name, url, python, fist in runs:
         obj = source.copy()  # each run on its own copy of the imported armature and action
         obj.data = source.data.copy()
         obj.animation_data.action = source.animation_data.action.copy()
@@ -103,6 +125,9 @@ def main() -> int:
         if python:
             s.python = python
         s.steps, s.seed = 4, 1
+        s.use_fist = fist is not None
+        if fist is not None:
+            s.fist = fist
         before = keys.snapshot(obj)
         run = {}
         try:
@@ -120,6 +145,7 @@ def main() -> int:
                          or after[(p, i)] != before[(p, i)]}
         run["frames"] = list(obj.animation_data.action.frame_range)
         run["finite"] = all(math.isfinite(v) for co in after.values() for v in co)
+        run["finger_bend_rad"] = finger_bend(obj)
         report["runs"][name] = run
     with open(args.out, "w") as f:
         json.dump(report, f)

@@ -1,7 +1,9 @@
 """The Blender add-on, for real: Blender's ``bpy`` module (its own Python, as in
 Blender) installs the add-on zip, imports a BVH with Blender's BVH importer and
 completes the hands against a real `handprior serve` on loopback (and through the
-local package); the finger bones are keyed and move, the body's keys do not change.
+local package); the finger bones are keyed and move, the body's keys do not change;
+and, where the server serves the attribute control, the panel's fist control tightens
+or opens the fingers.
 
 bpy needs numpy < 2 and Python 3.11, so it lives in its own environment, as
 Blender's Python does: clients/blender/.venv (``.ci/run`` makes it:
@@ -78,6 +80,14 @@ def model(tmp_path_factory) -> str:
     return test_model_dir(tmp_path_factory)
 
 
+def _serves_controls(server) -> bool:
+    """Whether the server serves the attribute control (the bundled model with its adapters)."""
+    import httpx
+
+    info = httpx.get(server.http + "/v1/models").json()["models"][0]["controls"]
+    return bool(info["attribute"]["available"])
+
+
 @pytest.mark.timeout(900)
 def test_addon_completes_an_imported_bvh(tmp_path, blender_python, addon_zip, model):
     server = start_server(tmp_path, model)
@@ -87,10 +97,11 @@ def test_addon_completes_an_imported_bvh(tmp_path, blender_python, addon_zip, mo
     env = dict(os.environ, HOME=str(home), BLENDER_USER_RESOURCES=str(home / "res"),
                BLENDER_USER_SCRIPTS=str(home / "scripts"), BLENDER_USER_CONFIG=str(home / "config"),
                HANDPRIOR_MODEL=model, HANDPRIOR_DEVICE="cpu", PYTHONWARNINGS="ignore")
+    controls = _serves_controls(server)
     try:
         r = subprocess.run([blender_python, str(HERE / "blender_job.py"), "--zip", addon_zip, "--bvh", str(clip),
                             "--out", str(report_path), "--url", server.http, "--local", sys.executable,
-                            "--bad-url", f"http://127.0.0.1:{free_port()}"],
+                            "--bad-url", f"http://127.0.0.1:{free_port()}"] + (["--controls"] if controls else []),
                            capture_output=True, text=True, env=env, timeout=840)
     finally:
         server.stop()
@@ -116,6 +127,13 @@ def test_addon_completes_an_imported_bvh(tmp_path, blender_python, addon_zip, mo
         moved = {re.match(r'pose\.bones\["(.+)"\]\.(\w+)', c).groups() for c in run["changed"]}
         assert all(("hand" in b.lower() or "wrist" in b.lower()) and prop.startswith("rotation") for b, prop in moved), moved
         assert len(run["unchanged"]) > len(before)  # every other curve (several per bone) as it was
+    if controls:  # the panel's fist control reaches the adapters, both ways, and tightens the fingers
+        runs = report["runs"]
+        for mode in ("server, fist 1", "server, fist 0", "local, fist 1"):
+            assert runs[mode]["result"] == ["FINISHED"] and runs[mode]["finite"], runs[mode]
+        tight, loose, plain = (runs[m]["finger_bend_rad"] for m in ("server, fist 1", "server, fist 0", "server"))
+        assert tight > plain > loose, (tight, plain, loose)
+        assert runs["local, fist 1"]["finger_bend_rad"] == pytest.approx(tight, abs=1e-3)  # the same engine
     bad = report["runs"]["unreachable"]
     assert bad["result"] == ["CANCELLED"] and "cannot reach handprior" in bad["error"], bad
     assert "Traceback" not in bad["error"] and bad["status"].startswith("error")

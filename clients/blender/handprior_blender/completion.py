@@ -43,6 +43,26 @@ class Options:
                 "commit": self.commit}
 
 
+@dataclass(frozen=True)
+class Controls:
+    """The hands' controls (handprior's control adapters): a fist tightness and a finger
+    spread in [0, 1] (None: not controlled), a text prompt ("" : none) and their guidance
+    (None: the server's default for the kind, OPTIONS["control_guidance"])."""
+
+    fist: float | None = None
+    spread: float | None = None
+    text: str = ""
+    guidance: float | None = None
+
+    def as_dict(self) -> dict | None:
+        """The request's ``controls`` (None: no control, the prior alone)."""
+        attributes = {k: v for k, v in (("fist", self.fist), ("spread", self.spread)) if v is not None}
+        text = self.text.strip()
+        if not attributes and not text:
+            return None
+        return {"attributes": attributes or None, "text": text or None, "guidance": self.guidance}
+
+
 def motion_rows(bvh_text: str) -> tuple[float, list[list[float]]]:
     """(frame time, channel rows) of a BVH text's MOTION section."""
     m = re.search(r"^\s*Frame Time:\s*(\S+)\s*$", bvh_text, re.MULTILINE)
@@ -52,7 +72,8 @@ def motion_rows(bvh_text: str) -> tuple[float, list[list[float]]]:
     return float(m.group(1)), rows
 
 
-def build_request(bvh_text: str, rig: str, joint_map: dict | None, options: Options) -> dict:
+def build_request(bvh_text: str, rig: str, joint_map: dict | None, options: Options,
+                  controls: Controls | None = None) -> dict:
     frame_time, rows = motion_rows(bvh_text)
     if not rows:
         raise CompletionError("the action has no frames to complete")
@@ -62,7 +83,11 @@ def build_request(bvh_text: str, rig: str, joint_map: dict | None, options: Opti
         spec["joint_map"] = joint_map
     elif rig != "auto":
         spec["preset"] = rig
-    return {"rig": spec, "fps": 1.0 / frame_time, "channels": rows, "options": options.as_dict()}
+    request = {"rig": spec, "fps": 1.0 / frame_time, "channels": rows, "options": options.as_dict()}
+    wanted = controls.as_dict() if controls is not None else None
+    if wanted is not None:
+        request["controls"] = wanted
+    return request
 
 
 def read_rig_map(path: str) -> dict:

@@ -12,6 +12,7 @@ import warnings
 
 def main() -> int:
     try:
+        from handprior_runtime.engine.controls import ControlRequest
         from handprior_runtime.engine.core import EngineConfig, load_engine
         from handprior_runtime.engine.options import BATCH_COMMIT, OPTION_NAMES
         from handprior_runtime.engine.session import RigSpec, SessionError, SessionOptions
@@ -39,7 +40,9 @@ def main() -> int:
                 done.set()
 
         spec = RigSpec(preset=rig.get("preset"), joint_map=rig.get("joint_map"), hierarchy=rig.get("hierarchy"))
-        session = engine.open_session(spec, options, on_frames)
+        c = req.get("controls") or {}
+        controls = ControlRequest.from_fields(c.get("attributes"), c.get("text"), c.get("guidance")) if c else None
+        session = engine.open_session(spec, options, on_frames, controls=controls)
         session.push_channels(frames)
         session.flush()
         engine.run_until_idle()

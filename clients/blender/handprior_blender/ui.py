@@ -7,12 +7,13 @@ import threading
 import traceback
 
 import bpy
-from bpy.props import EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
 from . import keys
 from .completion import (
     OPTIONS,
     CompletionError,
+    Controls,
     Options,
     build_request,
     check_answer,
@@ -22,6 +23,8 @@ from .completion import (
     motion_rows,
     read_rig_map,
 )
+
+CONTROL_GUIDANCE = OPTIONS["control_guidance"]
 
 RIGS = [
     ("auto", "Detect", "Recognise the rig by its bone names (Bandai-Namco, Mixamo, SMPL-X)"),
@@ -58,12 +61,33 @@ class HandpriorSettings(bpy.types.PropertyGroup):
                           default=OPTIONS["sampler"]["default"])
     commit: IntProperty(name="Window", default=OPTIONS["commit"]["default"], min=OPTIONS["commit"]["lo"],
                         max=OPTIONS["commit"]["hi"], description="Frames kept per generated window (45: the paper's)")
+    # Controls (handprior's control adapters; the server's hello lists what it serves).
+    use_fist: BoolProperty(name="Fist", default=False, description="Control the fist tightness")
+    fist: FloatProperty(name="Tightness", default=0.5, min=0.0, max=1.0, subtype="FACTOR",
+                        description="0: the data's most open hands, 1: its tightest fists")
+    use_spread: BoolProperty(name="Spread", default=False, description="Control the finger spread")
+    spread: FloatProperty(name="Spread", default=0.5, min=0.0, max=1.0, subtype="FACTOR",
+                          description="0: fingers together, 1: spread wide")
+    prompt: StringProperty(name="Text", default="",
+                           description="A prompt naming the hands' behaviour, e.g. 'clenches both hands into "
+                                       "fists' (needs a server with the text extra)")
+    use_control_guidance: BoolProperty(name="Control guidance", default=False,
+                                       description="Set the controls' guidance (off: the server's default for "
+                                                   "the kind of control)")
+    control_guidance: FloatProperty(name="Scale", default=CONTROL_GUIDANCE["default"]["attribute"],
+                                    min=CONTROL_GUIDANCE["lo"], max=CONTROL_GUIDANCE["hi"],
+                                    description=CONTROL_GUIDANCE["doc"])
     progress: FloatProperty(name="Progress", default=0.0, min=0.0, max=1.0, subtype="FACTOR")
     status: StringProperty(name="Status", default="")
 
 
 def _options(s: HandpriorSettings) -> Options:
     return Options(steps=s.steps, guidance=s.guidance, seed=s.seed, sampler=s.sampler, commit=s.commit)
+
+
+def _controls(s: HandpriorSettings) -> Controls:
+    return Controls(fist=s.fist if s.use_fist else None, spread=s.spread if s.use_spread else None,
+                    text=s.prompt, guidance=s.control_guidance if s.use_control_guidance else None)
 
 
 def _asker(s: HandpriorSettings):
@@ -98,7 +122,7 @@ class HANDPRIOR_OT_complete_hands(bpy.types.Operator):
         joint_map = read_rig_map(bpy.path.abspath(s.rig_map)) if s.rig == "map" else None
         if s.rig == "map" and not s.rig_map:
             raise CompletionError("choose a rig map file, or a rig preset")
-        request = build_request(bvh, s.rig, joint_map, _options(s))
+        request = build_request(bvh, s.rig, joint_map, _options(s), _controls(s))
         self._frames = len(motion_rows(bvh)[1])
         self._start = keys.frame_range(obj)[0]
         self._obj = obj
@@ -215,6 +239,20 @@ class HANDPRIOR_PT_panel(bpy.types.Panel):
         box.prop(s, "seed")
         box.prop(s, "sampler")
         box.prop(s, "commit")
+        box = col.box()
+        box.label(text="Controls")
+        for use, value in (("use_fist", "fist"), ("use_spread", "spread")):
+            row = box.row()
+            row.prop(s, use)
+            sub = row.row()
+            sub.enabled = getattr(s, use)
+            sub.prop(s, value, text="")
+        box.prop(s, "prompt")
+        row = box.row()
+        row.prop(s, "use_control_guidance")
+        sub = row.row()
+        sub.enabled = s.use_control_guidance
+        sub.prop(s, "control_guidance", text="")
         col.operator(HANDPRIOR_OT_complete_hands.bl_idname, icon="VIEW_PAN")
         if s.status:
             col.prop(s, "progress", text="")
