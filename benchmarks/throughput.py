@@ -17,8 +17,9 @@ between the same two peaks.
 
 ``--controls``: the cost of the control adapters instead (torch backend, the
 bundled adapters): aggregate frames per second with every session controlled
-(attribute, text, and attribute with its control guidance equal to the body
-guidance, which needs no body-only branch) against no session controlled, for
+(attribute and text at their default control guidance, 2 and 1.5, attribute
+at 1.5 and text at 2: a control guidance equal to the body guidance, 1.5, needs
+no body-only branch) against no session controlled, for
 1, 4 and 16 sessions (``--quick``: 1 and 16) at commit 15 and 45, and the time of
 one denoiser step for 1, 16 and 64 windows.
 """
@@ -208,6 +209,9 @@ def controls_cost(model: str, steps: int, quick: bool) -> dict:
             ControlRequest({"fist": 0.8}, guidance=SessionOptions().guidance))
     if served["text"]["available"]:
         kinds["text"] = engine.resolve_controls(ControlRequest(text="waving with an open hand"))
+        # The text default equals the body guidance (no body-only branch); 2 needs that branch.
+        kinds["text, control guidance 2"] = engine.resolve_controls(
+            ControlRequest(text="waving with an open hand", guidance=2.0))
     if len(kinds) == 1:
         raise SystemExit(f"no control is served for {model}: {served}")
     counts, frames, rounds = ([1, 16], 180, 3) if quick else ([1, 4, 16], 450, 3)
