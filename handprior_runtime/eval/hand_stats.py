@@ -20,6 +20,11 @@ the palm) and its body's wrist speed. Per clip and hand, then averaged:
   flexion speed and its wrist's speed (smoothed over ``COUPLING_SMOOTH_S``),
   and ``arm_gain``: the fitted finger speed (deg/s per joint) per 100 cm/s of
   wrist speed: how finger motion follows the arm.
+- ``elbow_coupling``: correlation over time between the hand's total finger
+  flexion (the sum of its joint angles from rest) and its elbow's bend, and
+  ``elbow_gain``: the fitted degrees of total flexion per degree of elbow.
+  Captured hands close as the elbow bends (0.56-0.74 on the real-finger clips,
+  3-6 deg per deg), far more than they follow the wrist's speed.
 - ``total_flexion_std_deg``: the standard deviation over time of the sum of
   a hand's joint angles from rest (what `bvhcheck realfingers` correlates).
 
@@ -65,6 +70,14 @@ def _finger_idx(side: str) -> list[int]:
     return TEMPLATE.indices(hand_rot_joints(side)[1:])
 
 
+def _elbow_bend_deg(pos: np.ndarray, side: str) -> np.ndarray:
+    """(T,) the elbow's flexion from the joint positions: 0 with the arm straight."""
+    sh, el, wr = (pos[:, TEMPLATE.index(f"{side}_{j}")] for j in ("shoulder", "elbow", "wrist"))
+    upper, fore = el - sh, wr - el
+    cos = (upper * fore).sum(-1) / np.maximum(np.linalg.norm(upper, axis=-1) * np.linalg.norm(fore, axis=-1), 1e-9)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
 def hand_statistics(motion: Motion) -> dict:
     """The module docstring's statistics of one template clip, per hand:
     ``{"frames": T, "hands": [{"side", "held", statistic: value, ...}, ...]}``."""
@@ -89,6 +102,10 @@ def hand_statistics(motion: Motion) -> dict:
         s_fing = gaussian_filter1d(flex_speed.mean(axis=1), sigma) if len(speed) > 2 else flex_speed.mean(axis=1)
         coupling = float(np.corrcoef(s_arm, s_fing)[0, 1]) if s_arm.std() > 1e-6 and s_fing.std() > 1e-6 else 0.0
         gain = float(np.polyfit(s_arm / 100.0, s_fing, 1)[0]) if s_arm.std() > 1e-6 else 0.0
+        total = angle.sum(axis=1)
+        elbow = _elbow_bend_deg(pos, side)
+        e_coupling = float(np.corrcoef(elbow, total)[0, 1]) if elbow.std() > 1e-6 and total.std() > 1e-6 else 0.0
+        e_gain = float(np.polyfit(elbow, total, 1)[0]) if elbow.std() > 1e-6 else 0.0
         per_side.append({
             "side": side,
             "held": bool(angle.sum(axis=1).std() < HELD_STD_DEG),
@@ -98,6 +115,8 @@ def hand_statistics(motion: Motion) -> dict:
             "flexion_speed_deg_s": {"fingers": float(flex_speed[:, LONG].mean()), "thumb": float(flex_speed[:, THUMB].mean())},
             "arm_coupling": coupling,
             "arm_gain": gain,
+            "elbow_coupling": e_coupling,
+            "elbow_gain": e_gain,
             "total_flexion_std_deg": float(angle.sum(axis=1).std()),
             "relaxed_fraction": float(relaxed.mean()),
         })
@@ -141,6 +160,8 @@ _ROWS = [
     ("flexion speed, thumb (deg/s)", lambda s: s["flexion_speed_deg_s"]["thumb"]),
     ("finger speed vs wrist speed, correlation", lambda s: s["arm_coupling"]),
     ("finger speed per 100 cm/s of wrist (deg/s)", lambda s: s["arm_gain"]),
+    ("total flexion vs elbow bend, correlation", lambda s: s["elbow_coupling"]),
+    ("total flexion per degree of elbow bend (deg/deg)", lambda s: s["elbow_gain"]),
     ("std over time of total flexion (deg)", lambda s: s["total_flexion_std_deg"]),
     ("relaxed frames (arm hanging at the side, wrist slow)", lambda s: s["relaxed_fraction"]),
 ]

@@ -66,7 +66,7 @@ def test_pooled_leaves_held_hands_out_and_counts_them():
     assert p["joint_angle_deg"] == pytest.approx(one["hands"][0]["joint_angle_deg"])  # the grip did not count
     table = stats_table([("a", p), ("b", p)])
     assert "2 clips, 4 s, 2 moving hands, 2 held still left out" in table
-    assert table.count("\n") == 2 + 15 - 1  # header, rule, one row per statistic
+    assert table.count("\n") == 2 + 17 - 1  # header, rule, one row per statistic
 
 
 def test_rejects_clips_off_the_template():
@@ -75,3 +75,19 @@ def test_rejects_clips_off_the_template():
     sk = Skeleton(("root",), (-1,), np.zeros((1, 3)))
     with pytest.raises(ValueError, match="retarget it first"):
         hand_statistics(Motion(sk, np.broadcast_to(np.eye(3), (3, 1, 3, 3)).copy(), np.zeros((3, 1, 3)), 30.0))
+
+
+def test_fingers_that_close_as_the_elbow_bends_read_as_coupled_to_it():
+    T = 90
+    m = _hanging(T)
+    bend = 40.0 + 30.0 * np.sin(np.linspace(0, 4 * np.pi, T))  # degrees
+    m.rotations[:, ix("left_elbow")] = rot.axis_angle_to_matrix(np.stack([np.zeros(T), -np.radians(bend), np.zeros(T)], -1))
+    m.rotations[:, ix("right_elbow")] = rot.axis_angle_to_matrix(np.stack([np.zeros(T), np.radians(bend), np.zeros(T)], -1))
+    _set_curl(m, "left", 0.2 + 0.005 * bend)  # closes as the elbow bends
+    _set_curl(m, "right", 0.8 - 0.005 * bend)  # opens as it bends
+    left, right = hand_statistics(m)["hands"]
+    total = np.degrees(np.linalg.norm(rot.matrix_to_axis_angle(
+        m.rotations[:, TEMPLATE.indices(hand_rot_joints("left")[1:])]), axis=-1)).sum(axis=1)
+    assert left["elbow_coupling"] > 0.99 and right["elbow_coupling"] < -0.99
+    assert left["elbow_gain"] == pytest.approx(np.polyfit(bend, total, 1)[0], rel=1e-3)
+    assert left["elbow_gain"] > 0 > right["elbow_gain"]
