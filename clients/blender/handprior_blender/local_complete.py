@@ -41,6 +41,8 @@ def main() -> int:
 
         spec = RigSpec(preset=rig.get("preset"), joint_map=rig.get("joint_map"), hierarchy=rig.get("hierarchy"))
         c = req.get("controls") or {}
+        if not isinstance(c, dict):
+            raise ValueError(f"controls must be an object of attributes, text and guidance, got {type(c).__name__}")
         controls = ControlRequest.from_fields(c.get("attributes"), c.get("text"), c.get("guidance")) if c else None
         session = engine.open_session(spec, options, on_frames, controls=controls)
         session.push_channels(frames)
