@@ -9,6 +9,7 @@ operator, and writes what happened as JSON for test_blender.py to judge.
 import argparse
 import json
 import math
+import re
 import sys
 
 import bpy
@@ -66,8 +67,6 @@ def roundtrip(source, keys) -> float:
 def finger_bend(obj) -> float:
     """Mean rotation (rad) of the finger bones from their rest pose over the action: the
     tighter the fist, the larger."""
-    import re
-
     bones = [b for b in obj.pose.bones if re.search("thumb|index|middle|ring|pinky", b.name, re.I)]
     first, last = (int(f) for f in obj.animation_data.action.frame_range)
     total, n = 0.0, 0
