@@ -355,20 +355,27 @@ def matrix_to_euler(R: Array, order: str) -> Array:
     """(..., 3, 3) -> (..., 3) radians such that ``euler_to_matrix(result, order) == R``.
 
     For ``R = R_i(a) R_j(b) R_k(c)`` with axis indices (i, j, k) and parity
-    sign s (+1 for a cyclic order such as XYZ): ``R[i,k] = s sin(b)``,
+    sign s (+1 for a cyclic order such as XYZ): ``R[i,k] = s sin(b)`` (b from
+    atan2 with ``cos(b) = |(R[i,i], R[i,j])|``),
     ``a = atan2(-s R[j,k], R[k,k])``, ``c = atan2(-s R[i,j], R[i,i])``.
-    At gimbal lock (|sin b| = 1) ``c`` is set to 0 and ``a`` absorbs the rest.
+    At gimbal lock (cos b below 1e-8) ``c`` is set to 0 and ``a`` absorbs the rest.
     """
     order = _check_order(order)
     i, j, k = (_AXIS_INDEX[a] for a in order)
     s = 1.0 if (i, j, k) in {(0, 1, 2), (1, 2, 0), (2, 0, 1)} else -1.0
     sin_b = _clip(s * R[..., i, k], -1.0, 1.0)
-    b = torch.asin(sin_b) if _is_torch(R) else np.arcsin(sin_b)
+    # b from atan2 of its sine and cosine (|cos b| = the norm of R[i,i], R[i,j]), not
+    # from asin: asin loses half the digits near b = +-90 deg (a round-trip error of
+    # 7e-6 at |cos b| = 7e-6), atan2 keeps them.
+    cos_b = (R[..., i, i] ** 2 + R[..., i, j] ** 2) ** 0.5
+    b = _atan2(sin_b, cos_b)
     a = _atan2(-s * R[..., j, k], R[..., k, k])
     c = _atan2(-s * R[..., i, j], R[..., i, i])
     # Gimbal lock: R[j,k], R[k,k], R[i,j], R[i,i] all vanish; recover a from the
     # remaining block with c = 0.
-    lock = abs(sin_b) > 1 - 1e-9 if not _is_torch(R) else sin_b.abs() > 1 - 1e-9
+    # (Told by cos b: a and c keep ~1e-16 / cos b of precision, so below 1e-8 the
+    # lock's formula is the better one; |sin b| near 1 cannot tell 1e-8 from 4e-5.)
+    lock = cos_b < 1e-8
     a_lock = _atan2(s * R[..., k, j], R[..., j, j])
     a = _where(lock, a_lock, a)
     c = _where(lock, c * 0, c)
