@@ -35,6 +35,15 @@ roll wherever the rest pose cannot:
   the clip) is the template's forward. Bandai-Namco's Spine, Chest, Neck and
   Head face their +Y and its Hips its +Z, which a zero pose cannot show.
 
+A rig map states its axes in the joint frames of its own files. A BVH joint's
+frame is its file's world at rest, so the same rig in a file with another up
+axis (a Bandai clip imported into Blender and written by Blender's exporter:
+Z up, which is what the Blender add-on sends) has its frames turned with the
+world: a preset says which up its axes assume (``RigMap.axes_up``), and they
+turn with the file. A stated hinge that the clip's own motion contradicts
+(further than 45 degrees) gives way to the measured one; a stated facing does
+not (where a character looks is behaviour: a walk sideways turns the head).
+
 A measured roll within 20 degrees of a multiple of 90 is taken as that multiple:
 rigs differ from the template by axis conventions, and what is left over is
 the motion's own carrying angle or a solver's noise, not the rig.
@@ -114,12 +123,17 @@ class RigMap:
     ``facing``: the axis of a spine, neck or head joint's own frame that points
     forward while the character stands.
 
-    What is left out is measured from the clip's motion."""
+    What is left out is measured from the clip's motion. ``axes_up``: the up
+    axis of the files the axes were stated for (a preset's); a BVH joint's frame
+    is its file's world at rest, so in a file with another up (the same rig
+    re-exported by Blender, Z up) the axes turn with the world. None (a user's
+    map): the axes are in the user's own files' frames, as given."""
 
     name: str
     joints: dict[str, tuple[str, ...]]
     hinges: dict[str, tuple[float, float, float]] = field(default_factory=dict)
     facing: dict[str, tuple[float, float, float]] = field(default_factory=dict)
+    axes_up: tuple[float, float, float] | None = None
 
     @classmethod
     def from_json(cls, path: str | Path) -> "RigMap":
@@ -198,6 +212,7 @@ PRESETS: dict[str, RigMap] = {
         hinges={"left_elbow": (0.0, -1.0, 0.0), "right_elbow": (0.0, -1.0, 0.0),
                 "left_knee": (0.0, 1.0, 0.0), "right_knee": (0.0, 1.0, 0.0)},
         facing={t: (0.0, 1.0, 0.0) for t in ("spine1", "spine3", "neck", "head")},
+        axes_up=(0.0, 1.0, 0.0),
     ),
     # Mixamo ("mixamorig:" prefix optional): fingers LeftHandIndex1..4 (4 = tip).
     "mixamo": RigMap(
@@ -575,12 +590,18 @@ def rest_rolls(source: Motion, rig: RigMap, mapping: dict[str, int], world: np.n
     and the alignment (:func:`tpose_alignment`) they give."""
     rolls: dict[str, float] = {}
     align = tpose_alignment(source.skeleton, mapping, world)
+    # The stated axes in this file's joint frames: turned from the preset's world into this one.
+    turn = np.eye(3) if rig.axes_up is None else rot.rotation_between(np.asarray(rig.axes_up, dtype=np.float64),
+                                                                        world.T @ np.array([0.0, 1.0, 0.0]))
+    hinges = {k: turn @ np.asarray(v, dtype=np.float64) for k, v in rig.hinges.items()}
+    facing = {k: turn @ np.asarray(v, dtype=np.float64) for k, v in rig.facing.items()}
     g, p = source.fk() if source.num_frames >= MIN_MEASURE_FRAMES else (None, None)
     for hinge, (upper, _, _) in HINGES.items():
-        n_src = rig.hinges.get(hinge)
+        if upper not in mapping:
+            continue
+        measured = None if g is None else measure_hinge(g, p, mapping, hinge)
+        n_src = _trusted(hinges.get(hinge), measured, align[mapping[upper]].T @ _bone_axis(upper))
         if n_src is None:
-            n_src = None if g is None else measure_hinge(g, p, mapping, hinge)
-        if n_src is None or upper not in mapping:
             continue
         angle = _roll_onto(align[mapping[upper]] @ n_src, _hinge_axis_template(hinge), _bone_axis(upper))
         if angle:
@@ -589,15 +610,14 @@ def rest_rolls(source: Motion, rig: RigMap, mapping: dict[str, int], world: np.n
             rolls[top] = angle
     aligned_with = {}  # the rolls `align` was computed with
     for t in SPINE:  # top down: each sees the rolls above it
-        if t not in mapping or t == "spine3" and t not in rig.facing and _is_two_vector(source.skeleton, t, mapping):
+        if t not in mapping or t == "spine3" and t not in facing and _is_two_vector(source.skeleton, t, mapping):
             continue
         if aligned_with != rolls:
             align, aligned_with = tpose_alignment(source.skeleton, mapping, world, rolls), dict(rolls)
-        stated = rig.facing.get(t)
-        if stated is not None:
-            forward = np.asarray(stated)
-        else:
-            forward = None if g is None else measure_facing(g, mapping, world, align, t)
+        # Where a character looks is behaviour, not the rig (a walk sideways turns the head
+        # 80 degrees): a stated facing stands; only an unstated one is measured.
+        stated = facing.get(t)
+        forward = stated if stated is not None else None if g is None else measure_facing(g, mapping, world, align, t)
         if forward is None:
             continue
         angle = _roll_onto(align[mapping[t]] @ forward, _FORWARD, _bone_axis(t))
@@ -608,6 +628,25 @@ def rest_rolls(source: Motion, rig: RigMap, mapping: dict[str, int], world: np.n
     if aligned_with != rolls:
         align = tpose_alignment(source.skeleton, mapping, world, rolls)
     return rolls, align
+
+
+TRUSTED_DEG = 45.0  # a stated hinge further than this from the clip's measured one is not this file's
+
+
+def _trusted(stated: np.ndarray | None, measured: np.ndarray | None, bone: np.ndarray) -> np.ndarray | None:
+    """The hinge axis to use: the stated one, unless the clip's motion shows another
+    (further than TRUSTED_DEG, compared off ``bone``, the joint's bone axis in its own
+    frame, about which they roll it): then the file's joint frames are not the ones
+    the axis was stated in, and the measured hinge, which is geometry, wins. Where
+    the clip cannot tell (a limb held straight), the stated axis stands."""
+    if stated is None:
+        return measured
+    if measured is not None:
+        a, b = (v - (v @ bone) * bone for v in (stated, np.asarray(measured, dtype=np.float64)))
+        na, nb = float(np.linalg.norm(a)), float(np.linalg.norm(b))
+        if na > 1e-6 and nb > 1e-6 and float(a @ b) / (na * nb) < np.cos(np.radians(TRUSTED_DEG)):
+            return measured
+    return stated
 
 
 def _roll_onto(v: np.ndarray, ref: np.ndarray, axis: np.ndarray) -> float:

@@ -282,3 +282,26 @@ def test_the_same_motion_gets_the_same_hands_on_every_rig(walk, bundled_engine):
                 assert err.max() < 0.05, (v.name, fps, err.max())
             else:  # 24 FPS keeps the motion but not its 30 FPS frames
                 assert fingers.mean() < 1.0 and err[:, [0, 16]].mean() < 6.0, (v.name, fingers.mean(), err[:, [0, 16]].mean())
+
+
+def test_a_bandai_rig_in_a_z_up_world_reads_as_the_same_motion(real_bvh):
+    """What Blender's BVH exporter writes for an imported Bandai clip (what the add-on
+    sends): the same joint names in Blender's Z-up world, every offset, position and
+    joint frame turned by (x, y, z) -> (x, -z, y). The bandai preset's stated hinge and
+    facing axes hold in the original joint frames only; the clip's motion shows its own,
+    and it must read as the same template motion (before: elbows 93-107 deg, hips 90 deg off)."""
+    from handprior_runtime.core.bvh import read_bvh
+
+    data = read_bvh(real_bvh)
+    src = bvh_to_motion(data)
+    C = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+    turned = replace(data, joints=[replace(j, offset=C @ j.offset, end_site=None if j.end_site is None else C @ j.end_site)
+                                   for j in data.joints])
+    moved = Motion(bvh_to_motion(turned).skeleton, C @ src.rotations @ C.T, src.positions @ C.T, src.fps)
+    z_up = bvh_to_motion(parse_bvh(format_bvh(motion_to_bvh(moved, turned))))
+    a, b = to_template(src, build_retargeter(src)), to_template(z_up, build_retargeter(z_up))
+    assert build_retargeter(z_up).rig.name == "bandai"
+    assert _geodesic_deg(a.rotations[:, 1:], b.rotations[:, 1:]).max() < 0.01  # degrees; every joint but the root
+    _, pa = a.fk()
+    _, pb = b.fk()
+    np.testing.assert_allclose(pa - pa[:, :1], pb - pb[:, :1], atol=1e-2)  # cm
