@@ -108,7 +108,7 @@ def hand_statistics(motion: Motion) -> dict:
         e_gain = float(np.polyfit(elbow, total, 1)[0]) if elbow.std() > 1e-6 else 0.0
         per_side.append({
             "side": side,
-            "held": bool(angle.sum(axis=1).std() < HELD_STD_DEG),
+            "held": bool(total.std() < HELD_STD_DEG),
             "joint_angle_deg": float(angle.mean()),
             "flexion_deg": {k: float(flex[pick][:, rows].mean()) for k, rows in KINDS.items()},
             "flexion_std_deg": {"fingers": float(flex[:, LONG].std(axis=0).mean()), "thumb": float(flex[:, THUMB].std(axis=0).mean())},
@@ -117,7 +117,7 @@ def hand_statistics(motion: Motion) -> dict:
             "arm_gain": gain,
             "elbow_coupling": e_coupling,
             "elbow_gain": e_gain,
-            "total_flexion_std_deg": float(angle.sum(axis=1).std()),
+            "total_flexion_std_deg": float(total.std()),
             "relaxed_fraction": float(relaxed.mean()),
         })
     return {"frames": motion.num_frames, "hands": per_side}
