@@ -36,6 +36,10 @@ channels hold, as ``bvhcheck realfingers`` reads them):
 - a **picture** per clip (``captured/<clip>.png``): captured and generated
   hands side by side, close up, over several frames; and the generated BVH
   (``captured/<clip>.bvh``);
+- a **flexion plot** per clip (``captured/<clip>_flexion.png``): each hand's
+  total flexion over time, captured, generated and the training data's
+  generator on the same body (a generated hand that clenches into a fist and
+  stays there shows at a glance);
 - the :mod:`hand_stats` table of captured, generated and synthetic fingers
   (the training data's generator run on the same captured bodies).
 
@@ -54,7 +58,7 @@ import numpy as np
 
 from handprior_runtime.core import rotations as rot
 from handprior_runtime.core.bvh import BvhData, parse_bvh, read_bvh
-from handprior_runtime.core.constants import L
+from handprior_runtime.core.constants import MODEL_FPS, L
 from handprior_runtime.core.kinematics import Motion
 from handprior_runtime.core.skeleton import HAND_JOINTS, TEMPLATE, hand_rot_joints, hand_subtree
 from handprior_runtime.eval.metrics import forearm_twist
@@ -192,7 +196,7 @@ def forearm_twist_deg(clip: CapturedClip, rotations: np.ndarray) -> dict[str, np
     template at 30 FPS, where the elbow only swings and the wrist carries all of
     the forearm's twist whatever the rig did: the same quantity on every rig and
     in the training data (:func:`training_hand_rotations`)."""
-    m = _on_template(clip, rotations)
+    m = on_template(clip, rotations)
     return {side: forearm_twist(m.rotations[:, TEMPLATE.index(f"{side}_wrist")]) for side in SIDES}
 
 
@@ -324,6 +328,39 @@ def draw_clip(clip: CapturedClip, generated: np.ndarray, path: Path, num_frames:
     return path
 
 
+def hand_flexion(motion: Motion) -> dict[str, np.ndarray]:
+    """Per side, (T,) total flexion (deg) of a template clip's hand."""
+    return {side: total_flexion(motion.rotations[:, TEMPLATE.indices(hand_rot_joints(side)[1:])]) for side in SIDES}
+
+
+def draw_flexion(name: str, fps: float, series: dict[str, dict[str, np.ndarray]], path: Path) -> Path:
+    """One panel per hand: total flexion over time of each of ``series`` (label ->
+    side -> (T,) degrees, on the template at ``fps``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    style = {"captured": dict(color="#444444", lw=1.6), "synthetic": dict(color="#999999", lw=1.0, ls="--"),
+             "generated": dict(color="#d62728", lw=1.4)}
+    fig, axes = plt.subplots(1, len(SIDES), figsize=(10, 2.8), sharey=True, squeeze=False)
+    for ax, side in zip(axes[0], SIDES):
+        for label, per_side in series.items():
+            y = per_side[side]
+            ax.plot(np.arange(len(y)) / fps, y, label=label, **style.get(label, {}))
+        ax.set_title(f"{side} hand", fontsize=9)
+        ax.set_xlabel("s")
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("total finger flexion (deg)")
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle(f"{name}: total flexion of the 15 finger joints over time", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 # --- the whole evaluation ------------------------------------------------------------------
 
 
@@ -362,12 +399,15 @@ def evaluate_captured(engine, directory: str | Path, out_dir: str | Path, *, opt
                "forearm_twist": _twist_row(clip, gen)}
         if mean_hands is not None:
             row["training data mean pose"] = compare_hands(clip, mean_pose_baseline(clip, mean_hands))
+        motions = {"captured": on_template(clip, clip.motion.rotations), "generated": on_template(clip, gen),
+                   "synthetic": synthetic_on(clip)}
         if plots:
             row["picture"] = str(draw_clip(clip, gen, out / "captured" / f"{clip.name}.png"))
+            row["flexion_plot"] = str(draw_flexion(clip.name, MODEL_FPS, {k: hand_flexion(m) for k, m in motions.items()},
+                                                   out / "captured" / f"{clip.name}_flexion.png"))
         per_clip.append(row)
-        stats["captured"].append(hand_stats.hand_statistics(_on_template(clip, clip.motion.rotations)))
-        stats["generated"].append(hand_stats.hand_statistics(_on_template(clip, gen)))
-        stats["synthetic"].append(hand_stats.hand_statistics(_synthetic_on(clip)))
+        for kind, m in motions.items():
+            stats[kind].append(hand_stats.hand_statistics(m))
         log(f"  {clip.name}: wrist {row['model']['wrist_err_deg']:.1f} deg (straight "
             f"{row['straight wrist / flat fingers']['wrist_err_deg']:.1f}), fingers {row['model']['finger_err_deg']:.1f} deg "
             f"(flat {row['straight wrist / flat fingers']['finger_err_deg']:.1f})")
@@ -417,18 +457,19 @@ def _rig_rotations(clip: CapturedClip, generated: BvhData) -> np.ndarray:
     return m.rotations[:, index]
 
 
-def _on_template(clip: CapturedClip, rotations: np.ndarray) -> Motion:
+def on_template(clip: CapturedClip, rotations: np.ndarray) -> Motion:
+    """The clip with ``rotations`` on its own rig, retargeted onto the template at 30 FPS."""
     from handprior_runtime.core.retarget import resample, to_template
 
     m = Motion(clip.motion.skeleton, rotations, clip.motion.positions, clip.motion.fps)
     return resample(to_template(m, clip.retargeter))
 
 
-def _synthetic_on(clip: CapturedClip) -> Motion:
+def synthetic_on(clip: CapturedClip) -> Motion:
     """The training data's generator on the clip's captured body and wrists."""
     from handprior_runtime.data.synthetic_hands import synthesize_hands
 
-    return synthesize_hands(_on_template(clip, clip.motion.rotations), seed=0)[0]
+    return synthesize_hands(on_template(clip, clip.motion.rotations), seed=0)[0]
 
 
 def _overall(rows: list[dict]) -> dict:
@@ -503,7 +544,8 @@ def captured_markdown(doc: dict) -> str:
         "## Pictures",
         "",
     ]
-    lines += [f"![{r['clip']}](captured/{Path(r['picture']).name})" for r in doc["per_clip"] if "picture" in r]
+    for r in doc["per_clip"]:
+        lines += [f"![{r['clip']}](captured/{Path(r[k]).name})" for k in ("picture", "flexion_plot") if k in r]
     if doc["skipped"]:
         lines += ["", "## Skipped", ""] + [f"- `{s['file']}`: {s['why']}" for s in doc["skipped"]]
     return "\n".join(lines) + "\n"

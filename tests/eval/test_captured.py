@@ -10,9 +10,8 @@ import numpy as np
 import pytest
 
 from handprior_runtime.core import rotations as rot
-from handprior_runtime.core.bvh import format_bvh
 from handprior_runtime.core.retarget import load_motion
-from handprior_runtime.core.skeleton import TEMPLATE, hand_rot_joints
+from handprior_runtime.core.skeleton import TEMPLATE
 from handprior_runtime.data.dataset import make_synthetic_dataset
 from handprior_runtime.engine.core import Engine, EngineConfig
 from handprior_runtime.engine.session import SessionOptions
@@ -28,27 +27,6 @@ from handprior_runtime.eval.captured import (
 )
 from handprior_runtime.model.checkpoint import load_checkpoint
 
-from ..rigs import RIG_VARIANTS, write_on_variant
-
-
-@pytest.fixture(scope="module")
-def captured_dir(shared_data, tmp_path_factory):
-    """Two 'captured' clips on rigs with fingers (Mixamo names with twist bones
-    at 60 FPS; template names at 30 FPS, its left hand held still as in a
-    grip), and a clip without fingers that must be skipped."""
-    from handprior_runtime.data.synthetic_hands import synthesize_hands
-
-    d = tmp_path_factory.mktemp("captured")
-    motion, _, _ = load_motion(shared_data / "dataset-2" / "data" / "dataset-2_wave-right-hand_normal_001.bvh")
-    motion, _ = synthesize_hands(motion.slice(0, 150), content="wave-right-hand", seed=1)
-    held = motion.slice(0, 150)
-    held.rotations = held.rotations.copy()
-    left = TEMPLATE.indices(hand_rot_joints("left")[1:])
-    held.rotations[:, left] = held.rotations[:1, left]  # the left hand grips: no finger moves
-    (d / "waving.bvh").write_text(format_bvh(write_on_variant(motion, RIG_VARIANTS[4]), precision=8))
-    (d / "gripping.bvh").write_text(format_bvh(write_on_variant(held, RIG_VARIANTS[0]), precision=8))
-    (d / "no_fingers.bvh").write_text(format_bvh(write_on_variant(motion, RIG_VARIANTS[1]), precision=8))
-    return d
 
 
 @pytest.fixture(scope="module")
@@ -125,13 +103,15 @@ def test_evaluation_report_per_clip_and_overall(captured_dir, engine, tmp_path):
     for r in rows.values():
         for method in ("model", "straight wrist / flat fingers", "training data mean pose"):
             assert np.isfinite([r[method]["wrist_err_deg"], r[method]["finger_err_deg"]]).all()
-        assert (out / "captured" / f"{r['clip']}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        for picture in (f"{r['clip']}.png", f"{r['clip']}_flexion.png"):
+            assert (out / "captured" / picture).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert (out / "captured" / f"{r['clip']}.bvh").is_file()
     grip = rows["gripping"]["flexion"]
     assert not grip["left"]["moving"] and "corr" not in grip["left"] and grip["right"]["moving"]
     assert doc["overall"]["held_hands"] >= 1 and doc["overall"]["moving_hands"] >= 1
     md = (out / "captured.md").read_text()
     assert "2 clips, 10.0 s" in md and "held (gen std" in md and "![waving](captured/waving.png)" in md
+    assert "![waving](captured/waving_flexion.png)" in md
     assert "## Where the wrist error lies" in md and doc["training_twist"]["left"]["std_deg"] > 0
     assert all(set(r["forearm_twist"]) == {"left", "right"} for r in rows.values())
     tw = rows["waving"]["forearm_twist"]["left"]  # also over the first and the last 1.5 s
