@@ -50,3 +50,28 @@ def trained_tiny(built_data, tmp_path_factory):
                          sample_eval_windows=0, val_batches=1, threads=1)
     r = train_prior(built_data, out, config, progress=False)
     return r.checkpoint_dir
+
+
+@pytest.fixture(scope="package")
+def captured_dir(shared_data, tmp_path_factory):
+    """Two 'captured' clips on rigs with fingers (Mixamo names with twist bones
+    at 60 FPS; template names at 30 FPS, its left hand held still as in a
+    grip), and a clip without fingers that must be skipped."""
+    from handprior_runtime.core.bvh import format_bvh
+    from handprior_runtime.core.retarget import load_motion
+    from handprior_runtime.core.skeleton import TEMPLATE, hand_rot_joints
+    from handprior_runtime.data.synthetic_hands import synthesize_hands
+
+    from ..rigs import RIG_VARIANTS, write_on_variant
+
+    d = tmp_path_factory.mktemp("captured")
+    motion, _, _ = load_motion(shared_data / "dataset-2" / "data" / "dataset-2_wave-right-hand_normal_001.bvh")
+    motion, _ = synthesize_hands(motion.slice(0, 150), content="wave-right-hand", seed=1)
+    held = motion.slice(0, 150)
+    held.rotations = held.rotations.copy()
+    left = TEMPLATE.indices(hand_rot_joints("left")[1:])
+    held.rotations[:, left] = held.rotations[:1, left]  # the left hand grips: no finger moves
+    (d / "waving.bvh").write_text(format_bvh(write_on_variant(motion, RIG_VARIANTS[4]), precision=8))
+    (d / "gripping.bvh").write_text(format_bvh(write_on_variant(held, RIG_VARIANTS[0]), precision=8))
+    (d / "no_fingers.bvh").write_text(format_bvh(write_on_variant(motion, RIG_VARIANTS[1]), precision=8))
+    return d
