@@ -95,6 +95,10 @@ class DistillConfig:
     # which the third differences (jerk) amplify 20x; measured in README.
     derivative_weight: float = 0.0
     init: str = ""  # start from this student checkpoint (same teacher and architecture) instead of the teacher
+    # With init: a student of an earlier version of the teacher (the teacher since
+    # fine-tuned) takes the teacher's condition encoder in place of its own, so one
+    # 1-pass run against the fine-tuned prior replaces the four runs from scratch.
+    adopt_encoder: bool = False
     # Fraction of windows whose history is the student's own: the frames a stream
     # would have committed from the student's sampler (default guidance) on the
     # window P to L frames earlier (training.own_history, as the prior's
@@ -279,6 +283,14 @@ def encoders_match(student: HandPrior, teacher: HandPrior) -> bool:
     return all(torch.equal(s[n], t[n]) for n in teacher.encoder_parameter_names())
 
 
+@torch.no_grad()
+def take_teacher_encoder(student: HandPrior, teacher: HandPrior) -> None:
+    """Copy the teacher's condition encoder into ``student`` (DistillConfig.adopt_encoder)."""
+    s, t = dict(student.named_parameters()), dict(teacher.named_parameters())
+    for name in teacher.encoder_parameter_names():
+        s[name].copy_(t[name])
+
+
 def distillation_meta(teacher: Teacher, loaded: LoadedModel, config: DistillConfig, step: int,
                       val: dict | None) -> dict:
     """What the student's checkpoint says about itself (``meta``)."""
@@ -367,11 +379,15 @@ def train_student(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | 
 
         if c.init:
             start = load_checkpoint(c.init, dev).model
-            if not start.config.guidance_input or start.config.replace(guidance_input=False) != \
-                    teacher.model.config.replace(guidance_input=False):
+            mine, theirs = start.config.replace(guidance_input=False), teacher.model.config.replace(guidance_input=False)
+            if not start.config.guidance_input or mine.architecture() != theirs.architecture():
                 raise ValueError(f"{c.init}: not a student of the teacher's architecture")
-            if not encoders_match(start, teacher.model):
-                raise ValueError(f"{c.init}: its condition encoder is not the teacher's")
+            if mine != theirs or not encoders_match(start, teacher.model):
+                if not c.adopt_encoder:
+                    raise ValueError(f"{c.init}: a student of another version of this teacher (its condition encoder "
+                                     f"or training settings differ); --adopt-encoder gives it the teacher's")
+                take_teacher_encoder(start, teacher.model)
+            start.config = teacher.model.config.replace(guidance_input=True)  # the teacher's settings, as make_student's
             student = start.train(False).requires_grad_(True)
         else:
             student = make_student(teacher.model, c.seed).to(dev)

@@ -151,6 +151,28 @@ def test_a_run_can_start_from_an_earlier_student(tiny_checkpoint, data_dir, tmp_
             **{**CFG.__dict__, "init": str(tiny_checkpoint)}), progress=False)
 
 
+def test_a_student_of_an_earlier_teacher_takes_the_fine_tuned_teachers_encoder(tiny_checkpoint, data_dir, tmp_path,
+                                                                               one_thread):
+    from handprior_runtime.model.checkpoint import save_checkpoint
+
+    first = ds.train_student(tiny_checkpoint, data_dir, tmp_path / "a", ds.DistillConfig(
+        **{**CFG.__dict__, "train_steps": 2}), progress=False)
+    tuned = load_checkpoint(tiny_checkpoint)  # the teacher, "fine-tuned": its encoder moved, its CFG null changed
+    name = tuned.model.encoder_parameter_names()[0]
+    with torch.no_grad():
+        dict(tuned.model.named_parameters())[name].add_(0.01)
+    tuned.model.config = tuned.model.config.replace(null_wrist_frame="forearm")
+    save_checkpoint(tmp_path / "tuned", tuned.model, tuned.stats, {k: v for k, v in tuned.meta.items() if k != "skeleton"})
+    cfg = ds.DistillConfig(**{**CFG.__dict__, "train_steps": 2, "init": str(first.student_dir)})
+    with pytest.raises(ValueError, match="--adopt-encoder"):
+        ds.train_student(tmp_path / "tuned", data_dir, tmp_path / "b", cfg, progress=False)
+    again = ds.train_student(tmp_path / "tuned", data_dir, tmp_path / "c", ds.DistillConfig(
+        **{**cfg.__dict__, "adopt_encoder": True}), progress=False)
+    student, teacher = load_checkpoint(again.student_dir).model, load_checkpoint(tmp_path / "tuned").model
+    assert ds.encoders_match(student, teacher) and not ds.encoders_match(load_checkpoint(first.student_dir).model, teacher)
+    assert student.config == teacher.config.replace(guidance_input=True)
+
+
 def test_own_history_feeds_the_students_own_prediction(tiny_checkpoint, data_dir, tmp_path, one_thread):
     teacher, _ = ds.load_teacher(tiny_checkpoint, 4, torch.device("cpu"))
     student = ds.Teacher(ds.make_student(teacher.model).eval(), ds.student_timesteps(teacher.timesteps, 1), "", "")
