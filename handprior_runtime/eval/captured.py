@@ -321,6 +321,13 @@ def draw_clip(clip: CapturedClip, generated: np.ndarray, path: Path, num_frames:
             if c == 0:
                 ax.text(-0.4 * scale, 0.8 * scale, f"{side} {label}", fontsize=7, va="top")
     fig.suptitle(f"{clip.name}: captured (grey) and generated hands, from above and from the side", fontsize=8)
+    return _save(fig, path)
+
+
+def _save(fig, path: Path) -> Path:
+    """Write a report figure and free it."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)
@@ -354,11 +361,7 @@ def draw_flexion(name: str, fps: float, series: dict[str, dict[str, np.ndarray]]
     axes[0, 0].set_ylabel("total finger flexion (deg)")
     axes[0, 0].legend(fontsize=7)
     fig.suptitle(f"{name}: total flexion of the 15 finger joints over time", fontsize=9)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 # --- the whole evaluation ------------------------------------------------------------------

@@ -96,8 +96,10 @@ class DistillConfig:
     derivative_weight: float = 0.0
     init: str = ""  # start from this student checkpoint (same teacher and architecture) instead of the teacher
     # With init: a student of an earlier version of the teacher (the teacher since
-    # fine-tuned) takes the teacher's condition encoder in place of its own, so one
-    # 1-pass run against the fine-tuned prior replaces the four runs from scratch.
+    # fine-tuned) takes the teacher's condition encoder and settings in place of its
+    # own, so one 1-pass run against the fine-tuned prior (20 min here) stands in for
+    # the four runs from scratch (56): measured, it keeps their MPJPE and Root Error
+    # gains but not their FID and diversity (README, "The distilled sampler").
     adopt_encoder: bool = False
     # Fraction of windows whose history is the student's own: the frames a stream
     # would have committed from the student's sampler (default guidance) on the
