@@ -38,21 +38,20 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from handprior_runtime.core import rotations as rot  # noqa: E402
-from handprior_runtime.core.constants import HISTORY_FRAMES  # noqa: E402
+from handprior_runtime.core.constants import MODEL_FPS  # noqa: E402
 from handprior_runtime.core.features import body_features, hand_state  # noqa: E402
 from handprior_runtime.core.kinematics import Motion  # noqa: E402
-from handprior_runtime.core.skeleton import BODY_JOINTS, HAND_WRISTS, TEMPLATE, hand_rot_joints  # noqa: E402
-from handprior_runtime.engine import session as session_module  # noqa: E402
-from handprior_runtime.eval.captured import find_captured_clips, on_template, synthetic_on  # noqa: E402
+from handprior_runtime.core.skeleton import BODY_JOINTS, HAND_JOINTS, HAND_WRISTS, TEMPLATE, hand_rot_joints  # noqa: E402
+from handprior_runtime.eval.captured import find_captured_clips, on_template, synthetic_on, total_flexion  # noqa: E402
 from handprior_runtime.eval.clips import EvalClip, motion_from_features  # noqa: E402
-from handprior_runtime.eval.generate import generate, make_engine  # noqa: E402
+from handprior_runtime.eval.generate import generate_with_history, make_engine  # noqa: E402
 from handprior_runtime.eval.settings import EvalSettings  # noqa: E402
 from handprior_runtime.model.checkpoint import load_checkpoint  # noqa: E402
 
 BUNDLED = REPO / "handprior_runtime" / "assets" / "default_model"
 CAPTURED = REPO.parent / "shared" / "data" / "real-fingers"
 WRISTS = list(HAND_WRISTS)
-FINGERS = [i for i in range(2 * len(hand_rot_joints("left"))) if i not in WRISTS]
+FINGERS = [i for i in range(len(HAND_JOINTS)) if i not in WRISTS]
 
 # mode -> (entries of the history taken from the capture, whether the body is held at the mean)
 MODES: dict[str, tuple[list[int], bool]] = {
@@ -80,56 +79,16 @@ def static_body(motion: Motion, mean_body: np.ndarray) -> Motion:
     return Motion(motion.skeleton, R, motion.positions, motion.fps)
 
 
-def mean_body_rotations(data_dir: Path) -> np.ndarray:
+def mean_body_state(data_dir: Path) -> np.ndarray:
     """(22, 12) the training data's mean body state (its rotation entries: a mean 6D per joint)."""
     body = np.load(data_dir / "body.npy", mmap_mode="r")
     return np.asarray(body[:: max(1, len(body) // 20000)], dtype=np.float64).mean(axis=0)
 
 
-def total_flexion(hands: np.ndarray, side: str) -> np.ndarray:
+def hand_total_flexion(hands: np.ndarray, side: str) -> np.ndarray:
     """(T, 32, 6) hand state -> (T,) one hand's total finger flexion (deg)."""
-    start = 1 if side == "left" else 17
-    R = rot.r6d_to_matrix(np.asarray(hands[:, start : start + 15], dtype=np.float64))
-    return np.degrees(np.linalg.norm(rot.matrix_to_axis_angle(R), axis=-1)).sum(axis=-1)
-
-
-def mixed_history(mine: np.ndarray | None, captured: np.ndarray, entries: list[int]) -> np.ndarray:
-    """The (P, 32, 6) history a window gets: the session's own, with ``entries`` taken
-    from ``captured``; all of it captured where the session has no full history yet."""
-    if mine is None or len(mine) != len(captured):
-        return captured.astype(np.float32)
-    out = mine.copy()
-    out[:, entries] = captured[:, entries]
-    return out
-
-
-def stream(engine, clips: list[EvalClip], captured: list[np.ndarray], entries: list[int], seed: int,
-           options) -> list[np.ndarray]:
-    """The clips streamed with ``entries`` of every window's history taken from ``captured``."""
-    by_session: dict[str, np.ndarray] = {}
-    order = iter(captured)
-    real_open, real_submit = engine.open_session, session_module.StreamSession._maybe_submit
-
-    def open_session(*args, **kwargs):  # generate() opens the clips' sessions in order
-        s = real_open(*args, **kwargs)
-        by_session[s.id] = next(order)
-        return s
-
-    def submit(self) -> None:  # a diagnostic's hook into the session: its history, then the window as usual
-        hands, done = by_session.get(self.id), self.timeline.done
-        if hands is not None and done >= HISTORY_FRAMES:
-            self._history = mixed_history(self._history, hands[done - HISTORY_FRAMES : done], entries)
-        real_submit(self)
-
-    engine.open_session = open_session
-    if entries:
-        session_module.StreamSession._maybe_submit = submit
-    try:
-        preds, _ = generate(engine, clips, [seed], options)
-    finally:
-        engine.open_session = real_open
-        session_module.StreamSession._maybe_submit = real_submit
-    return preds[0]
+    fingers = [HAND_JOINTS.index(j) for j in hand_rot_joints(side)[1:]]
+    return total_flexion(rot.r6d_to_matrix(np.asarray(hands, dtype=np.float64)[:, fingers]))
 
 
 def row(label: str, flexion: np.ndarray, captured: np.ndarray | None) -> str:
@@ -163,22 +122,22 @@ def main(argv: list[str] | None = None) -> int:
     clips = [eval_clip(c.name, m) for c, m in zip(found, motions)]
     truth = [c.hands for c in clips]
     synthetic = [hand_state(synthetic_on(c)) for c in found]
-    mean_body = mean_body_rotations(data)
+    mean_body = mean_body_state(data)
     held = [eval_clip(c.name, static_body(m, mean_body)) for c, m in zip(found, motions)]
     runs: dict[str, list[np.ndarray]] = {}
     for mode, (entries, hold) in MODES.items():
-        runs[mode] = stream(engine, held if hold else clips, truth, entries, args.seed, options)
+        runs[mode] = generate_with_history(engine, held if hold else clips, [args.seed], options, truth, entries)[0]
     print(f"{args.model}, sampler {args.sampler}, seed {args.seed}: total finger flexion (deg) per hand")
     print(f"    {'':<18} {'mean':>7} {'2nd half':>8} {'std':>7} {'corr':>7}")
     for i, c in enumerate(clips):
         for side in ("left", "right"):
-            cap = total_flexion(truth[i], side)
+            cap = hand_total_flexion(truth[i], side)
             print(f"  {c.name}, {side} hand")
             print(row("captured", cap, None))
-            print(row("synthetic", total_flexion(synthetic[i], side), cap))
+            print(row("synthetic", hand_total_flexion(synthetic[i], side), cap))
             for mode in MODES:
-                print(row(mode, total_flexion(runs[mode][i], side), cap))
-    print(f"({len(clips)} clips, {sum(c.num_frames for c in clips) / 30:.1f} s at 30 FPS; {time.perf_counter() - t0:.0f} s)")
+                print(row(mode, hand_total_flexion(runs[mode][i], side), cap))
+    print(f"({len(clips)} clips, {sum(c.num_frames for c in clips) / MODEL_FPS:.1f} s at 30 FPS; {time.perf_counter() - t0:.0f} s)")
     return 0
 
 

@@ -35,14 +35,13 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from handprior_runtime.core.constants import HISTORY_FRAMES  # noqa: E402
+from handprior_runtime.core.skeleton import HAND_JOINTS  # noqa: E402
 from handprior_runtime.data.dataset import HandWindowDataset  # noqa: E402
-from handprior_runtime.engine import session as session_module  # noqa: E402
 from handprior_runtime.engine import samplers  # noqa: E402
 from handprior_runtime.engine.options import SessionOptions  # noqa: E402
 from handprior_runtime.eval.baselines import chordal_mean, load_clips  # noqa: E402
 from handprior_runtime.eval.clips import select_clips  # noqa: E402
-from handprior_runtime.eval.generate import generate, make_engine  # noqa: E402
+from handprior_runtime.eval.generate import generate, generate_with_history, make_engine  # noqa: E402
 from handprior_runtime.eval.captured import FIRST_FRAMES  # noqa: E402
 from handprior_runtime.eval.metrics import forearm_twist, geodesic_deg, wrist_local  # noqa: E402
 from handprior_runtime.eval.settings import EvalSettings  # noqa: E402
@@ -130,27 +129,8 @@ def captured_history_rollouts(loaded, data: str, clips: int, threads: int | None
     settings = EvalSettings(threads=threads, sampler=sampler)
     test = select_clips(load_clips(data, "test"), clips, 300)
     engine = make_engine(loaded, settings)
-    captured: dict[str, np.ndarray] = {}
-    order = iter(test)
-    real_open, real_submit = engine.open_session, session_module.StreamSession._maybe_submit
-
-    def open_session(*args, **kwargs):  # generate() opens the clips' sessions in order
-        s = real_open(*args, **kwargs)
-        captured[s.id] = next(order).hands
-        return s
-
-    def submit(self) -> None:  # a diagnostic's hook into the session: its history, then the window as usual
-        hands, done = captured.get(self.id), self.timeline.done
-        if hands is not None and done >= HISTORY_FRAMES:
-            self._history = hands[done - HISTORY_FRAMES : done].astype(np.float32)
-        real_submit(self)
-
-    engine.open_session = open_session
-    session_module.StreamSession._maybe_submit = submit
-    try:
-        preds, _ = generate(engine, test, [0], settings.session_options())
-    finally:
-        session_module.StreamSession._maybe_submit = real_submit
+    preds = generate_with_history(engine, test, [0], settings.session_options(), [c.hands for c in test],
+                                  list(range(len(HAND_JOINTS))))
     return float(np.mean([geodesic_deg(wrist_local(preds[0][i], c.body), wrist_local(c.hands, c.body)).mean()
                           for i, c in enumerate(test)]))
 

@@ -10,12 +10,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from handprior_runtime.core import rotations as rot
-from handprior_runtime.core.constants import MODEL_FPS
+from handprior_runtime.core.constants import HISTORY_FRAMES, MODEL_FPS
 from handprior_runtime.core.features import hand_state
 from handprior_runtime.core.kinematics import Motion
 from handprior_runtime.core.retarget import to_source, to_template
 from handprior_runtime.core.skeleton import BODY_JOINTS, TEMPLATE
 from handprior_runtime.engine.options import SessionOptions
+from handprior_runtime.engine import session as session_module
 from handprior_runtime.engine.session import RigSpec, build_rig
 from handprior_runtime.eval.clips import EvalClip
 from handprior_runtime.eval.settings import EvalSettings
@@ -99,3 +100,46 @@ def make_engine(loaded: LoadedModel, settings: EvalSettings, max_sessions: int =
                        threads=settings.threads, max_sessions=max_sessions, student=settings.student,
                        precision=settings.precision)
     return Engine(loaded, cfg)
+
+
+def mixed_history(mine: np.ndarray | None, captured: np.ndarray, entries: list[int]) -> np.ndarray:
+    """The (P, 32, 6) history a window gets in :func:`generate_with_history`: the
+    session's own, with hand-state ``entries`` taken from ``captured``; all of it
+    captured where the session has no full history yet."""
+    if mine is None or len(mine) != len(captured):
+        return captured.astype(np.float32)
+    out = mine.copy()
+    out[:, entries] = captured[:, entries]
+    return out
+
+
+def generate_with_history(engine, clips: list[EvalClip], seeds: list[int], options: SessionOptions,
+                          captured: list[np.ndarray], entries: list[int]) -> list[list[np.ndarray]]:
+    """:func:`generate`, a diagnostic's variant: before every window, ``entries`` of the
+    session's history (the P frames it emitted last) are replaced by the same frames of
+    ``captured[clip]``, which tells a stream's rollout apart from what the model does
+    given the capture. Hooks the session class while it runs, and unhooks it."""
+    by_session: dict[str, np.ndarray] = {}
+    order = iter([h for _ in seeds for h in captured])  # generate() opens the sessions seed by seed, clip by clip
+    real_open, real_submit = engine.open_session, session_module.StreamSession._maybe_submit
+
+    def open_session(*args, **kwargs):
+        s = real_open(*args, **kwargs)
+        by_session[s.id] = next(order)
+        return s
+
+    def submit(self) -> None:  # the session's history, then the window as usual
+        hands, done = by_session.get(self.id), self.timeline.done
+        if hands is not None and done >= HISTORY_FRAMES:
+            self._history = mixed_history(self._history, hands[done - HISTORY_FRAMES : done], entries)
+        real_submit(self)
+
+    engine.open_session = open_session
+    if entries:
+        session_module.StreamSession._maybe_submit = submit
+    try:
+        preds, _ = generate(engine, clips, seeds, options)
+    finally:
+        engine.open_session = real_open
+        session_module.StreamSession._maybe_submit = real_submit
+    return preds
