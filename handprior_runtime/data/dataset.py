@@ -101,6 +101,12 @@ class HandWindowDataset(torch.utils.data.Dataset):
         ok = earlier >= self._clip_first[starts]
         return np.where(ok, earlier, -1)
 
+    def frames_into_clip(self, indices) -> np.ndarray:
+        """(B,) how many frames of their clip come before the windows ``indices``
+        (how far back a stream that reached them can have started)."""
+        starts = self.starts[np.asarray(indices, dtype=np.int64)]
+        return starts - self._clip_first[starts]
+
     @functools.cached_property
     def _clip_first(self) -> np.ndarray:
         """(N,) the first frame of each frame's clip (clips.json; a directory

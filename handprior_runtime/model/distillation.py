@@ -65,6 +65,7 @@ from handprior_runtime.model.training import (
     derived_seed,
     own_history,
     plot_loss_curve,
+    rollout_history,
     truncate_log,
     window_batch,
 )
@@ -107,6 +108,10 @@ class DistillConfig:
     # --own-history). The prior trained so follows the capture's flexion better;
     # a student distilled on the captured history alone did not keep that.
     own_history: float = 0.0
+    # Windows of that stream (more than 1: training.rollout_history, the history
+    # after 1 to this many windows of the student's own, so it meets the drift a
+    # long stream's own fingers build up; 1: one window, as above).
+    history_windows: int = 1
     seed: int = 0
     log_every: int = 25
     ckpt_every: int = 100
@@ -117,7 +122,7 @@ class DistillConfig:
 
     def __post_init__(self) -> None:
         for name in ("steps", "teacher_steps", "train_steps", "batch_size", "log_every", "ckpt_every", "val_every",
-                     "val_windows", "threads"):
+                     "val_windows", "threads", "history_windows"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0 <= self.guidance_lo <= self.guidance_hi:
@@ -446,7 +451,10 @@ def train_student(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | 
             w = (c.guidance_lo + (c.guidance_hi - c.guidance_lo) * torch.rand(B, generator=gen)).to(dev)
             noise = torch.randn(b["hands"].shape, generator=gen).to(dev)
             if c.own_history > 0:  # drawn after the others, so runs without it keep their trajectory
-                b["history"] = own_history(own, train_ds, idx, b["history"], c.own_history, gen, dev)
+                b["history"] = (own_history(own, train_ds, idx, b["history"], c.own_history, gen, dev)
+                                if c.history_windows == 1 else
+                                rollout_history(own, train_ds, idx, b["history"], c.own_history, c.history_windows,
+                                                gen, dev))
             with torch.no_grad():
                 cond = teacher.model.encode_condition(hold_future(b["body"], known), b["history"],
                                                       keep_history=keep_hist)

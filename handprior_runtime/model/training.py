@@ -347,6 +347,47 @@ def own_history(predict: HistoryPredictor, ds: HandWindowDataset, idx: np.ndarra
     return out
 
 
+def rollout_history(predict: HistoryPredictor, ds: HandWindowDataset, idx: np.ndarray, history: torch.Tensor,
+                    fraction: float, windows: int, g: torch.Generator, device: torch.device) -> torch.Tensor:
+    """:func:`own_history` over several windows: a ``fraction`` of the windows get
+    the history a stream would have fed the model after ``k`` windows of its own
+    (``k`` uniform in [1, ``windows``], one commit ``c`` uniform in [P, L] per window
+    row; ``k`` cut to the windows its clip has room for before it). The stream
+    starts ``k c`` frames earlier from the captured history; each
+    of its windows is predicted by ``predict`` from its body and the history the
+    previous one left (its frames [c - P, c)), as a session commits them. A stream's
+    own fingers drift over many windows, not one (README, "How the streamed fingers
+    hold one pose"), which one window of rollout does not show the model. Windows
+    with no room for one window before them keep the captured history."""
+    B, P, L = len(idx), ds.P, ds.L
+    pick = torch.rand(B, generator=g) < fraction
+    commit = torch.randint(P, L + 1, (B,), generator=g)
+    depth = torch.randint(1, windows + 1, (B,), generator=g)
+    noise = torch.randn(windows, B, L, history.shape[-1], generator=g)
+    depth = torch.minimum(depth, torch.from_numpy(ds.frames_into_clip(idx)) // commit)
+    rows = np.flatnonzero(pick.numpy() & (depth >= 1).numpy())
+    if rows.size == 0:
+        return history
+    starts = ds.starts[np.asarray(idx, dtype=np.int64)][rows]
+    c, k = commit[rows].numpy(), depth[rows].numpy()
+    carried = torch.zeros(len(rows), P, history.shape[-1], device=device)
+    for i in range(windows):  # aligned at the end: a row of depth k runs the last k of these
+        back = windows - i  # this step's window starts back * c frames before the row's own
+        active = np.flatnonzero(k >= back)
+        if active.size == 0:
+            continue
+        prev = _on_device(ds.batch_at(starts[active] - back * c[active]), ds, device)
+        fresh = torch.as_tensor(k[active] == back, device=device)[:, None, None]
+        act = torch.as_tensor(active, device=device)
+        prev["history"] = torch.where(fresh, prev["history"], carried[act])
+        x0 = predict(noise[i, rows[active]].to(device), prev)
+        frames = (torch.as_tensor(c[active], device=device)[:, None] - P + torch.arange(P, device=device))
+        carried[act] = torch.gather(x0, 1, frames[..., None].expand(-1, -1, x0.shape[-1]))
+    out = history.clone()
+    out[torch.as_tensor(rows, device=device)] = carried
+    return out
+
+
 # ---- resume state (safetensors for tensors, JSON for scalars; no pickle)
 
 

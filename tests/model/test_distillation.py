@@ -186,10 +186,13 @@ def test_own_history_feeds_the_students_own_prediction(tiny_checkpoint, data_dir
                                     guidance=torch.full((3,), 1.5))
     torch.testing.assert_close(x0, one)  # one entry: the student's single pass at the default guidance
     runs = {name: ds.train_student(tiny_checkpoint, data_dir, tmp_path / name, ds.DistillConfig(
-        **{**CFG.__dict__, "train_steps": 2, "log_every": 1, "own_history": x}), progress=False)
-        for name, x in (("plain", 0.0), ("own", 1.0), ("again", 1.0))}
+        **{**CFG.__dict__, "train_steps": 2, "log_every": 1, "own_history": x, "history_windows": n}), progress=False)
+        for name, x, n in (("plain", 0.0, 1), ("own", 1.0, 1), ("again", 1.0, 1), ("streams", 1.0, 3))}
     losses = {n: [json.loads(line)["loss"] for line in (r.out_dir / ds.LOG_FILE).read_text().splitlines()
                   if json.loads(line)["kind"] == "train"] for n, r in runs.items()}
     assert losses["own"] == losses["again"] and losses["own"] != losses["plain"]
+    assert losses["streams"] not in (losses["own"], losses["plain"])  # streams of several windows (rollout_history)
     with pytest.raises(ValueError, match="own_history"):
         ds.DistillConfig(own_history=1.5)
+    with pytest.raises(ValueError, match="history_windows"):
+        ds.DistillConfig(history_windows=0)

@@ -260,6 +260,7 @@ def test_earlier_starts_stay_inside_the_clip(data_dir, tmp_path):
     two = HandWindowDataset(built, "train")
     i = int(np.flatnonzero(two.starts == 105)[0])
     assert two.earlier_starts([i], [5])[0] == 100 and two.earlier_starts([i], [6])[0] == -1
+    assert two.frames_into_clip([i])[0] == 5 and two.frames_into_clip([0])[0] == 0
 
 
 def test_own_history_is_the_models_prediction_for_the_earlier_window(data_dir):
@@ -295,6 +296,45 @@ def test_own_history_is_the_models_prediction_for_the_earlier_window(data_dir):
     b0 = window_batch(ds, first, torch.device("cpu"))
     assert torch.equal(own_history(one_pass(model), ds, first, b0["history"], 1.0, torch.Generator().manual_seed(1), "cpu"),
                        b0["history"])
+
+
+def test_rollout_history_is_a_stream_of_the_models_own_windows(data_dir):
+    from handprior_runtime.model.network import HandPrior
+    from handprior_runtime.model.training import one_pass, rollout_history, window_batch
+
+    torch.manual_seed(0)
+    model = HandPrior(CONFIGS["tiny"]).eval()
+    predict = one_pass(model)
+    ds = HandWindowDataset(data_dir, "train")
+    idx = np.concatenate([[0], np.arange(len(ds) - 8, len(ds))])  # the first window has no room for a stream
+    b = window_batch(ds, idx, torch.device("cpu"))
+    windows = 3
+    out = rollout_history(predict, ds, idx, b["history"], 1.0, windows, torch.Generator().manual_seed(2), "cpu")
+    # The same draws, in the order rollout_history makes them, then each row's stream window by window.
+    g = torch.Generator().manual_seed(2)
+    torch.rand(len(idx), generator=g)
+    commit = torch.randint(ds.P, ds.L + 1, (len(idx),), generator=g)
+    depth = torch.randint(1, windows + 1, (len(idx),), generator=g)
+    noise = torch.randn(windows, len(idx), ds.L, b["history"].shape[-1], generator=g)
+    room = ds.frames_into_clip(idx)
+    depths = []
+    for r in range(len(idx)):
+        c = int(commit[r])
+        k = min(int(depth[r]), int(room[r]) // c)
+        depths.append(k)
+        if k == 0:
+            torch.testing.assert_close(out[r], b["history"][r])
+            continue
+        start = ds.starts[idx[r]]
+        history = ds.batch_at([start - k * c])["history"].reshape(1, ds.P, -1)
+        for j in range(k):
+            prev = ds.batch_at([start - (k - j) * c])
+            x0 = predict(noise[windows - k + j, r : r + 1], {"body": prev["body"], "history": history})
+            history = x0[:, c - ds.P : c]
+        torch.testing.assert_close(out[r], history[0], rtol=1e-4, atol=1e-5)
+    assert depths[0] == 0 and max(depths) > 1  # streams of several windows were checked
+    none = rollout_history(predict, ds, idx, b["history"], 0.0, windows, torch.Generator().manual_seed(2), "cpu")
+    assert torch.equal(none, b["history"])  # a fraction of 0 keeps every captured history
 
 
 def test_own_history_changes_the_run_and_keeps_it_reproducible(data_dir, tmp_path):
