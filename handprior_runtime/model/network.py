@@ -49,7 +49,7 @@ from torch import nn
 
 from handprior_runtime.core import skeleton as sk
 # P history frames, L window frames (at 30 FPS) and the state sizes are the representation's: core/constants.
-from handprior_runtime.core.constants import BODY_FEAT_DIM, DIFFUSION_STEPS, HAND_DIM, L, P
+from handprior_runtime.core.constants import BODY_FEAT_DIM, DIFFUSION_STEPS, HAND_DIM, L, P, ROT6D
 
 NUM_CHAIN_LEVELS = len(sk.CHAIN_LEVELS)  # 5: root, spine, shoulder, arm, forearm
 
@@ -106,6 +106,15 @@ class PriorConfig:
     # like a conditional one, so guidance moves the wrist away from the local
     # wrist marginal. It changes no weight: a "facing" checkpoint fine-tunes into it.
     null_wrist_frame: str = "facing"
+    # history_wrists: False hides the wrists' rotations of the history from the
+    # network (zeros in their place; the fingers' history stays), so the wrist of
+    # a window comes from the body alone and a rollout's own wrists cannot feed
+    # back into the next window (README, "Where the prior's wrist error comes
+    # from": given the captured history its wrist is 14.5 deg off, given its own
+    # 22.7). It changes no weight: a checkpoint with wrist history fine-tunes into it.
+    # Measured there: better on Bandai (Root Error 22.8 -> 20.9, 17.0 with the
+    # arm-aware null), further from the two captured Mixamo clips; not bundled.
+    history_wrists: bool = True
     # A distilled student (model/distillation.py): the classifier-free guidance
     # scale is an input of the denoiser, so one pass gives the guided x0 that the
     # teacher needs a conditional and an unconditional pass for.
@@ -176,7 +185,8 @@ class PriorConfig:
 
 # PriorConfig fields that change how the network is trained or run, not its weights:
 # a checkpoint of one setting fine-tunes into another (``train prior --init``).
-TRAINING_FIELDS = frozenset({"dropout", "p_uncond", "p_drop_history", "p_truncate_future", "null_wrist_frame"})
+TRAINING_FIELDS = frozenset({"dropout", "p_uncond", "p_drop_history", "p_truncate_future", "null_wrist_frame",
+                             "history_wrists"})
 
 
 # The wrist relative to its forearm and body orientations in the facing frame:
@@ -359,6 +369,15 @@ def rotate_wrists(hands: torch.Tensor, basis: torch.Tensor, inverse: bool = Fals
     w0, w1 = sk.HAND_WRISTS
     parts = [x[:, :, :w0], left[:, :, None], x[:, :, w0 + 1 : w1], right[:, :, None], x[:, :, w1 + 1 :]]
     return torch.cat(parts, dim=2).reshape(hands.shape)
+
+
+def hide_wrists(hands: torch.Tensor) -> torch.Tensor:
+    """(B, T, 192) hand states with both wrists' 6D rotations set to zero
+    (PriorConfig.history_wrists False); the fingers' are kept."""
+    B, T = hands.shape[:2]
+    keep = torch.ones(hands.shape[-1] // ROT6D, 1, dtype=hands.dtype, device=hands.device)
+    keep[list(sk.HAND_WRISTS)] = 0
+    return (hands.reshape(B, T, -1, ROT6D) * keep).reshape(hands.shape)
 
 
 # --------------------------------------------------------------------------- blocks
@@ -594,6 +613,8 @@ class HandPrior(nn.Module):
             history = rotate_wrists(history, wrist_basis[:, :1].expand(-1, history.shape[1], -1, -1, -1), inverse=True)
         else:
             wrist_basis = eye
+        if not cfg.history_wrists:
+            history = hide_wrists(history)
         if cfg.body_rotations == "global":
             body = torch.cat([body[..., :6], orient[..., :2].transpose(-1, -2).flatten(-2)], dim=-1)
 

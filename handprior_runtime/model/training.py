@@ -121,6 +121,9 @@ class TrainConfig:
                                                "window's forearm, the default configs') or facing (the identity, "
                                                "as the bundled prior's first stages were trained)",
                                          choices=WRIST_FRAMES)
+    history_wrists: bool | None = _knob(None, "whether the network sees the wrists of the history, overriding the "
+                                              "model config's (PriorConfig.history_wrists; --no-history-wrists: "
+                                              "the window's wrist from the body alone; default: the config's)")
     train_params: str = _knob("all", "which weights train: all, or null (the null (CFG) embeddings alone, every "
                                      "window given the null condition; validation too): the conditional branch "
                                      "stays bit-identical, for a change of how the null row works (PriorConfig "
@@ -169,7 +172,9 @@ class TrainConfig:
     @property
     def prior_config(self) -> PriorConfig:
         cfg = get_config(self.config)
-        return cfg if self.null_wrist_frame is None else cfg.replace(null_wrist_frame=self.null_wrist_frame)
+        overrides = {name: value for name in ("null_wrist_frame", "history_wrists")
+                     if (value := getattr(self, name)) is not None}
+        return cfg.replace(**overrides)
 
     @property
     def config_label(self) -> str:

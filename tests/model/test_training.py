@@ -230,6 +230,9 @@ def test_init_starts_from_a_checkpoint_and_refuses_another_config(data_dir, tmp_
     # The flag sets the null row's wrist frame over the named config's.
     assert replace(arm_aware, null_wrist_frame="facing").prior_config.null_wrist_frame == "facing"
     assert TrainConfig(config="default").prior_config.null_wrist_frame == "forearm"
+    # So does the wrist history's flag; left unset, the config's stands.
+    assert replace(arm_aware, history_wrists=False).prior_config.history_wrists is False
+    assert arm_aware.prior_config.history_wrists is True
 
 
 def test_history_noise_changes_the_run_and_keeps_it_reproducible(data_dir, tmp_path):

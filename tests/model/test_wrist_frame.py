@@ -111,3 +111,28 @@ def test_an_arm_aware_null_row_keeps_its_forearm_in_training_and_in_the_engine()
     torch.testing.assert_close(both.wrist_basis[2:], both.wrist_basis[:2])
     torch.testing.assert_close(both.wrist_basis[2], enc.wrist_basis[1])
 
+
+
+def test_a_model_without_wrist_history_reads_the_fingers_of_the_history_but_not_its_wrists(tmp_path):
+    torch.manual_seed(2)
+    model = HandPrior(FOREARM.replace(history_wrists=False)).eval()
+    _, body, hands = _motion_features()
+    body, hist = body.float(), hands[:, :10].float()
+    wrists = [j for j in range(32) if HAND_JOINTS[j].endswith("wrist")]
+    other_wrists = hist.reshape(1, 10, 32, 6).clone()
+    other_wrists[:, :, wrists] = torch.flip(other_wrists[:, :, wrists], [1]) + 0.5
+    other_fingers = hist.reshape(1, 10, 32, 6).clone()
+    other_fingers[:, :, 5] += 0.5
+    tokens = model.encode_condition(body, hist).history_tokens
+    torch.testing.assert_close(model.encode_condition(body, other_wrists).history_tokens, tokens)
+    assert not torch.allclose(model.encode_condition(body, other_fingers).history_tokens, tokens, atol=1e-4)
+    # The model with wrist history does read them; ONNX Runtime runs the hidden wrists as torch does.
+    seeing = HandPrior(FOREARM).eval()
+    seeing.load_state_dict(model.state_dict())
+    assert not torch.allclose(seeing.encode_condition(body, other_wrists).history_tokens,
+                              seeing.encode_condition(body, hist).history_tokens, atol=1e-4)
+    tb, ob = TorchBackend(model, torch.device("cpu")), OnnxBackend(model, tmp_path / "onnx")
+    b, h, has = body.numpy(), other_wrists.numpy(), np.array([True])
+    tc, oc = tb.batch([(tb.encode(b, h, has), 0)], nulls=1), ob.batch([(ob.encode(b, h, has), 0)], nulls=1)
+    x, t = torch.randn(2, 45, 192), torch.tensor([40, 40])
+    np.testing.assert_allclose(ob.denoise(x, t, oc).numpy(), tb.denoise(x, t, tc).numpy(), atol=1e-4)
