@@ -358,10 +358,10 @@ def rollout_history(predict: HistoryPredictor, ds: HandWindowDataset, idx: np.nd
     the history a stream would have fed the model after ``k`` windows of its own
     (``k`` uniform in [1, ``windows``], one commit ``c`` uniform in [P, L] per window
     row; ``k`` cut to the windows its clip has room for before it). The stream
-    starts ``k c`` frames earlier from the captured history; each
-    of its windows is predicted by ``predict`` from its body and the history the
-    previous one left (its frames [c - P, c)), as a session commits them. A stream's
-    own fingers drift over many windows, not one (README, "How the streamed fingers
+    starts ``k c`` frames earlier from the captured history; each of its windows
+    is predicted by ``predict`` from its body and the history the previous one
+    left (its frames [c - P, c)), as a session commits them. A stream's own
+    fingers drift over many windows, not one (README, "How the streamed fingers
     hold one pose"), which one window of rollout does not show the model. Windows
     with no room for one window before them keep the captured history."""
     B, P, L = len(idx), ds.P, ds.L
