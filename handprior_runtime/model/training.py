@@ -109,6 +109,9 @@ class TrainConfig:
                                     "from that window's body and captured history; on its own history a "
                                     "model trained on the captured one drifts (README, 'Where the prior's "
                                     "wrist error comes from')")
+    history_windows: int = _knob(1, "windows of the model's own stream behind an --own-history window's "
+                                    "history (more than 1: the history after 1 to this many windows of its "
+                                    "own, rollout_history; 1: one window)")
     wrist_weight: float = _knob(1.0, "weight of the wrists' rotations in L_rec against each finger joint's (1: "
                                       "the paper's plain mean; the wrists are 2 of the 32 rotations)")
     rec_norm: str = _knob("l1", "norm of L_rec: l1 (the paper's; the denoiser learns the conditional median, "
@@ -155,6 +158,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 <= self.own_history <= 1:
             raise ValueError(f"own_history must be in [0, 1], got {self.own_history}")
+        if self.history_windows < 1:
+            raise ValueError(f"history_windows must be >= 1, got {self.history_windows}")
         if self.warmup_steps is not None and self.warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
         if self.threads is not None and self.threads < 1:
@@ -716,6 +721,7 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
             "history_noise": c.history_noise,
             "wrist_weight": c.wrist_weight,
             "own_history": c.own_history,
+            "history_windows": c.history_windows,
             "rec_norm": c.rec_norm,
             "init": c.init,
             "parameters": count_parameters(model),
@@ -782,7 +788,10 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
             if c.history_noise > 0:  # drawn after the others, so runs without it keep their trajectory
                 b["history"] = b["history"] + c.history_noise * torch.randn(b["history"].shape, generator=g).to(dev)
             if c.own_history > 0:  # drawn after the others too
-                b["history"] = own_history(one_pass(model), train_ds, idx, b["history"], c.own_history, g, dev)
+                b["history"] = (own_history(one_pass(model), train_ds, idx, b["history"], c.own_history, g, dev)
+                                if c.history_windows == 1 else
+                                rollout_history(one_pass(model), train_ds, idx, b["history"], c.own_history,
+                                                c.history_windows, g, dev))
             body = hold_future(b["body"], known)
             x_t = schedule.q_sample(b["hands"], t, noise)
             with autocast():

@@ -348,6 +348,13 @@ def test_own_history_changes_the_run_and_keeps_it_reproducible(data_dir, tmp_pat
     assert own == again and own != plain
     with pytest.raises(ValueError, match="own_history"):
         TrainConfig(own_history=1.5)
+    # A stream of several windows of its own is another history again, and reproducible too.
+    for name in ("rollout", "rollout-again"):
+        train_prior(data_dir, tmp_path / name, replace(base, own_history=1.0, history_windows=3), progress=False)
+    rollout, rollout_again = ([r["loss"] for r in _log(tmp_path / n)] for n in ("rollout", "rollout-again"))
+    assert rollout == rollout_again and rollout != own
+    with pytest.raises(ValueError, match="history_windows"):
+        TrainConfig(history_windows=0)
 
 
 def test_training_the_null_alone_keeps_the_conditional_branch(data_dir, tmp_path):
