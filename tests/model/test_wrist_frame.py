@@ -112,7 +112,6 @@ def test_an_arm_aware_null_row_keeps_its_forearm_in_training_and_in_the_engine()
     torch.testing.assert_close(both.wrist_basis[2], enc.wrist_basis[1])
 
 
-
 def test_a_model_without_wrist_history_reads_the_fingers_of_the_history_but_not_its_wrists(tmp_path):
     torch.manual_seed(2)
     model = HandPrior(FOREARM.replace(history_wrists=False)).eval()
@@ -126,13 +125,15 @@ def test_a_model_without_wrist_history_reads_the_fingers_of_the_history_but_not_
     tokens = model.encode_condition(body, hist).history_tokens
     torch.testing.assert_close(model.encode_condition(body, other_wrists).history_tokens, tokens)
     assert not torch.allclose(model.encode_condition(body, other_fingers).history_tokens, tokens, atol=1e-4)
-    # The model with wrist history does read them; ONNX Runtime runs the hidden wrists as torch does.
+    # The model with wrist history does read them. ONNX Runtime hides them too: given other
+    # wrists it denoises as torch does given the history's own.
     seeing = HandPrior(FOREARM).eval()
     seeing.load_state_dict(model.state_dict())
     assert not torch.allclose(seeing.encode_condition(body, other_wrists).history_tokens,
                               seeing.encode_condition(body, hist).history_tokens, atol=1e-4)
     tb, ob = TorchBackend(model, torch.device("cpu")), OnnxBackend(model, tmp_path / "onnx")
-    b, h, has = body.numpy(), other_wrists.numpy(), np.array([True])
-    tc, oc = tb.batch([(tb.encode(b, h, has), 0)], nulls=1), ob.batch([(ob.encode(b, h, has), 0)], nulls=1)
+    b, has = body.numpy(), np.array([True])
+    tc = tb.batch([(tb.encode(b, hist.numpy().reshape(1, 10, 32, 6), has), 0)], nulls=1)
+    oc = ob.batch([(ob.encode(b, other_wrists.numpy(), has), 0)], nulls=1)
     x, t = torch.randn(2, 45, 192), torch.tensor([40, 40])
     np.testing.assert_allclose(ob.denoise(x, t, oc).numpy(), tb.denoise(x, t, tc).numpy(), atol=1e-4)
