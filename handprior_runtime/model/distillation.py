@@ -63,7 +63,6 @@ from handprior_runtime.model.train_state import check_run_dir, load_train_state,
 from handprior_runtime.model.training import (
     HistoryPredictor,
     derived_seed,
-    own_history,
     plot_loss_curve,
     rollout_history,
     truncate_log,
@@ -451,10 +450,8 @@ def train_student(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | 
             w = (c.guidance_lo + (c.guidance_hi - c.guidance_lo) * torch.rand(B, generator=gen)).to(dev)
             noise = torch.randn(b["hands"].shape, generator=gen).to(dev)
             if c.own_history > 0:  # drawn after the others, so runs without it keep their trajectory
-                b["history"] = (own_history(own, train_ds, idx, b["history"], c.own_history, gen, dev)
-                                if c.history_windows == 1 else
-                                rollout_history(own, train_ds, idx, b["history"], c.own_history, c.history_windows,
-                                                gen, dev))
+                b["history"] = rollout_history(own, train_ds, idx, b["history"], c.own_history, c.history_windows,
+                                               gen, dev)
             with torch.no_grad():
                 cond = teacher.model.encode_condition(hold_future(b["body"], known), b["history"],
                                                       keep_history=keep_hist)

@@ -368,7 +368,11 @@ def rollout_history(predict: HistoryPredictor, ds: HandWindowDataset, idx: np.nd
     left (its frames [c - P, c)), as a session commits them. A stream's own
     fingers drift over many windows, not one (README, "How the streamed fingers
     hold one pose"), which one window of rollout does not show the model. Windows
-    with no room for one window before them keep the captured history."""
+    with no room for one window before them keep the captured history. With
+    ``windows`` 1 it is :func:`own_history` (the same draws, so one-window runs
+    keep their trajectory)."""
+    if windows == 1:
+        return own_history(predict, ds, idx, history, fraction, g, device)
     B, P, L = len(idx), ds.P, ds.L
     pick = torch.rand(B, generator=g) < fraction
     commit = torch.randint(P, L + 1, (B,), generator=g)
@@ -788,10 +792,8 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
             if c.history_noise > 0:  # drawn after the others, so runs without it keep their trajectory
                 b["history"] = b["history"] + c.history_noise * torch.randn(b["history"].shape, generator=g).to(dev)
             if c.own_history > 0:  # drawn after the others too
-                b["history"] = (own_history(one_pass(model), train_ds, idx, b["history"], c.own_history, g, dev)
-                                if c.history_windows == 1 else
-                                rollout_history(one_pass(model), train_ds, idx, b["history"], c.own_history,
-                                                c.history_windows, g, dev))
+                b["history"] = rollout_history(one_pass(model), train_ds, idx, b["history"], c.own_history,
+                                               c.history_windows, g, dev)
             body = hold_future(b["body"], known)
             x_t = schedule.q_sample(b["hands"], t, noise)
             with autocast():

@@ -303,7 +303,7 @@ def test_own_history_is_the_models_prediction_for_the_earlier_window(data_dir):
 
 def test_rollout_history_is_a_stream_of_the_models_own_windows(data_dir):
     from handprior_runtime.model.network import HandPrior
-    from handprior_runtime.model.training import one_pass, rollout_history, window_batch
+    from handprior_runtime.model.training import one_pass, own_history, rollout_history, window_batch
 
     torch.manual_seed(0)
     model = HandPrior(CONFIGS["tiny"]).eval()
@@ -338,6 +338,9 @@ def test_rollout_history_is_a_stream_of_the_models_own_windows(data_dir):
     assert depths[0] == 0 and max(depths) > 1  # streams of several windows were checked
     none = rollout_history(predict, ds, idx, b["history"], 0.0, windows, torch.Generator().manual_seed(2), "cpu")
     assert torch.equal(none, b["history"])  # a fraction of 0 keeps every captured history
+    # One window is own_history's, draw for draw.
+    one = rollout_history(predict, ds, idx, b["history"], 1.0, 1, torch.Generator().manual_seed(2), "cpu")
+    assert torch.equal(one, own_history(predict, ds, idx, b["history"], 1.0, torch.Generator().manual_seed(2), "cpu"))
 
 
 def test_own_history_changes_the_run_and_keeps_it_reproducible(data_dir, tmp_path):
