@@ -49,7 +49,7 @@ def _data_build(args: argparse.Namespace) -> int:
 
     manifest = build_dataset(
         args.bvh, args.out, rig=args.rig, mirror=args.mirror, synthetic_hands=args.synthetic_hands,
-        skip_bad=args.skip_bad, seed=args.seed, progress=_progress(),
+        skip_bad=args.skip_bad, seed=args.seed, progress=_progress(), fist_curl=args.fist_curl,
     )
     s = manifest["split"]
     print(
@@ -269,6 +269,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=True, help="add left-right mirrored copies")
     b.add_argument("--synthetic-hands", action="store_true", help="generate procedural hands (for rigs without fingers)")
     b.add_argument("--skip-bad", action="store_true", help="skip unreadable files and report them instead of stopping")
+    from handprior_runtime.data.anatomy import CAPTURED_FIST_CURL, FIST_CURL
+
+    b.add_argument("--fist-curl", type=float, default=FIST_CURL, metavar="C",
+                   help="the tightest curl the synthetic hands' poses hold, in (0.3, 1]: 1 the joints' limits "
+                        f"(default, the bundled model's data), {CAPTURED_FIST_CURL} where captured fists are")
     b.add_argument("--seed", type=int, default=0)
     b.set_defaults(func=_data_build)
 

@@ -251,6 +251,16 @@ def clamp_angles(angles: np.ndarray, margin_deg: float = 0.0) -> np.ndarray:
 # --- the pose parameterisation ----------------------------------------------
 
 CURL_MIN = -0.17  # negative curl hyperextends the MCP only (-15 degrees)
+# Curl 1 bends each finger to its anatomical limit (MCP 88, PIP 105 degrees); no
+# captured hand gets there. The closed hands of the real-fingers clips (Baseball's
+# held left fist; Gangnam's closed hands) bend MCP 58-74, PIP 78-84, DIP 53-66
+# degrees, 61-65 mean joint angle: the curl of those joints, averaged, is 0.78.
+# ``handprior data build --fist-curl 0.78`` has the synthetic generator's poses
+# curl no further than that; by default (FIST_CURL), and in the bundled model's
+# data, they reach curl 1 (README, "How tight a synthetic fist is").
+CAPTURED_FIST_CURL = 0.78
+FIST_CURL = 1.0
+RELAXED_CURL = 0.3  # about the library's relaxed pose (mean curl 0.35)
 _MCP_FULL, _PIP_FULL, DIP_PIP_RATIO = 88.0, 105.0, 2.0 / 3.0
 # Captured relaxed fingers bend the PIP 1.1-1.5 times the MCP (real-fingers
 # clips, arms hanging, wrists slow: MCP 24-40, PIP 27-61 degrees), more than a

@@ -42,6 +42,7 @@ from handprior_runtime.core.constants import WINDOW_FRAMES  # frames generated p
 from handprior_runtime.core.constants import HISTORY_FRAMES  # hand history given to each window
 from handprior_runtime.core.retarget import RetargetError, RigMap, get_rig, load_motion
 from handprior_runtime.core.skeleton import FINGER_JOINTS, TEMPLATE
+from handprior_runtime.data.anatomy import FIST_CURL, RELAXED_CURL
 from handprior_runtime.data.labels import clip_labels
 
 SPAN = HISTORY_FRAMES + WINDOW_FRAMES  # 55 consecutive frames per training example
@@ -134,7 +135,8 @@ def wrists_captured(motion: Motion) -> bool:
     return False
 
 
-def prepare_clip(path: Path, rig: RigMap | str | None, synthetic: bool, seed: int) -> tuple[Motion, dict, list[dict]]:
+def prepare_clip(path: Path, rig: RigMap | str | None, synthetic: bool, seed: int,
+                 fist_curl: float = FIST_CURL) -> tuple[Motion, dict, list[dict]]:
     """One clip on the template at 30 FPS with hands: (motion, {"wrists": source,
     "fingers": source}, generator segments). Captured parts are kept as read."""
     motion, rt, _ = load_motion(path, rig)
@@ -150,7 +152,8 @@ def prepare_clip(path: Path, rig: RigMap | str | None, synthetic: bool, seed: in
 
     content, style = clip_labels(path)
     wrists = CAPTURED if wrists_captured(motion) else SYNTHETIC
-    motion, segments = synthesize_hands(motion, content=content, style=style, seed=seed, wrists=wrists)
+    motion, segments = synthesize_hands(motion, content=content, style=style, seed=seed, wrists=wrists,
+                                        fist_curl=fist_curl)
     return motion, {"wrists": wrists, "fingers": SYNTHETIC}, [asdict(s) for s in segments]
 
 
@@ -175,9 +178,12 @@ def build_dataset(
     skip_bad: bool = False,
     seed: int = 0,
     progress: bool = True,
+    fist_curl: float = FIST_CURL,
 ) -> dict:
     """Build the arrays described in the module docstring; returns the manifest."""
     t0 = time.time()
+    if not RELAXED_CURL < fist_curl <= 1.0:
+        raise DataBuildError(f"fist curl must be in ({RELAXED_CURL}, 1], got {fist_curl}")
     files = find_bvh_files(bvh_dirs)
     if not files:
         raise DataBuildError(f"no .bvh files under {', '.join(map(str, bvh_dirs))}")
@@ -189,7 +195,8 @@ def build_dataset(
     cursor = 0
     for i, path in enumerate(tqdm(files, desc="data build", unit="clip", disable=not progress)):
         try:
-            motion, parts, segments = prepare_clip(path, rig_map, synthetic_hands, seed=seed * 100003 + i)
+            motion, parts, segments = prepare_clip(path, rig_map, synthetic_hands, seed=seed * 100003 + i,
+                                                    fist_curl=fist_curl)
         except (BvhError, RetargetError) as exc:
             if not skip_bad:
                 problem = str(exc) if str(path) in str(exc) else f"{path}: {exc}"  # a rig error names no file
@@ -261,6 +268,8 @@ def build_dataset(
         "hands": sorted(finger_counts),  # where the fingers come from
         "parts": {"body": CAPTURED, "wrists": wrist_counts, "fingers": finger_counts},  # clips (mirrors included) per source
         "hands_note": hands_note(wrist_counts, finger_counts),
+        # The synthetic generator's settings (data/synthetic_hands.py), where it ran.
+        **({"generator": {"fist_curl": fist_curl}} if SYNTHETIC in finger_counts else {}),
         "licences": _licence_notes(files),
         "skipped": bad,
         "build_seconds": round(time.time() - t0, 1),

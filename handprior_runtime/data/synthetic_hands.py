@@ -12,8 +12,9 @@ generated ones (``wrists="synthetic"``, the spring model below).
 
 Calibrated on the two captured clips of ../shared/data/real-fingers (measured,
 never trained on, never copied; `python -m handprior_runtime.eval.hand_stats`
-prints the comparison): the relaxed pose, the PIP/MCP split and the thumb's IP
-(:mod:`handprior_runtime.data.anatomy`), the curl that follows the elbow's bend
+prints the comparison): the relaxed pose, the PIP/MCP split, the thumb's IP and
+how far a closed hand bends (:mod:`handprior_runtime.data.anatomy`,
+``CAPTURED_FIST_CURL``), the curl that follows the elbow's bend
 (``ELBOW_CURL_GAIN``) and how busy the fingers are (``FINGER_LAG_SCALE``).
 
 What is modelled, all from the body's own forward kinematics:
@@ -93,9 +94,17 @@ GRAVITY = np.array([0.0, -981.0, 0.0])  # cm/s^2, template world (Y up)
 # moving hand's total flexion (15 joints) follows its elbow's bend, correlation
 # 0.56-0.74 per hand, 2.9-6.2 (mean 5) degrees per degree of elbow, which is
 # about 0.4 curl over a 100-degree bend; it does not follow the arm's speed
-# (correlation -0.17..0.15). The gain is that slope divided by the (1 - curl)
-# headroom of a relaxed hand (0.7).
+# (correlation -0.17..0.15). The gain is that slope divided by a relaxed hand's
+# headroom (1 - 0.3 curl) below the tightest curl the poses may hold.
 ELBOW_CURL_GAIN = 0.55  # curl added at a fully bent elbow, times the pose's give
+
+
+def elbow_curl_gain(fist_curl: float = ha.FIST_CURL) -> float:
+    """ELBOW_CURL_GAIN for poses that curl at most ``fist_curl``: the same added
+    curl per degree of elbow for a relaxed hand, whose headroom is smaller."""
+    if fist_curl == 1.0:
+        return ELBOW_CURL_GAIN
+    return ELBOW_CURL_GAIN * (1.0 - ha.RELAXED_CURL) / (fist_curl - ha.RELAXED_CURL)
 ELBOW_STRAIGHT_DEG = 25.0  # a hanging arm's elbow (captured: 20-30 degrees): no added curl below this
 # The inertial finger lag, scaled so the fingers are as busy as captured ones
 # on the same bodies (mean flexion speed 21 deg/s fingers, 9.5 thumb; finger
@@ -806,7 +815,7 @@ def _plan(body: _Body, content: str, style: _Style, rng: np.random.Generator) ->
 
 
 def _side_hands(body: _Body, side: str, plan: _SidePlan, style: _Style, rng: np.random.Generator,
-                captured_wrist: np.ndarray | None = None):
+                captured_wrist: np.ndarray | None = None, fist_curl: float = ha.FIST_CURL):
     """Per-frame local rotations (T, 16, 3, 3) and curls (T, 5) of one hand.
     ``captured_wrist`` (T, 3, 3): the clip's own wrist rotations, kept as they
     are and driving the fingers; None: the wrist is generated too."""
@@ -831,9 +840,13 @@ def _side_hands(body: _Body, side: str, plan: _SidePlan, style: _Style, rng: np.
     # Tension: the fingers curl as the elbow bends (as far as the pose gives);
     # a punch clenches with its speed.
     bend = np.clip((a.elbow_bend - ELBOW_STRAIGHT_DEG) / 100.0, 0.0, 1.0) * style.tension_gain
-    curl_t = curl_t + ELBOW_CURL_GAIN * bend[:, None] * give * (1.0 - np.clip(curl_t, 0.0, 1.0))
+    curl_t = curl_t + elbow_curl_gain(fist_curl) * bend[:, None] * give * (fist_curl - np.clip(curl_t, 0.0, fist_curl))
     punch = 0.15 * env[:, _G["punch"]] * _smoothstep(a.speed / 300.0)
-    curl_t = curl_t + punch[:, None] * give * (1.0 - np.clip(curl_t, 0.0, 1.0))
+    curl_t = curl_t + punch[:, None] * give * (fist_curl - np.clip(curl_t, 0.0, fist_curl))
+    if fist_curl < 1.0:
+        # A pose holds no tighter than that (the library's fists, curl 1, land
+        # there); the lag below rides on top, up to the joints' limits.
+        curl_t = _soft_clip(curl_t, ha.CURL_MIN, fist_curl, 0.08)
     # Slow idle variation.
     sig_n = 0.8 * fps
     curl_t = curl_t + (0.03 * _smooth_noise(rng, (T, 1), sig_n) + 0.02 * _smooth_noise(rng, (T, 5), sig_n)) * give * amp[:, None]
@@ -923,7 +936,7 @@ def _side_hands(body: _Body, side: str, plan: _SidePlan, style: _Style, rng: np.
 
 
 def synthesize_hands(motion: Motion, *, content: str | None = None, style: str | None = None, seed: int = 0,
-                     wrists: str = "captured") -> tuple[Motion, list[HandSegment]]:
+                     wrists: str = "captured", fist_curl: float = ha.FIST_CURL) -> tuple[Motion, list[HandSegment]]:
     """Put SYNTHETIC fingers on a body clip (see the module docstring).
 
     motion: on ``skeleton.TEMPLATE`` (62 joints), any fps (normally 30), body
@@ -933,12 +946,17 @@ def synthesize_hands(motion: Motion, *, content: str | None = None, style: str |
     wrists: 'captured' keeps the clip's own wrist rotations (they drive the
     fingers); 'synthetic' generates them too (the spring model), for bodies
     whose wrists were not captured.
+    fist_curl: the tightest curl a pose holds, in (0.3, 1]: 1 (the default) lets
+    the library's fists reach the joints' limits, ``anatomy.CAPTURED_FIST_CURL``
+    holds them where captured fists are.
     Returns a copy with the finger local rotations (and, if generated, the
     wrists' relative to the elbow) set, and the segments it chose: per side
     they cover every frame without overlap (a 'both' segment counts for each hand).
     """
     if wrists not in ("captured", "synthetic"):
         raise ValueError(f"wrists must be 'captured' or 'synthetic', got {wrists!r}")
+    if not ha.RELAXED_CURL < fist_curl <= 1.0:
+        raise ValueError(f"fist_curl must be in ({ha.RELAXED_CURL}, 1], got {fist_curl}")
     if motion.skeleton.names != TEMPLATE.names:
         raise ValueError("synthesize_hands expects a clip on skeleton.TEMPLATE; retarget it first")
     T = motion.num_frames
@@ -958,7 +976,7 @@ def synthesize_hands(motion: Motion, *, content: str | None = None, style: str |
     curls = {}
     for side, rng in (("left", rng_l), ("right", rng_r)):
         kept = motion.rotations[:, TEMPLATE.index(f"{side}_wrist")] if wrists == "captured" else None
-        R16, curls[side] = _side_hands(body, side, plans[side], style_p, rng, kept)
+        R16, curls[side] = _side_hands(body, side, plans[side], style_p, rng, kept, fist_curl)
         out.rotations[:, TEMPLATE.indices(hand_rot_joints(side))] = R16
 
     segments: list[HandSegment] = []

@@ -95,6 +95,18 @@ def test_bad_files_stop_the_build_or_are_skipped_and_reported(bandai_dir, tmp_pa
     assert any("broken.bvh" in s["file"] for s in m["skipped"])
 
 
+def test_fist_curl_reaches_the_generator_and_the_manifest(bandai_dir, tmp_path, capsys):
+    assert main(["data", "build", "--bvh", str(bandai_dir), "--out", str(tmp_path / "f"), "--synthetic-hands",
+                 "--fist-curl", "0.2"]) == 2
+    assert "fist curl must be in (0.3, 1], got 0.2" in capsys.readouterr().err
+    out = {}
+    for c in (1.0, 0.78):
+        m = build_dataset([bandai_dir], tmp_path / f"c{c}", synthetic_hands=True, mirror=False, progress=False, fist_curl=c)
+        assert m["generator"] == {"fist_curl": c}
+        out[c] = np.load(tmp_path / f"c{c}" / "hands.npy")
+    assert out[1.0].shape == out[0.78].shape and not np.allclose(out[1.0], out[0.78])
+
+
 def test_a_rig_without_fingers_needs_synthetic_hands(bandai_dir, tmp_path, capsys):
     assert main(["data", "build", "--bvh", str(bandai_dir), "--out", str(tmp_path / "c")]) == 2
     assert "--synthetic-hands" in capsys.readouterr().err

@@ -278,6 +278,27 @@ def test_punch_makes_a_tight_fist():
     assert max(s.tightness for s in punch) > 0.55
 
 
+def test_fist_curl_holds_a_fist_where_captured_ones_are():
+    """Curl 1 is the joints' anatomical limit (MCP 88, PIP 105 degrees), where the
+    default generator's fists go; the captured closed hands of
+    ../shared/data/real-fingers bend the long fingers' MCP 58-74 and PIP 78-84
+    (anatomy.CAPTURED_FIST_CURL). With that ceiling a held fist is that tight,
+    and still a fist; the same body and seed plan the same segments."""
+    body = _punching_right()
+    limit, segs = synthesize_hands(body, content="punch", seed=2)
+    captured, segs_c = synthesize_hands(body, content="punch", seed=2, fist_curl=ha.CAPTURED_FIST_CURL)
+    assert [(s.start, s.end, s.pose) for s in segs] == [(s.start, s.end, s.pose) for s in segs_c]
+    fists = [s for s in segs_c if s.pose == "fist" and s.side in ("right", "both")]
+    assert fists
+    for m, (mcp_lo, mcp_hi), (pip_lo, pip_hi) in ((captured, (60.0, 74.0), (75.0, 90.0)), (limit, (76.0, 89.0), (92.0, 106.0))):
+        a = _angles(m, "right")
+        for s in fists:
+            mcp, pip = a[s.start : s.end, [4, 7, 10, 13], 0].mean(), a[s.start : s.end, [5, 8, 11, 14], 0].mean()
+            assert mcp_lo < mcp < mcp_hi and pip_lo < pip < pip_hi, (s, mcp, pip)
+    with pytest.raises(ValueError, match="fist_curl"):
+        synthesize_hands(body, seed=2, fist_curl=0.1)
+
+
 def test_fingers_respond_to_wrist_acceleration():
     """A quick forearm flick (impulse) on a still body: the fingers and the
     wrist lag behind the acceleration, then settle."""
