@@ -122,6 +122,13 @@ def _licence_notes(files: list[Path]) -> list[str]:
     return [f"{p}: {first}" for p, first in seen.items()]
 
 
+def build_fist_curl(data_dir: str | Path) -> float:
+    """The fist curl a build's synthetic fingers were generated with (its
+    manifest's ``generator``); builds from before the setting used curl 1."""
+    manifest = json.loads((Path(data_dir) / "manifest.json").read_text())
+    return float(manifest.get("generator", {}).get("fist_curl", FIST_CURL))
+
+
 def wrists_captured(motion: Motion) -> bool:
     """Do the clip's wrists turn at all (on the template)? A wrist held at one
     rotation for the whole clip was not animated, so it is no capture to keep."""

@@ -61,6 +61,7 @@ from handprior_runtime.core.bvh import BvhData, parse_bvh, read_bvh
 from handprior_runtime.core.constants import MODEL_FPS, L
 from handprior_runtime.core.kinematics import Motion
 from handprior_runtime.core.skeleton import HAND_JOINTS, TEMPLATE, hand_rot_joints, hand_subtree
+from handprior_runtime.data.anatomy import FIST_CURL
 from handprior_runtime.eval.metrics import forearm_twist
 
 MOVING_STD_DEG = 10.0  # a hand whose captured total flexion varies less is held still (as bvhcheck)
@@ -382,10 +383,14 @@ def evaluate_captured(engine, directory: str | Path, out_dir: str | Path, *, opt
     (out / "captured").mkdir(parents=True, exist_ok=True)
     clips, skipped = find_captured_clips(directory, rig, rig_map)
     mean_hands, mean_source, train_twist = None, None, None
+    fist_curl = FIST_CURL  # the generator's default where no training data is found
     data_dir = data_dir or _recorded_data_dir(engine)
     if data_dir is not None and (Path(data_dir) / "hands.npy").is_file():
         train = training_hand_rotations(data_dir)
         mean_hands, mean_source, train_twist = _mean_rotation(train), str(data_dir), twist_statistics(train)
+        from handprior_runtime.data.build import build_fist_curl
+
+        fist_curl = build_fist_curl(data_dir)
     log(f"captured: {len(clips)} clips ({sum(c.seconds for c in clips):.1f} s); {len(skipped)} skipped; "
         f"mean pose from {mean_source or 'nowhere (no training data found)'}")
 
@@ -403,7 +408,7 @@ def evaluate_captured(engine, directory: str | Path, out_dir: str | Path, *, opt
         if mean_hands is not None:
             row["training data mean pose"] = compare_hands(clip, mean_pose_baseline(clip, mean_hands))
         motions = {"captured": on_template(clip, clip.motion.rotations), "generated": on_template(clip, gen),
-                   "synthetic": synthetic_on(clip)}
+                   "synthetic": synthetic_on(clip, fist_curl)}
         if plots:
             row["picture"] = str(draw_clip(clip, gen, out / "captured" / f"{clip.name}.png"))
             row["flexion_plot"] = str(draw_flexion(clip.name, MODEL_FPS, {k: hand_flexion(m) for k, m in motions.items()},
@@ -420,7 +425,7 @@ def evaluate_captured(engine, directory: str | Path, out_dir: str | Path, *, opt
         "options": {k: getattr(options, k) for k in ("commit", "steps", "sampler", "guidance", "seed")},
         # The student that ran where the sampler picked it (None: the prior alone).
         "student": None if getattr(engine, "student", None) is None else engine.student.source,
-        "mean_pose_from": mean_source, "training_twist": train_twist, "per_clip": per_clip, "overall": _overall(per_clip),
+        "mean_pose_from": mean_source, "synthetic_fist_curl": fist_curl, "training_twist": train_twist, "per_clip": per_clip, "overall": _overall(per_clip),
         "hand_stats": {k: hand_stats.pooled(v) for k, v in stats.items()},
         "seconds_taken": round(time.perf_counter() - t0, 1),
     }
@@ -468,11 +473,12 @@ def on_template(clip: CapturedClip, rotations: np.ndarray) -> Motion:
     return resample(to_template(m, clip.retargeter))
 
 
-def synthetic_on(clip: CapturedClip) -> Motion:
-    """The training data's generator on the clip's captured body and wrists."""
+def synthetic_on(clip: CapturedClip, fist_curl: float = FIST_CURL) -> Motion:
+    """The training data's generator (with its build's ``fist_curl``) on the
+    clip's captured body and wrists."""
     from handprior_runtime.data.synthetic_hands import synthesize_hands
 
-    return synthesize_hands(on_template(clip, clip.motion.rotations), seed=0)[0]
+    return synthesize_hands(on_template(clip, clip.motion.rotations), seed=0, fist_curl=fist_curl)[0]
 
 
 def _overall(rows: list[dict]) -> dict:
@@ -540,7 +546,8 @@ def captured_markdown(doc: dict) -> str:
         "",
         "## How the hands move (on the template, 30 FPS)",
         "",
-        "Synthetic: the training data's procedural fingers, generated on the same captured bodies and wrists.",
+        "Synthetic: the training data's procedural fingers, generated on the same captured bodies and wrists"
+        f" (fist curl {doc.get('synthetic_fist_curl', FIST_CURL):g}, as in the build).",
         "",
         stats_table([(k, v) for k, v in doc["hand_stats"].items()]),
         "",

@@ -194,7 +194,7 @@ def captured_stats(paths: list[Path], rig: str | None = None) -> list[dict]:
     return out
 
 
-def synthetic_stats(paths: list[Path], seed: int = 0) -> list[dict]:
+def synthetic_stats(paths: list[Path], seed: int = 0, fist_curl: float = ha.FIST_CURL) -> list[dict]:
     """Statistics of the synthetic generator's fingers on body clips (as the data build makes them)."""
     from handprior_runtime.core.retarget import load_motion
     from handprior_runtime.data.build import CAPTURED, SYNTHETIC, wrists_captured
@@ -206,7 +206,8 @@ def synthetic_stats(paths: list[Path], seed: int = 0) -> list[dict]:
         motion, _, _ = load_motion(p)
         content, style = clip_labels(p)
         wrists = CAPTURED if wrists_captured(motion) else SYNTHETIC
-        motion, _ = synthesize_hands(motion, content=content, style=style, seed=seed * 100003 + i, wrists=wrists)
+        motion, _ = synthesize_hands(motion, content=content, style=style, seed=seed * 100003 + i, wrists=wrists,
+                                      fist_curl=fist_curl)
         out.append(hand_statistics(motion))
     return out
 
@@ -224,13 +225,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--captured", required=True, help="folder (or file) of BVH clips with captured fingers")
     ap.add_argument("--synthetic", help="folder of body-only BVH clips to put synthetic fingers on")
     ap.add_argument("--every", type=int, default=1, help="use every n-th synthetic clip")
+    ap.add_argument("--fist-curl", type=float, default=ha.FIST_CURL,
+                    help="the synthetic fingers' tightest curl, as `handprior data build --fist-curl`")
     ap.add_argument("--generated", help="folder of completed clips (handprior complete outputs)")
     args = ap.parse_args(argv)
+    if not ha.RELAXED_CURL < args.fist_curl <= 1.0:  # before minutes of clips are read
+        print(f"hand_stats: error: --fist-curl must be in ({ha.RELAXED_CURL}, 1], got {args.fist_curl}", file=sys.stderr)
+        return 2
     try:
         cols = [("captured", pooled(captured_stats(_bvh_files(args.captured))))]
         if args.synthetic:
             files = sorted(Path(args.synthetic).rglob("*.bvh"))[:: max(1, args.every)]
-            cols.append(("synthetic", pooled(synthetic_stats(files))))
+            cols.append(("synthetic", pooled(synthetic_stats(files, fist_curl=args.fist_curl))))
         if args.generated:
             cols.append(("generated", pooled(captured_stats(_bvh_files(args.generated)))))
     except (ValueError, OSError) as exc:

@@ -10,7 +10,7 @@ import pytest
 
 from handprior_runtime.core.bvh import format_bvh
 from handprior_runtime.cli import main
-from handprior_runtime.data.build import SPAN, build_dataset
+from handprior_runtime.data.build import SPAN, build_dataset, build_fist_curl
 from handprior_runtime.model.licence import model_metadata
 from handprior_runtime.core.features import hand_state
 from handprior_runtime.core.kinematics import Motion
@@ -106,6 +106,7 @@ def test_fist_curl_reaches_the_generator_and_the_manifest(bandai_dir, tmp_path, 
         assert m["generator"] == {"fist_curl": c}
         # A model trained on the build says so in its metadata.
         assert model_metadata(tmp_path / f"c{c}")["dataset"]["generator"] == {"fist_curl": c}
+        assert build_fist_curl(tmp_path / f"c{c}") == c
         out[c] = np.load(tmp_path / f"c{c}" / "hands.npy")
     assert out[1.0].shape == out[0.78].shape and not np.allclose(out[1.0], out[0.78])
 

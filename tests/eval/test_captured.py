@@ -94,10 +94,14 @@ def test_the_forearm_twist_reads_the_same_on_any_rig(shared_data, captured_dir):
 
 def test_evaluation_report_per_clip_and_overall(captured_dir, engine, tmp_path):
     data = make_synthetic_dataset(tmp_path / "data", num_frames=200)
+    # A build made with `--fist-curl 0.78`: the report's synthetic hands are that generator's.
+    manifest = json.loads((data / "manifest.json").read_text())
+    (data / "manifest.json").write_text(json.dumps({**manifest, "generator": {"fist_curl": 0.78}}))
     out = tmp_path / "eval"
     doc = evaluate_captured(engine, captured_dir, out, options=SessionOptions(steps=2, commit=45, seed=0),
                             data_dir=data, log=lambda _: None)
     assert doc["clips"] == 2 and len(doc["skipped"]) == 1
+    assert doc["synthetic_fist_curl"] == 0.78
     assert doc["seconds"] == pytest.approx(10.0, abs=0.05)  # two clips of 5 s each
     rows = {r["clip"]: r for r in doc["per_clip"]}
     for r in rows.values():
@@ -110,7 +114,7 @@ def test_evaluation_report_per_clip_and_overall(captured_dir, engine, tmp_path):
     assert not grip["left"]["moving"] and "corr" not in grip["left"] and grip["right"]["moving"]
     assert doc["overall"]["held_hands"] >= 1 and doc["overall"]["moving_hands"] >= 1
     md = (out / "captured.md").read_text()
-    assert "2 clips, 10.0 s" in md and "held (gen std" in md and "![waving](captured/waving.png)" in md
+    assert "2 clips, 10.0 s" in md and "held (gen std" in md and "(fist curl 0.78, as in the build)" in md and "![waving](captured/waving.png)" in md
     assert "![waving](captured/waving_flexion.png)" in md
     assert "## Where the wrist error lies" in md and doc["training_twist"]["left"]["std_deg"] > 0
     assert all(set(r["forearm_twist"]) == {"left", "right"} for r in rows.values())

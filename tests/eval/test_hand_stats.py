@@ -91,3 +91,19 @@ def test_fingers_that_close_as_the_elbow_bends_read_as_coupled_to_it():
     assert left["elbow_coupling"] > 0.99 and right["elbow_coupling"] < -0.99
     assert left["elbow_gain"] == pytest.approx(np.polyfit(bend, total, 1)[0], rel=1e-3)
     assert left["elbow_gain"] > 0 > right["elbow_gain"]
+
+
+def test_the_synthetic_column_takes_the_builds_fist_curl(real_bvh, capsys):
+    """`--fist-curl` as in `handprior data build`: an angry bow's clenched
+    hands bend less at 0.78 than at the joints' limits; a curl off the range
+    is one line."""
+    from handprior_runtime.eval.hand_stats import main, synthetic_stats
+
+    angry = real_bvh.with_name("dataset-1_bow_angry_001.bvh")
+    tight, captured_like = (pooled(synthetic_stats([angry], fist_curl=c))["joint_angle_deg"] for c in (1.0, 0.78))
+    assert captured_like < tight
+    assert main(["--captured", str(angry), "--fist-curl", "0.78"]) == 2  # a body rig has no captured fingers
+    assert main(["--captured", str(angry), "--synthetic", str(angry.parent), "--fist-curl", "0.2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "the rig has no finger joints" in err[0]
+    assert err[1:] == ["hand_stats: error: --fist-curl must be in (0.3, 1], got 0.2"]
