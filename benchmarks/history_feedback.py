@@ -42,6 +42,7 @@ from handprior_runtime.core.constants import MODEL_FPS  # noqa: E402
 from handprior_runtime.core.features import body_features, hand_state  # noqa: E402
 from handprior_runtime.core.kinematics import Motion  # noqa: E402
 from handprior_runtime.core.skeleton import BODY_JOINTS, HAND_JOINTS, HAND_WRISTS, TEMPLATE, hand_rot_joints  # noqa: E402
+from handprior_runtime.data.build import build_fist_curl  # noqa: E402
 from handprior_runtime.eval.captured import find_captured_clips, on_template, synthetic_on, total_flexion  # noqa: E402
 from handprior_runtime.eval.clips import EvalClip, motion_from_features  # noqa: E402
 from handprior_runtime.eval.generate import generate_with_history, make_engine  # noqa: E402
@@ -121,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     motions = [on_template(c, c.motion.rotations) for c in found]
     clips = [eval_clip(c.name, m) for c, m in zip(found, motions)]
     truth = [c.hands for c in clips]
-    synthetic = [hand_state(synthetic_on(c)) for c in found]
+    synthetic = [hand_state(synthetic_on(c, build_fist_curl(data))) for c in found]
     mean_body = mean_body_state(data)
     held = [eval_clip(c.name, static_body(m, mean_body)) for c, m in zip(found, motions)]
     runs: dict[str, list[np.ndarray]] = {}

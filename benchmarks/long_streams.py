@@ -135,9 +135,11 @@ def pose_changes(model, data: str, windows: int, seed: int = 0) -> dict:
 
 
 def run(args: argparse.Namespace) -> dict:
+    from handprior_runtime.data.build import build_fist_curl
     from handprior_runtime.data.synthetic_hands import synthesize_hands
 
     t0 = time.perf_counter()
+    fist_curl = build_fist_curl(args.data)  # the data's own generator
     clips = long_clips(args.data, args.clips, args.frames)
     test = select_clips(clips, None, args.frames)
     seeds = list(range(args.seeds))
@@ -146,7 +148,8 @@ def run(args: argparse.Namespace) -> dict:
     preds, wall = generate(make_engine(loaded, settings), test, seeds, settings.session_options())
     generated = [flexion_of_state(preds[s][i]) for s in seeds for i in range(len(test))]
     # The generator's draws, one per sample: seeds no build used (a build draws one per clip).
-    drawn = {s: [flexion_of_motion(synthesize_hands(e.motion, content=c.content, style=c.style, seed=1000 + s)[0].rotations)
+    drawn = {s: [flexion_of_motion(synthesize_hands(e.motion, content=c.content, style=c.style, seed=1000 + s,
+                                                       fist_curl=fist_curl)[0].rotations)
                  for c, e in zip(clips, test)] for s in (*seeds, len(seeds))}
     generator = [f for s in seeds for f in drawn[s]]
     other_draw = [f for s in seeds for f in drawn[s + 1]]
