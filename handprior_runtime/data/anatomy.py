@@ -261,6 +261,16 @@ CURL_MIN = -0.17  # negative curl hyperextends the MCP only (-15 degrees)
 CAPTURED_FIST_CURL = 0.78
 FIST_CURL = 1.0
 RELAXED_CURL = 0.3  # about the library's relaxed pose (mean curl 0.35)
+
+
+def check_fist_curl(fist_curl: float) -> float:
+    """``fist_curl`` if a pose may be held that tight: above a relaxed hand, at
+    most the joints' limits; else a ValueError that says so."""
+    if not RELAXED_CURL < fist_curl <= FIST_CURL:
+        raise ValueError(f"fist curl must be in ({RELAXED_CURL}, {FIST_CURL:g}], got {fist_curl}")
+    return fist_curl
+
+
 _MCP_FULL, _PIP_FULL, DIP_PIP_RATIO = 88.0, 105.0, 2.0 / 3.0
 # Captured relaxed fingers bend the PIP 1.1-1.5 times the MCP (real-fingers
 # clips, arms hanging, wrists slow: MCP 24-40, PIP 27-61 degrees), more than a

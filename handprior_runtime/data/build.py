@@ -42,7 +42,7 @@ from handprior_runtime.core.constants import WINDOW_FRAMES  # frames generated p
 from handprior_runtime.core.constants import HISTORY_FRAMES  # hand history given to each window
 from handprior_runtime.core.retarget import RetargetError, RigMap, get_rig, load_motion
 from handprior_runtime.core.skeleton import FINGER_JOINTS, TEMPLATE
-from handprior_runtime.data.anatomy import FIST_CURL, RELAXED_CURL
+from handprior_runtime.data.anatomy import FIST_CURL, check_fist_curl
 from handprior_runtime.data.labels import clip_labels
 
 SPAN = HISTORY_FRAMES + WINDOW_FRAMES  # 55 consecutive frames per training example
@@ -125,7 +125,8 @@ def _licence_notes(files: list[Path]) -> list[str]:
 def build_fist_curl(data_dir: str | Path) -> float:
     """The fist curl a build's synthetic fingers were generated with (its
     manifest's ``generator``); builds from before the setting used curl 1."""
-    manifest = json.loads((Path(data_dir) / "manifest.json").read_text())
+    path = Path(data_dir) / "manifest.json"
+    manifest = json.loads(path.read_text()) if path.is_file() else {}
     return float(manifest.get("generator", {}).get("fist_curl", FIST_CURL))
 
 
@@ -189,8 +190,10 @@ def build_dataset(
 ) -> dict:
     """Build the arrays described in the module docstring; returns the manifest."""
     t0 = time.time()
-    if not RELAXED_CURL < fist_curl <= 1.0:
-        raise DataBuildError(f"fist curl must be in ({RELAXED_CURL}, 1], got {fist_curl}")
+    try:
+        check_fist_curl(fist_curl)
+    except ValueError as exc:
+        raise DataBuildError(str(exc)) from None
     files = find_bvh_files(bvh_dirs)
     if not files:
         raise DataBuildError(f"no .bvh files under {', '.join(map(str, bvh_dirs))}")

@@ -955,8 +955,7 @@ def synthesize_hands(motion: Motion, *, content: str | None = None, style: str |
     """
     if wrists not in ("captured", "synthetic"):
         raise ValueError(f"wrists must be 'captured' or 'synthetic', got {wrists!r}")
-    if not ha.RELAXED_CURL < fist_curl <= 1.0:
-        raise ValueError(f"fist_curl must be in ({ha.RELAXED_CURL}, 1], got {fist_curl}")
+    ha.check_fist_curl(fist_curl)
     if motion.skeleton.names != TEMPLATE.names:
         raise ValueError("synthesize_hands expects a clip on skeleton.TEMPLATE; retarget it first")
     T = motion.num_frames

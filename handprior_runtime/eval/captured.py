@@ -425,7 +425,8 @@ def evaluate_captured(engine, directory: str | Path, out_dir: str | Path, *, opt
         "options": {k: getattr(options, k) for k in ("commit", "steps", "sampler", "guidance", "seed")},
         # The student that ran where the sampler picked it (None: the prior alone).
         "student": None if getattr(engine, "student", None) is None else engine.student.source,
-        "mean_pose_from": mean_source, "synthetic_fist_curl": fist_curl, "training_twist": train_twist, "per_clip": per_clip, "overall": _overall(per_clip),
+        "mean_pose_from": mean_source, "synthetic_fist_curl": fist_curl, "training_twist": train_twist,
+        "per_clip": per_clip, "overall": _overall(per_clip),
         "hand_stats": {k: hand_stats.pooled(v) for k, v in stats.items()},
         "seconds_taken": round(time.perf_counter() - t0, 1),
     }

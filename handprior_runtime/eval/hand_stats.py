@@ -229,10 +229,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="the synthetic fingers' tightest curl, as `handprior data build --fist-curl`")
     ap.add_argument("--generated", help="folder of completed clips (handprior complete outputs)")
     args = ap.parse_args(argv)
-    if not ha.RELAXED_CURL < args.fist_curl <= 1.0:  # before minutes of clips are read
-        print(f"hand_stats: error: --fist-curl must be in ({ha.RELAXED_CURL}, 1], got {args.fist_curl}", file=sys.stderr)
-        return 2
     try:
+        ha.check_fist_curl(args.fist_curl)  # before minutes of clips are read
         cols = [("captured", pooled(captured_stats(_bvh_files(args.captured))))]
         if args.synthetic:
             files = sorted(Path(args.synthetic).rglob("*.bvh"))[:: max(1, args.every)]

@@ -295,7 +295,7 @@ def test_fist_curl_holds_a_fist_where_captured_ones_are():
         for s in fists:
             mcp, pip = a[s.start : s.end, [4, 7, 10, 13], 0].mean(), a[s.start : s.end, [5, 8, 11, 14], 0].mean()
             assert mcp_lo < mcp < mcp_hi and pip_lo < pip < pip_hi, (s, mcp, pip)
-    with pytest.raises(ValueError, match="fist_curl"):
+    with pytest.raises(ValueError, match=r"fist curl must be in \(0.3, 1\]"):
         synthesize_hands(body, seed=2, fist_curl=0.1)
 
 

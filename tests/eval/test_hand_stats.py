@@ -106,4 +106,4 @@ def test_the_synthetic_column_takes_the_builds_fist_curl(real_bvh, capsys):
     assert main(["--captured", str(angry), "--synthetic", str(angry.parent), "--fist-curl", "0.2"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert "the rig has no finger joints" in err[0]
-    assert err[1:] == ["hand_stats: error: --fist-curl must be in (0.3, 1], got 0.2"]
+    assert err[1:] == ["hand_stats: error: fist curl must be in (0.3, 1], got 0.2"]
