@@ -1,7 +1,8 @@
 """Do the hands of a long stream keep changing, as the training data's do?
 
     python benchmarks/long_streams.py --data DATA [--model DIR] [--sampler auto] [--clips 12]
-                                      [--frames 1200] [--seeds 2] [--commit 15] [--json FILE] [--plot FILE.png]
+                                      [--frames 1200] [--seeds 2] [--commit 15] [--history-weight 1]
+                                      [--json FILE] [--plot FILE.png]
 
 The test clips of a data build are a few seconds long, so an evaluation on them
 cannot show what a stream of minutes does. Here each of ``--clips`` held-out
@@ -143,7 +144,8 @@ def run(args: argparse.Namespace) -> dict:
     clips = long_clips(args.data, args.clips, args.frames)
     test = select_clips(clips, None, args.frames)
     seeds = list(range(args.seeds))
-    settings = EvalSettings(threads=args.threads, sampler=args.sampler, commit=args.commit)
+    settings = EvalSettings(threads=args.threads, sampler=args.sampler, commit=args.commit,
+                            history_weight=args.history_weight)
     loaded = load_checkpoint(args.model)
     preds, wall = generate(make_engine(loaded, settings), test, seeds, settings.session_options())
     generated = [flexion_of_state(preds[s][i]) for s in seeds for i in range(len(test))]
@@ -156,7 +158,7 @@ def run(args: argparse.Namespace) -> dict:
     fps = 30.0
     return {
         "clips": [c.name for c in clips], "frames": args.frames, "seeds": args.seeds, "commit": args.commit,
-        "model": str(args.model), "sampler": args.sampler,
+        "model": str(args.model), "sampler": args.sampler, "history_weight": args.history_weight,
         "generated": statistics(generated, fps) | {"corr_with_generator": correlation(generated, generator)},
         "generator": statistics(generator, fps) | {"corr_with_generator": correlation(generator, other_draw)},
         "pose_changes": pose_changes(loaded.model.eval(), args.data, args.windows) if args.windows else None,
@@ -200,7 +202,8 @@ def plot(doc: dict, path: Path, panels: int = 6) -> None:
         ax.set_title(name, fontsize=8, loc="left")
     np.atleast_1d(axes)[0].legend(fontsize=7, loc="upper right")
     np.atleast_1d(axes)[-1].set_xlabel("s (the clip played forth and back)")
-    fig.suptitle(f"Total finger flexion of a hand over a long stream ({doc['sampler']}, commit {doc['commit']})", fontsize=9)
+    fig.suptitle(f"Total finger flexion of a hand over a long stream ({doc['sampler']}, commit {doc['commit']}, "
+                 f"history weight {doc.get('history_weight', 1.0):g})", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
@@ -215,6 +218,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=1200, help="frames per stream (30 FPS)")
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--commit", type=int, default=15)
+    ap.add_argument("--history-weight", type=float, default=1.0,
+                    help="the streams' SessionOptions.history_weight (1: the paper's sampler)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--windows", type=int, default=512, help="test windows of the pose-change count (0: skip it)")
     ap.add_argument("--json", type=Path)
@@ -225,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     doc = run(args)
     print(f"{len(doc['clips'])} test clips played forth and back to {args.frames} frames, {args.seeds} seeds, "
-          f"sampler {args.sampler}, commit {args.commit}; {doc['seconds']:.0f} s")
+          f"sampler {args.sampler}, commit {args.commit}, history weight {args.history_weight:g}; {doc['seconds']:.0f} s")
     print(table(doc))
     if args.json:
         args.json.write_text(json.dumps(doc, indent=1))

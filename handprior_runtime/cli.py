@@ -138,7 +138,8 @@ def _complete(args: argparse.Namespace) -> int:
     # Everything that can be checked is checked before the model loads, not after the work.
     input_file(args.input)
     output_file(args.output)
-    opts = SessionOptions(commit=args.commit, steps=args.steps, sampler=args.sampler, guidance=args.guidance, seed=args.seed)
+    opts = SessionOptions(commit=args.commit, steps=args.steps, sampler=args.sampler, guidance=args.guidance, seed=args.seed,
+                          history_weight=args.history_weight)
     opts.validate()
     request = _control_request(args)
     engine = load_engine(args.model, _engine_config(args))
@@ -338,6 +339,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--steps", type=int, default=O.DEFAULTS.steps, help=O.describe("steps"))
     c.add_argument("--sampler", default=O.DEFAULTS.sampler, choices=O.SAMPLERS)
     c.add_argument("--guidance", type=float, default=O.DEFAULTS.guidance, help=O.describe("guidance"))
+    c.add_argument("--history-weight", type=float, default=O.DEFAULTS.history_weight, metavar="W",
+                   help=O.describe("history_weight"))
     c.add_argument("--commit", type=int, default=O.BATCH_COMMIT,
                    help=f"frames kept per window, in [1, {O.BATCH_COMMIT}] (default: the paper's whole windows)")
     c.add_argument("--seed", type=int, default=O.DEFAULTS.seed)

@@ -130,7 +130,7 @@ def option_fields(*names: str, **defaults: Any) -> dict[str, Any]:
 
 
 # The options a stream sets in its 'open' (max_pending is the server's, capped below).
-STREAM_OPTIONS = ("fps", "commit", "steps", "sampler", "guidance", "eta", "seed", "blend")
+STREAM_OPTIONS = ("fps", "commit", "steps", "sampler", "guidance", "history_weight", "eta", "seed", "blend")
 _StreamOptions = create_model("_StreamOptions", __base__=_Msg, **option_fields(*STREAM_OPTIONS))
 
 

@@ -35,7 +35,7 @@ class ErrorResponse(BaseModel):
 
 
 # The options a whole-clip request sets (fps is the clip's own); whole clips commit whole windows.
-CLIP_OPTIONS = ("steps", "guidance", "seed", "sampler", "commit", "eta", "blend")
+CLIP_OPTIONS = ("steps", "guidance", "history_weight", "seed", "sampler", "commit", "eta", "blend")
 _CLIP_FIELDS = P.option_fields(*CLIP_OPTIONS, commit=BATCH_COMMIT)
 
 

@@ -82,6 +82,9 @@ class _Window:
     x: torch.Tensor  # (1, L, HAND_DIM)
     index: int  # current schedule entry
     cond: tuple | None = None  # (the condition its batch was encoded into, its row there)
+    # The same window encoded without its history, where its history_weight mixes the
+    # two predictions (mixes_history); None otherwise.
+    cold: tuple | None = None
     started: float = field(default_factory=time.perf_counter)
 
     @property
@@ -94,6 +97,12 @@ def _window_seed(seed: int, window: int) -> int:
     # session seed and window number only.
     h = hashlib.blake2b(f"{seed}:{window}".encode(), digest_size=8).digest()
     return int.from_bytes(h, "little") & 0x7FFF_FFFF_FFFF_FFFF
+
+
+def mixes_history(request: WindowRequest) -> bool:
+    """Whether a window's steps mix the prediction given its history with the cold start's
+    (``SessionOptions.history_weight``): a weight other than 1, and a history to weigh."""
+    return request.options.history_weight != 1.0 and request.history is not None
 
 
 def runs_distilled(options: SessionOptions, controls: SessionControls | None, student: Student | None) -> bool:
@@ -126,8 +135,8 @@ class Runner:
         self.student = student
         self.student_backend = student_backend
         self.windows: dict[int, _Window] = {}
-        self._prior_batch = _Batch()
-        self._student_batch = _Batch()
+        # One gathered batch per kind of denoiser call: (student?, cold?) -> _Batch.
+        self._batches = {(d, c): _Batch() for d in (False, True) for c in (False, True)}
 
     def add(self, wid: int, request: WindowRequest) -> int:
         """Take a new window; returns its number of denoiser calls."""
@@ -146,31 +155,40 @@ class Runner:
 
     def _encode(self, wids: list[int]) -> None:
         reqs = [self.windows[w].request for w in wids]
-        cold = np.zeros((HISTORY_FRAMES, HAND_STATE_JOINTS, ROT6D), np.float32)  # ignored: has_history is False
+        blank = np.zeros((HISTORY_FRAMES, HAND_STATE_JOINTS, ROT6D), np.float32)  # ignored: has_history is False
         body = np.stack([r.body for r in reqs])
-        hist = np.stack([cold if r.history is None else r.history for r in reqs])
+        hist = np.stack([blank if r.history is None else r.history for r in reqs])
         cond = self.backend.encode(body, hist, np.array([r.history is not None for r in reqs]))
         for k, w in enumerate(wids):
             self.windows[w].cond = (cond, k)
+        mixed = [k for k, r in enumerate(reqs) if mixes_history(r)]
+        if mixed:  # the same bodies once more, as cold starts
+            n = len(mixed)
+            cold = self.backend.encode(body[mixed], np.zeros((n, *blank.shape), np.float32), np.zeros(n, bool))
+            for row, k in enumerate(mixed):
+                self.windows[wids[k]].cold = (cold, row)
 
-    def _prior_x0(self, wids: list[int], ws: list[_Window], x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        b = self._prior_batch
+    def _prior_x0(self, wids: list[int], ws: list[_Window], x: torch.Tensor, t: torch.Tensor,
+                  cold: bool = False) -> torch.Tensor:
+        b = self._batches[False, cold]
         key = tuple(wids)
         if key != b.key:  # the batch changed: gather its condition (and control) rows once
+            conds = [w.cold if cold else w.cond for w in ws]
             b.controls = control_batch.plan(self.backend, [w.request.controls for w in ws], [w.opts.guidance for w in ws])
-            body_rows = [] if b.controls is None else [ws[k].cond for k in b.controls.body_rows]
-            b.cond = self.backend.batch([w.cond for w in ws] + body_rows, nulls=len(ws))
+            body_rows = [] if b.controls is None else [conds[k] for k in b.controls.body_rows]
+            b.cond = self.backend.batch(conds + body_rows, nulls=len(ws))
             b.key = key
         guidance = torch.tensor([w.opts.guidance for w in ws])
         if b.controls is None:
             return samplers.combine_guidance(self.backend.denoise(torch.cat([x, x]), torch.cat([t, t]), b.cond), guidance)
         return b.controls.denoise(self.backend, x, t, b.cond, guidance)
 
-    def _student_x0(self, wids: list[int], ws: list[_Window], x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        b = self._student_batch
+    def _student_x0(self, wids: list[int], ws: list[_Window], x: torch.Tensor, t: torch.Tensor,
+                  cold: bool = False) -> torch.Tensor:
+        b = self._batches[True, cold]
         key = tuple(wids)
         if key != b.key:
-            b.cond = self.backend.batch([w.cond for w in ws], nulls=0)
+            b.cond = self.backend.batch([w.cold if cold else w.cond for w in ws], nulls=0)
             b.key = key
         x0 = self.student_backend.denoise(x, t, b.cond, guidance=torch.tensor([w.opts.guidance for w in ws]))
         return smooth_over_frames(x0)  # the distilled error is white over frames (engine/student.py)
@@ -191,7 +209,15 @@ class Runner:
         ws = [self.windows[w] for w in wids]
         x = torch.cat([w.x for w in ws])
         t = torch.stack([w.schedule.timesteps[w.index] for w in ws])
-        x0 = (self._student_x0 if distilled else self._prior_x0)(wids, ws, x, t)
+        x0_of = self._student_x0 if distilled else self._prior_x0
+        x0 = x0_of(wids, ws, x, t, cold=False)
+        mixed = [k for k, w in enumerate(ws) if w.cold is not None]
+        if mixed:  # c + w (h - c), per window (SessionOptions.history_weight)
+            sel = torch.tensor(mixed)
+            c = x0_of([wids[k] for k in mixed], [ws[k] for k in mixed], x.index_select(0, sel), t.index_select(0, sel),
+                      cold=True)
+            weight = torch.tensor([ws[k].opts.history_weight for k in mixed]).view(-1, 1, 1)
+            x0 = x0.index_copy(0, sel, c + weight * (x0.index_select(0, sel) - c))
         finished: dict[int, np.ndarray] = {}
         # One vectorised sampler update per group of windows sharing a sampler;
         # noise still comes from each window's own generator.

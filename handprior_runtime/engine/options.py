@@ -50,6 +50,12 @@ class SessionOptions:
                                        "for, else 'ddim'")
     guidance: float = _option(1.5, "classifier-free guidance scale s (paper eq. 9); 1: the conditional "
                                    "branch alone, 0: the unconditional one", 0.0, 20.0)
+    history_weight: float = _option(1.0, "how firmly a window keeps to the hands before it: each denoising step "
+                                         "mixes the prediction given the P-frame history (h) with the one given "
+                                         "none (c, the cold start the prior is trained for) as c + w (h - c); "
+                                         "1: the paper's (history alone), below 1: hands that leave a held pose "
+                                         "more readily, at twice the denoiser rows (README, \"Hands that hold one "
+                                         "pose\")", 0.0, 2.0)
     eta: float = _option(0.0, "DDIM stochasticity; 0: deterministic given the seed's initial noise, "
                               "1: as random as DDPM (unused by 'ddpm' and 'distilled')", 0.0, 1.0)
     seed: int = _option(0, "seeds the session's noise: same seed and input, same hands", 0, SEED_LIMIT - 1)

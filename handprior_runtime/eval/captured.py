@@ -422,7 +422,7 @@ def evaluate_captured(engine, directory: str | Path, out_dir: str | Path, *, opt
     doc = {
         "clips": len(per_clip), "seconds": round(sum(r["seconds"] for r in per_clip), 2),
         "frames": int(sum(r["frames"] for r in per_clip)), "source": str(directory), "skipped": skipped,
-        "options": {k: getattr(options, k) for k in ("commit", "steps", "sampler", "guidance", "seed")},
+        "options": {k: getattr(options, k) for k in ("commit", "steps", "sampler", "guidance", "history_weight", "seed")},
         # The student that ran where the sampler picked it (None: the prior alone).
         "student": None if getattr(engine, "student", None) is None else engine.student.source,
         "mean_pose_from": mean_source, "synthetic_fist_curl": fist_curl, "training_twist": train_twist,
@@ -516,7 +516,7 @@ def captured_markdown(doc: dict) -> str:
         "",
         f"{doc['clips']} clips, {doc['seconds']:.1f} s ({doc['frames']} frames) with captured fingers from "
         f"`{doc['source']}`; {len(doc['skipped'])} skipped. Sampler: "
-        + ", ".join(f"{k} {v}" for k, v in doc["options"].items())
+        + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in doc["options"].items())
         + f". Errors are mean geodesic angles (degrees) between local rotations on each clip's own rig. "
         f"Mean pose: {('the train split of `' + doc['mean_pose_from'] + '`') if doc['mean_pose_from'] else 'no training data found, left out'}.",
         "",

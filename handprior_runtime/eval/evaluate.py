@@ -130,7 +130,8 @@ def _run_eval(model_dir, data_dir, out_dir, settings: EvalSettings, log) -> dict
     # --- the model, through the streaming runtime
     engine = make_engine(loaded, st)
     opts = st.session_options()
-    log(f"generating with the model: {opts.sampler} {opts.steps} steps, guidance {opts.guidance}, commit {opts.commit}")
+    log(f"generating with the model: {opts.sampler} {opts.steps} steps, guidance {opts.guidance}, "
+        f"history weight {opts.history_weight}, commit {opts.commit}")
     model = _model_row(engine, clips, seeds, opts, report.MODEL_LABEL, ae, gt_emb)
     preds = model.samples
     frames = sum(c.num_frames for c in clips) * len(seeds)

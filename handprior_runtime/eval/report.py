@@ -53,7 +53,7 @@ def results_md(doc: dict, rows: list[tuple[str, dict]]) -> str:
         f"Test split of `{d['dir']}` ({hands} hands): {len(d['test_clips'])} of {d['test_clips_total']} clips, "
         f"{d['frames']} frames, {d['fid_windows']} FID windows; {s['seeds']} seeds per body. "
         f"Model `{doc['model']['dir']}`; sampler {s['sampler']} {s['steps']} steps, guidance {s['guidance']}, "
-        f"commit {s['commit']}; device {doc['device']}.",
+        f"history weight {s.get('history_weight', 1.0)}, commit {s['commit']}; device {doc['device']}.",
         "",
         results_table(rows, bold=MODEL_LABEL),
         "",

@@ -2,7 +2,7 @@
 compare the model with. Torch-free: ``handprior eval``'s flags are built from
 these fields (their defaults and help) without loading a model.
 
-The sampler knobs (commit, steps, sampler, guidance) take their defaults and
+The sampler knobs (commit, steps, sampler, guidance, history weight) take their defaults and
 descriptions from :mod:`handprior_runtime.engine.options`, so the evaluation
 measures what a session runs by default.
 """
@@ -59,6 +59,7 @@ class EvalSettings:
     steps: int = _option("steps")
     sampler: Sampler = _option("sampler")
     guidance: float = _option("guidance")
+    history_weight: float = _option("history_weight")
     baselines: tuple[str, ...] = _setting(tuple(m for m in METHODS if m != "same-budget"),
                                           f"comma list of {', '.join(METHODS)} (or 'none')")
     baseline_steps: int | None = _setting(None, "train_prior steps of the prior variants", full=300, quick=30)
@@ -121,4 +122,5 @@ class EvalSettings:
         return replace(self, **pick)
 
     def session_options(self) -> SessionOptions:
-        return SessionOptions(commit=self.commit, steps=self.steps, sampler=self.sampler, guidance=self.guidance)
+        return SessionOptions(commit=self.commit, steps=self.steps, sampler=self.sampler, guidance=self.guidance,
+                              history_weight=self.history_weight)

@@ -124,3 +124,63 @@ def test_a_batched_window_is_the_reference_sampler_on_the_same_noise():
         cond[1] = MU_NULL
         ref = samplers.sample(samplers.guided(lambda x, t: posterior_mean(x, t, cond), opts.guidance), x_T, opts, gen)
         np.testing.assert_allclose(got[k].reshape(ref.shape), ref.numpy(), atol=1e-5)
+
+
+class HistoryBackend(GaussianBackend):
+    """As GaussianBackend, and a window given its history has the history's mean added to
+    its own: the cold start (no history) keeps the body's alone."""
+
+    def encode(self, body: np.ndarray, history: np.ndarray, has_history: np.ndarray) -> torch.Tensor:
+        shift = np.where(has_history, history.reshape(len(history), -1).mean(axis=1), 0.0)
+        return super().encode(body, history, has_history) + torch.from_numpy(shift.astype(np.float32))
+
+
+HISTORY_MEAN = 0.6  # what a history adds to its window's mean
+
+
+@pytest.mark.parametrize("opts", [SessionOptions(sampler="ddim", steps=8, guidance=1.5, seed=11),
+                                  SessionOptions(sampler="ddpm", steps=10, guidance=1.0, seed=12)],
+                         ids=["ddim8-s1.5", "ddpm10-s1"])
+def test_history_weight_samples_between_the_cold_start_and_the_history(opts):
+    """The posterior means are linear in the condition's mean, so mixing the two predictions
+    as c + w (h - c) at every step is the exact sampler of the mixed mean: with the cold
+    start's mean mu_c and the history's mu_h, MU_NULL + s (mu_c + w (mu_h - mu_c) - MU_NULL)."""
+    from dataclasses import replace
+
+    backend = HistoryBackend()
+    engine = BatchEngine(backend, EngineConfig(max_batch=64, max_wait_ms=0.0))
+    history = np.full((10, 32, 6), HISTORY_MEAN, np.float32)
+    weights = (0.0, 0.5, 1.0, 1.5)
+    out: dict[float, list[np.ndarray]] = {}
+    for w in weights:
+        for k in range(WINDOWS):
+            engine.submit(WindowRequest(replace(opts, history_weight=w), _body(0.2), history, WINDOW_FRAMES, k,
+                                        lambda req, hands, w=w: out.setdefault(w, []).append(hands)))
+    engine.run_until_idle()
+    for w in weights:
+        mixed = 0.2 + w * HISTORY_MEAN
+        expected = MU_NULL + opts.guidance * (mixed - MU_NULL)
+        assert abs(np.stack(out[w]).mean() - expected) < 0.02, (w, np.stack(out[w]).mean(), expected)
+    # Each step is one call for every window and one more for the cold starts of those that mix
+    # (weight 1 does not), each row with its null row.
+    windows, mixing = len(weights) * WINDOWS, (len(weights) - 1) * WINDOWS
+    assert backend.calls == [2 * windows, 2 * mixing] * opts.steps
+
+
+def test_history_weight_needs_a_history_and_costs_nothing_at_one():
+    """A cold start has no history to weigh, and weight 1 is the paper's sampler: neither
+    adds denoiser rows, and both give the hands they gave before the option existed."""
+    from dataclasses import replace
+
+    opts = SessionOptions(sampler="ddim", steps=4, guidance=1.5, seed=13)
+    got = {}
+    for name, weight, history in (("plain", 1.0, np.full((10, 32, 6), 0.3, np.float32)),
+                                  ("cold", 0.5, None), ("cold-plain", 1.0, None)):
+        backend = HistoryBackend()
+        engine = BatchEngine(backend, EngineConfig(max_wait_ms=0.0))
+        engine.submit(WindowRequest(replace(opts, history_weight=weight), _body(0.2), history, WINDOW_FRAMES, 3,
+                                    lambda req, hands, name=name: got.__setitem__(name, hands)))
+        engine.run_until_idle()
+        assert backend.calls == [2] * opts.steps, name
+    np.testing.assert_array_equal(got["cold"], got["cold-plain"])
+    assert not np.array_equal(got["plain"], got["cold"])  # the history did count

@@ -5,6 +5,8 @@ prior it was distilled from."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import torch
 import pytest
@@ -207,12 +209,28 @@ def test_the_student_windows_are_its_filtered_prediction(engine):
                              opts=SessionOptions(sampler="distilled"))
     student_backend = engine.runner.student_backend
     engine.runner.student_backend = Recording(student_backend)
-    engine.runner._student_batch.key = None  # gather this window's condition
+    engine.runner._batches[True, False].key = None  # gather this window's condition
     try:
         got = engine.runner._student_x0([-1], [window], torch.randn(1, cfg.window_frames, cfg.hand_dim),
                                         torch.tensor([49]))
     finally:
         engine.runner.student_backend = student_backend
-        engine.runner._student_batch.key = None
+        engine.runner._batches[True, False].key = None
     torch.testing.assert_close(got, smooth_over_frames(raw[-1]))
     assert not torch.allclose(got, raw[-1])
+
+
+@pytest.mark.parametrize("sampler", ["auto", "ddim"])
+def test_history_weight_leaves_the_first_window_and_the_batch_alone(engine, clip, sampler):
+    """A session's first window has no history to weigh: it is the same at any weight. Its
+    later windows mix their cold start in (they differ from weight 1), the same alone as in a
+    crowd of sessions with other weights and samplers."""
+    base = SessionOptions(commit=15, seed=9, sampler=sampler, steps=3)
+    plain, = _stream(engine, clip, [(base, None)])
+    lively, = _stream(engine, clip, [(replace(base, history_weight=0.5), None)])
+    crowd = _stream(engine, clip, [(replace(base, history_weight=0.5), None),
+                                   (replace(base, seed=10), None),
+                                   (replace(base, seed=11, history_weight=0.0, sampler="ddim"), None)])
+    np.testing.assert_array_equal(lively[:15], plain[:15])
+    assert np.abs(lively[15:] - plain[15:]).max() > 1e-4
+    np.testing.assert_allclose(crowd[0], lively, atol=1e-5)
