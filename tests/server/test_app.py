@@ -179,13 +179,14 @@ def test_websocket_in_process_json_and_msgpack(client, clip, header):
 def test_options_reach_the_session_and_the_step_cap_is_the_settings(client, clip, header):
     with client.websocket_connect("/v1/stream") as ws:
         ws.send_text(json.dumps({"type": "open", "session": "e", "rig": {"hierarchy": header}, "steps": MAX_STEPS,
-                                 "eta": 0.5, "blend": 0, "sampler": "ddim"}))
+                                 "eta": 0.5, "blend": 0, "sampler": "ddim", "history_weight": 0.5}))
         opened = json.loads(ws.receive_text())
         assert opened["type"] == "opened", opened
         assert opened["options"]["eta"] == 0.5 and opened["options"]["blend"] == 0
+        assert opened["options"]["history_weight"] == 0.5
         assert opened["options"]["steps"] == MAX_STEPS and opened["options"]["guidance"] == 1.5  # the default
         for bad, words in ((dict(steps=MAX_STEPS + 1), f"[1, {MAX_STEPS}]"), (dict(eta=2.0), "eta"),
-                           (dict(blend=-1), "blend")):
+                           (dict(blend=-1), "blend"), (dict(history_weight=2.5), "history_weight")):
             ws.send_text(json.dumps({"type": "open", "session": "x", "rig": {"hierarchy": header}, **bad}))
             err = json.loads(ws.receive_text())
             assert err["type"] == "error" and err["code"] == "bad_options" and words in err["message"], err
@@ -195,6 +196,11 @@ def test_options_reach_the_session_and_the_step_cap_is_the_settings(client, clip
     r = client.post("/v1/complete", json={"rig": {"hierarchy": header}, "channels": clip.motion[:5].tolist(),
                                           "options": {"steps": 1, "eta": 3.0}})
     assert r.status_code == 422 and r.json()["error"] == "bad_options" and "eta" in r.json()["message"]
+    r = client.post("/v1/complete?history_weight=-1", content=text, headers={"content-type": "text/plain"})
+    assert r.status_code == 422 and r.json()["error"] == "bad_options" and "history_weight" in r.json()["message"]
+    r = client.post("/v1/complete?history_weight=0.5&steps=1&sampler=ddim", content=text,
+                    headers={"content-type": "text/plain"})
+    assert r.status_code == 200, r.text
 
 
 def test_metrics_after_work(client):
