@@ -1,0 +1,123 @@
+"""Does a prior's finger flexion follow the elbow's bend as its training data's does?
+
+    python benchmarks/elbow_coupling.py --data DATA [--model DIR] [--windows 384] [--guidance 1.5]
+
+Captured hands close as the elbow bends (3-6 degrees of total flexion per degree
+of elbow on the real-finger clips, README "How the fingers follow the elbow").
+Here, on ``--windows`` test windows of a data build, the total finger flexion
+of each hand (its 15 joints' angles from flat, summed) is regressed on the
+elbow's bend, for the data's own hands and for the prior's DDIM 8 samples
+(guidance as given) with the window's captured history and with none (the cold
+start):
+
+* between windows: each window's mean flexion against its mean bend (does a
+  window with a bent arm get a more closed hand?);
+* within windows: each frame's deviation from its window's mean flexion
+  against the bend's deviation (does the hand close as the arm bends during the
+  1.5 s?).
+
+A prior that learned the data's coupling has the data's slopes; one that
+learned it weaker has smaller ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from handprior_runtime.core import rotations as rot  # noqa: E402
+from handprior_runtime.core.skeleton import BODY_JOINTS, HAND_WRISTS, SIDES  # noqa: E402
+from handprior_runtime.data.dataset import HandWindowDataset  # noqa: E402
+from handprior_runtime.engine import samplers  # noqa: E402
+from handprior_runtime.engine.core import BUNDLED_MODEL  # noqa: E402
+from handprior_runtime.engine.options import SessionOptions  # noqa: E402
+from handprior_runtime.eval.captured import total_flexion  # noqa: E402
+from handprior_runtime.model.checkpoint import load_checkpoint  # noqa: E402
+
+# Each side's 15 finger joints in the (32, 6) hand state: its wrist, then its fingers.
+FINGERS = {side: list(range(w + 1, w + 16)) for side, w in zip(SIDES, HAND_WRISTS)}
+
+
+def elbow_bend(positions: np.ndarray, side: str) -> np.ndarray:
+    """(..., 22, 3) body joint positions -> (...) elbow bend (deg, 0 = straight arm)."""
+    s, e, w = (BODY_JOINTS.index(f"{side}_{n}") for n in ("shoulder", "elbow", "wrist"))
+    upper, fore = positions[..., e, :] - positions[..., s, :], positions[..., w, :] - positions[..., e, :]
+    cos = (upper * fore).sum(-1) / (np.linalg.norm(upper, axis=-1) * np.linalg.norm(fore, axis=-1))
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def flexion(hands: np.ndarray, side: str) -> np.ndarray:
+    """(B, L, 32, 6) hand states -> (B, L) total flexion of one hand (deg)."""
+    B, L = hands.shape[:2]
+    R = rot.r6d_to_matrix(np.asarray(hands, dtype=np.float64)[:, :, FINGERS[side]])
+    return total_flexion(R.reshape(B * L, 15, 3, 3)).reshape(B, L)
+
+
+def coupling(bend: np.ndarray, flex: np.ndarray) -> dict[str, float]:
+    """Between-window and within-window correlation and slope (deg of flexion per deg of bend)."""
+    mb, mf = bend.mean(1), flex.mean(1)
+    db, df = (bend - bend.mean(1, keepdims=True)).ravel(), (flex - flex.mean(1, keepdims=True)).ravel()
+    return {"between_corr": float(np.corrcoef(mb, mf)[0, 1]), "between_slope": float(np.polyfit(mb, mf, 1)[0]),
+            "within_corr": float(np.corrcoef(db, df)[0, 1]), "within_slope": float((db * df).sum() / (db * db).sum())}
+
+
+def samples(model, batch: dict, guidance: float, seed: int) -> dict[str, np.ndarray]:
+    """DDIM 8 samples of the windows of ``batch``, with their captured history and with none."""
+    B, L = batch["hands"].shape[:2]
+    history = batch["history"].reshape(B, batch["history"].shape[1], -1)
+    out = {}
+    with torch.no_grad():
+        for name, keep in (("with history", True), ("cold start", False)):
+            cond = model.encode_condition(batch["body"], history, keep_history=torch.full((B,), keep))
+            both = type(cond).cat([cond, model.null_like(cond)])
+            fn = samplers.guided(lambda x, t: model.denoise(x, t, both), guidance)
+            opts = SessionOptions(sampler="ddim", steps=8, guidance=guidance)
+            x_T = torch.randn(B, L, history.shape[-1], generator=torch.Generator().manual_seed(seed + 1))
+            x0 = samplers.sample(fn, x_T, opts, torch.Generator().manual_seed(seed + 2), schedule=samplers.schedule_for(8))
+            out[name] = x0.numpy().reshape(B, L, 32, 6)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", required=True, help="a `handprior data build` directory")
+    ap.add_argument("--model", default=str(BUNDLED_MODEL))
+    ap.add_argument("--windows", type=int, default=384, help="test windows, drawn with --seed")
+    ap.add_argument("--guidance", type=float, default=SessionOptions().guidance)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    try:
+        ds = HandWindowDataset(args.data, "test")
+        model = load_checkpoint(args.model).model.eval()
+    except (OSError, ValueError) as exc:
+        print(f"elbow_coupling: error: {exc}", file=sys.stderr)
+        return 2
+    idx = np.random.default_rng(args.seed).choice(len(ds), min(args.windows, len(ds)), replace=False)
+    batch = ds.get_batch(idx)
+    body = np.load(Path(args.data) / "body.npy", mmap_mode="r", allow_pickle=False)
+    frames = (ds.starts[idx] + ds.P)[:, None] + np.arange(ds.L)
+    positions = np.asarray(body[frames.reshape(-1)][:, :, 0:3]).reshape(len(idx), ds.L, -1, 3)  # raw cm
+    hands = {"data": batch["hands"].numpy(), **samples(model, batch, args.guidance, args.seed)}
+    print(f"{len(idx)} test windows of {args.data}; prior {args.model}, DDIM 8, guidance {args.guidance:g}")
+    print("| hand | hands | between windows: corr / slope | within windows: corr / slope |")
+    print("|---|---|---:|---:|")
+    for side in SIDES:
+        bend = elbow_bend(positions, side)
+        for name, h in hands.items():
+            c = coupling(bend, flexion(h, side))
+            print(f"| {side} | {name} | {c['between_corr']:.2f} / {c['between_slope']:.2f} | "
+                  f"{c['within_corr']:.2f} / {c['within_slope']:.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
