@@ -3,24 +3,18 @@ flexion from its state, and the slopes that compare them."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from handprior_runtime.core import rotations as rot
 from handprior_runtime.core.skeleton import BODY_JOINTS
 
-REPO = Path(__file__).resolve().parents[2]
+from ..benchmark_modules import load
 
 
 @pytest.fixture(scope="module")
 def ec():
-    spec = importlib.util.spec_from_file_location("elbow_coupling", REPO / "benchmarks" / "elbow_coupling.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load("elbow_coupling")
 
 
 def test_the_elbow_bend_is_the_angle_between_upper_arm_and_forearm(ec):

@@ -3,21 +3,15 @@ report's captured row read through the clip's own rig."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
+from ..benchmark_modules import load
 
 
 @pytest.fixture(scope="module")
 def hf():
-    spec = importlib.util.spec_from_file_location("history_feedback", REPO / "benchmarks" / "history_feedback.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load("history_feedback")
 
 
 def test_each_mode_takes_its_entries_from_the_capture(hf):
