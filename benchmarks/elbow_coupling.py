@@ -33,24 +33,17 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from handprior_runtime.core import rotations as rot  # noqa: E402
-from handprior_runtime.core.skeleton import BODY_JOINTS, HAND_WRISTS, SIDES  # noqa: E402
+from handprior_runtime.core.skeleton import HAND_WRISTS, SIDES  # noqa: E402
 from handprior_runtime.data.dataset import HandWindowDataset  # noqa: E402
 from handprior_runtime.engine import samplers  # noqa: E402
 from handprior_runtime.engine.core import BUNDLED_MODEL  # noqa: E402
 from handprior_runtime.engine.options import SessionOptions  # noqa: E402
 from handprior_runtime.eval.captured import total_flexion  # noqa: E402
+from handprior_runtime.eval.hand_stats import elbow_bend_deg  # noqa: E402
 from handprior_runtime.model.checkpoint import load_checkpoint  # noqa: E402
 
 # Each side's 15 finger joints in the (32, 6) hand state: its wrist, then its fingers.
 FINGERS = {side: list(range(w + 1, w + 16)) for side, w in zip(SIDES, HAND_WRISTS)}
-
-
-def elbow_bend(positions: np.ndarray, side: str) -> np.ndarray:
-    """(..., 22, 3) body joint positions -> (...) elbow bend (deg, 0 = straight arm)."""
-    s, e, w = (BODY_JOINTS.index(f"{side}_{n}") for n in ("shoulder", "elbow", "wrist"))
-    upper, fore = positions[..., e, :] - positions[..., s, :], positions[..., w, :] - positions[..., e, :]
-    cos = (upper * fore).sum(-1) / (np.linalg.norm(upper, axis=-1) * np.linalg.norm(fore, axis=-1))
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
 def flexion(hands: np.ndarray, side: str) -> np.ndarray:
@@ -111,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     print("| hand | hands | between windows: corr / slope | within windows: corr / slope |")
     print("|---|---|---:|---:|")
     for side in SIDES:
-        bend = elbow_bend(positions, side)
+        bend = elbow_bend_deg(positions, side)
         for name, h in hands.items():
             c = coupling(bend, flexion(h, side))
             print(f"| {side} | {name} | {c['between_corr']:.2f} / {c['between_slope']:.2f} | "

@@ -184,7 +184,7 @@ class Runner:
         return b.controls.denoise(self.backend, x, t, b.cond, guidance)
 
     def _student_x0(self, wids: list[int], ws: list[_Window], x: torch.Tensor, t: torch.Tensor,
-                  cold: bool = False) -> torch.Tensor:
+                    cold: bool = False) -> torch.Tensor:
         b = self._batches[True, cold]
         key = tuple(wids)
         if key != b.key:

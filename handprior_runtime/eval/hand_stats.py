@@ -70,9 +70,10 @@ def _finger_idx(side: str) -> list[int]:
     return TEMPLATE.indices(hand_rot_joints(side)[1:])
 
 
-def _elbow_bend_deg(pos: np.ndarray, side: str) -> np.ndarray:
-    """(T,) the elbow's flexion from the joint positions: 0 with the arm straight."""
-    sh, el, wr = (pos[:, TEMPLATE.index(f"{side}_{j}")] for j in ("shoulder", "elbow", "wrist"))
+def elbow_bend_deg(pos: np.ndarray, side: str) -> np.ndarray:
+    """(..., J, 3) template joint positions (the 22 body joints are enough) -> (...) the
+    elbow's flexion: 0 with the arm straight."""
+    sh, el, wr = (pos[..., TEMPLATE.index(f"{side}_{j}"), :] for j in ("shoulder", "elbow", "wrist"))
     upper, fore = el - sh, wr - el
     cos = (upper * fore).sum(-1) / np.maximum(np.linalg.norm(upper, axis=-1) * np.linalg.norm(fore, axis=-1), 1e-9)
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
@@ -103,7 +104,7 @@ def hand_statistics(motion: Motion) -> dict:
         coupling = float(np.corrcoef(s_arm, s_fing)[0, 1]) if s_arm.std() > 1e-6 and s_fing.std() > 1e-6 else 0.0
         gain = float(np.polyfit(s_arm / 100.0, s_fing, 1)[0]) if s_arm.std() > 1e-6 else 0.0
         total = angle.sum(axis=1)
-        elbow = _elbow_bend_deg(pos, side)
+        elbow = elbow_bend_deg(pos, side)
         e_coupling = float(np.corrcoef(elbow, total)[0, 1]) if elbow.std() > 1e-6 and total.std() > 1e-6 else 0.0
         e_gain = float(np.polyfit(elbow, total, 1)[0]) if elbow.std() > 1e-6 else 0.0
         per_side.append({

@@ -1,4 +1,4 @@
-"""benchmarks/elbow_coupling.py: the elbow's bend from joint positions, a hand's
+"""benchmarks/elbow_coupling.py: the elbow's bend from joint positions (eval/hand_stats.py), a hand's
 flexion from its state, and the slopes that compare them."""
 
 from __future__ import annotations
@@ -17,12 +17,16 @@ def ec():
     return load("elbow_coupling")
 
 
-def test_the_elbow_bend_is_the_angle_between_upper_arm_and_forearm(ec):
+def test_the_elbow_bend_is_the_angle_between_upper_arm_and_forearm():
+    from handprior_runtime.eval.hand_stats import elbow_bend_deg
+
     pos = np.zeros((3, 22, 3))
     s, e, w = (BODY_JOINTS.index(f"left_{n}") for n in ("shoulder", "elbow", "wrist"))
     pos[:, s], pos[:, e] = [0, 0, 0], [30, 0, 0]
     pos[0, w], pos[1, w], pos[2, w] = [55, 0, 0], [30, 25, 0], [30 - 25 / 2**0.5, 25 / 2**0.5, 0]
-    np.testing.assert_allclose(ec.elbow_bend(pos, "left"), [0.0, 90.0, 135.0], atol=1e-6)
+    np.testing.assert_allclose(elbow_bend_deg(pos, "left"), [0.0, 90.0, 135.0], atol=1e-6)
+    # Any leading axes, as the benchmark's (windows, frames).
+    np.testing.assert_allclose(elbow_bend_deg(pos[None], "left"), [[0.0, 90.0, 135.0]], atol=1e-6)
 
 
 def test_a_hand_flexion_counts_its_own_fingers_only(ec):

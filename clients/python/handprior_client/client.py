@@ -245,7 +245,8 @@ class Client:
 
     async def open(self, rig: dict, *, fps: float = DEFAULTS.fps, commit: int = DEFAULTS.commit,
                    steps: int = DEFAULTS.steps, guidance: float = DEFAULTS.guidance,
-                   history_weight: float = DEFAULTS.history_weight, eta: float = DEFAULTS.eta, seed: int = DEFAULTS.seed, sampler: str = DEFAULTS.sampler, blend: int = DEFAULTS.blend,
+                   history_weight: float = DEFAULTS.history_weight, eta: float = DEFAULTS.eta,
+                   seed: int = DEFAULTS.seed, sampler: str = DEFAULTS.sampler, blend: int = DEFAULTS.blend,
                    session: str | None = None, max_pending: int | None = None, controls: dict | None = None,
                    timeout: float = 60.0) -> Session:
         """Open a session; raises :class:`HandpriorError` if the server refuses it (also for
@@ -254,7 +255,8 @@ class Client:
         ``handprior_runtime.engine.options.SessionOptions``'."""
         sid = session or f"c{self._prefix}-{next(self._ids)}"
         msg = {"type": "open", "session": sid, "rig": rig, "fps": float(fps), "commit": commit, "steps": steps,
-               "guidance": float(guidance), "history_weight": float(history_weight), "eta": float(eta), "seed": seed, "sampler": sampler, "blend": blend,
+               "guidance": float(guidance), "history_weight": float(history_weight), "eta": float(eta),
+               "seed": seed, "sampler": sampler, "blend": blend,
                "arrays": "f32" if self.binary else "nested"}
         if max_pending is not None:
             msg["max_pending"] = max_pending
