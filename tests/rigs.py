@@ -10,21 +10,19 @@ from handprior_runtime.core import rotations as rot
 from handprior_runtime.core.bvh import BvhData, BvhJoint
 from handprior_runtime.core.example_rigs import mixamo_name, mixamo_rig  # noqa: F401  (re-exported for tests)
 from handprior_runtime.core.kinematics import Motion
-from handprior_runtime.core.retarget import forearm_twist_to_wrist
 from handprior_runtime.core.skeleton import TEMPLATE
 
 
 def smooth_template_motion(frames: int, seed: int = 0, amplitude: float = 0.5) -> Motion:
-    """A template clip with smooth random rotations on every joint (hands too),
-    in the template's own form: a forearm's twist is its wrist's (what
-    ``retarget.to_template`` gives for any rig)."""
+    """A template clip with smooth random rotations on every joint (hands and
+    the forearms' twist too)."""
     rng = np.random.default_rng(seed)
     t = np.linspace(0, 2 * np.pi, frames)[:, None, None]
     phase = rng.uniform(0, 2 * np.pi, (1, len(TEMPLATE), 3))
     freq = rng.uniform(0.5, 2.0, (1, len(TEMPLATE), 3))
     aa = amplitude * np.sin(freq * t + phase)
     m = Motion.rest(TEMPLATE, frames)
-    m.rotations[:] = forearm_twist_to_wrist(rot.axis_angle_to_matrix(aa))
+    m.rotations[:] = rot.axis_angle_to_matrix(aa)
     m.positions[:, 0] = np.stack([30 * np.sin(t[:, 0, 0]), 95 + 3 * np.cos(2 * t[:, 0, 0]), 100 * t[:, 0, 0]], -1)
     return m
 
@@ -111,7 +109,7 @@ class RigVariant:
     units: float = 1.0  # rig units per cm
     fps: float = 30.0
     fingers: bool = True
-    twist_bones: bool = False  # forearm twist bones carrying half the wrist's twist
+    twist_bones: bool = False  # a twist bone above each hand, carrying half the forearm's twist
     extra_leaf: bool = False  # a HeadTop_End joint the template lacks
     order: str = "ZXY"  # Euler order of every rotation channel
 
@@ -251,22 +249,21 @@ def write_on_variant(motion: Motion, v: RigVariant) -> BvhData:
     g_t, p_t = m.fk()
     W = v.world
     spec = _variant_joints(v)
-    kinds = {n: k for n, _, k in spec}
     G = np.zeros((m.num_frames, len(spec), 3, 3))
     for k, (name, parent, kind) in enumerate(spec):
         if kind == "leaf":
             G[:, k] = G[:, [n for n, _, _ in spec].index(parent)]
             continue
-        if kind.startswith("twist:"):
-            s = kind[6:]
-            e, w = TEMPLATE.index(f"{s}_elbow"), TEMPLATE.index(f"{s}_wrist")
-            axis = _bone(f"{s}_elbow")
-            q = rot.matrix_to_quat(rot.transpose(g_t[:, e]) @ g_t[:, w])  # wrist relative to the forearm
-            twist = 2.0 * np.arctan2(q[:, 1:] @ axis, q[:, 0])
-            half = rot.axis_angle_to_matrix(0.5 * twist[:, None] * axis)
-            G[:, k] = W.T @ g_t[:, e] @ half @ v.truth(f"{s}_elbow")
+        if kind.startswith("twist:"):  # the forearm's orientation, all its twist included
+            G[:, k] = W.T @ g_t[:, TEMPLATE.index(kind[6:] + "_elbow")] @ v.truth(kind[6:] + "_elbow")
             continue
         G[:, k] = W.T @ g_t[:, TEMPLATE.index(kind)] @ v.truth(kind)
+        if v.twist_bones and kind.endswith("_elbow"):  # the forearm bone itself: half its twist
+            e = TEMPLATE.index(kind)
+            axis = _bone(kind)
+            q = rot.matrix_to_quat(rot.transpose(g_t[:, TEMPLATE.parents[e]]) @ g_t[:, e])
+            twist = 2.0 * np.arctan2(q[:, 1:] @ axis, q[:, 0])
+            G[:, k] = W.T @ g_t[:, e] @ rot.axis_angle_to_matrix(-0.5 * twist[:, None] * axis) @ v.truth(kind)
     skel = bvh_to_motion(rig).skeleton
     local = G.copy()
     for k, p in enumerate(skel.parents):

@@ -48,11 +48,17 @@ A measured roll within 20 degrees of a multiple of 90 is taken as that multiple:
 rigs differ from the template by axis conventions, and what is left over is
 the motion's own carrying angle or a solver's noise, not the rig.
 
-Rigs also split the forearm's twist (pronation) differently: Mixamo rigs keep
-it all in the hand joint, the Bandai-Namco rig mostly in the lower arm. On the
-template the elbow only swings and the wrist carries the twist (as
-:mod:`handprior_runtime.data.anatomy`'s wrist limits say), so the same arm gives
-the same elbow and wrist rotations whatever the rig did.
+Rigs also split the forearm's twist (pronation) differently: the Bandai-Namco
+rig keeps it in the lower arm (its hand joint's twist about the forearm stays
+within about 2 degrees of a constant in each clip; ``benchmarks/twist_split.py``),
+Mixamo rigs all in the hand joint,
+others partly in twist bones between the forearm and the hand. What the
+forearm's bones carry is body, sent with the body: the template's elbow takes
+the orientation of the joint the hand hangs from (the forearm, or the last
+twist bone in its chain; a BVH twist bone shares the forearm's rest frame), and
+the wrist the model generates is relative to it. A rig that keeps the twist in
+its hand shows the model none, and the generated wrist then follows the
+forearm, as such a rig's hand does at rest.
 
 A rig without fingers gets the template hand attached at its wrist: on the
 template side the hand hangs off the retargeted wrist, and
@@ -743,33 +749,26 @@ def to_template(source: Motion, rt: Retargeter) -> Motion:
     # window, where a loop over the template's joints cost more than the math).
     mapped = [j for j, n in enumerate(TEMPLATE.names) if n in rt.mapping]
     src = [rt.mapping[TEMPLATE.names[j]] for j in mapped]
-    g_t[:, mapped] = rt.world @ g_src[:, src] @ np.asarray(rt.align)[src].transpose(0, 2, 1)
+    carriers = [forearm_carrier(rt, n[:-6]) if n.endswith("_elbow") else s for n, s in
+                ((TEMPLATE.names[j], s) for j, s in zip(mapped, src))]
+    g_t[:, mapped] = rt.world @ g_src[:, carriers] @ np.asarray(rt.align)[src].transpose(0, 2, 1)
     for j, p in enumerate(TEMPLATE.parents):  # parents first: an unmapped joint follows its parent
         if TEMPLATE.names[j] not in rt.mapping:
             g_t[:, j] = g_t[:, p] if p >= 0 else np.eye(3)
-    local = forearm_twist_to_wrist(global_to_local(TEMPLATE.parents, g_t))
+    local = global_to_local(TEMPLATE.parents, g_t)
     pos = np.broadcast_to(TEMPLATE.offsets, (T, len(TEMPLATE), 3)).copy()
     pelvis = joint_position(source.skeleton.parents, g_src, source.positions, rt.mapping["pelvis"])
     pos[:, 0] = (pelvis @ rt.world.T) * rt.scale
     return Motion(TEMPLATE, local, pos, source.fps)
 
 
-_ELBOWS = np.array([TEMPLATE.index(f"{s}_elbow") for s in ("left", "right")])
-_WRISTS = np.array([TEMPLATE.index(f"{s}_wrist") for s in ("left", "right")])
-_FOREARM_DIRS = TEMPLATE.offsets[_WRISTS] / np.linalg.norm(TEMPLATE.offsets[_WRISTS], axis=-1, keepdims=True)
-
-
-def forearm_twist_to_wrist(local: np.ndarray) -> np.ndarray:
-    """(..., J, 3, 3) template local rotations with each elbow's twist about
-    the forearm moved into its wrist (module docstring); no global changes
-    but the forearm's own roll. Both arms in one batched product."""
-    out = local.copy()
-    elbow = local[..., _ELBOWS, :, :]
-    b = np.broadcast_to(_FOREARM_DIRS, elbow.shape[:-1])
-    swing = rot.rotation_between(b, (elbow @ _FOREARM_DIRS[:, :, None])[..., 0])
-    out[..., _ELBOWS, :, :] = swing
-    out[..., _WRISTS, :, :] = rot.transpose(swing) @ elbow @ local[..., _WRISTS, :, :]
-    return out
+def forearm_carrier(rt: Retargeter, side: str) -> int:
+    """The source joint whose orientation the template's ``side`` elbow takes:
+    the joint the hand hangs from when it is a twist bone below the mapped
+    forearm, else the forearm (module docstring)."""
+    forearm, wrist = rt.mapping[f"{side}_elbow"], rt.mapping.get(f"{side}_wrist")
+    parent = -1 if wrist is None else int(rt.source.parents[wrist])
+    return parent if parent != forearm and parent >= 0 and _is_below(rt.source, forearm, parent) else forearm
 
 
 def add_template_hands(data: BvhData, rt: Retargeter) -> tuple[BvhData, Retargeter]:

@@ -41,6 +41,13 @@ from handprior_runtime.engine.errors import SessionError
 # prompt's are 1.3 times as far, the wave prompt's twice on bodies that wave).
 # A request with a prompt takes the text default: its realism is what binds.
 DEFAULT_CONTROL_GUIDANCE: dict[str, float] = {"attribute": 2.0, "text": 1.5}
+# The first window that new controls apply to weighs its history at most this
+# (SessionOptions.history_weight): a history of hands made without them can
+# outweigh the adapter. Measured on the bundled prior, a bowing body whose open
+# hands were the history kept them open under fist 1 (raw fist 0.006, the
+# uncontrolled stream's 0.003) where the same request from the stream's start
+# gave 0.38; at 0.5 the hands close within the window.
+CONTROL_SWITCH_HISTORY_WEIGHT = 0.5
 CONTROL_GUIDANCE_RANGE = (0.0, 20.0)
 MAX_ATTRIBUTE_KEYS = 16  # more keys than any adapter's attributes x sides: a malformed request
 

@@ -23,7 +23,7 @@ import re
 import threading
 import uuid
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -53,7 +53,7 @@ from handprior_runtime.core.skeleton import HAND_JOINTS, TEMPLATE
 
 from handprior_runtime.core.constants import BODY_FEAT_DIM, HISTORY_FRAMES, MODEL_FPS, NUM_BODY_JOINTS, WINDOW_FRAMES
 from handprior_runtime.core.interpolation import interpolate
-from handprior_runtime.engine.controls import ControlsAck, SessionControls
+from handprior_runtime.engine.controls import CONTROL_SWITCH_HISTORY_WEIGHT, ControlsAck, SessionControls
 from handprior_runtime.engine.errors import SessionError
 from handprior_runtime.engine.frames import FrameBounds, check_frames, check_order, frame_array
 from handprior_runtime.engine.options import SessionOptions
@@ -72,6 +72,11 @@ _HAND_IDX = TEMPLATE.indices(HAND_JOINTS)  # the hand joints' rows in a template
 
 _UP_AXES = {"bandai": np.array([0.0, 1.0, 0.0])}  # presets whose zero pose does not stand up
 
+
+
+def _described(controls: SessionControls | None) -> dict | None:
+    """Controls as compared (their vectors follow from what they describe)."""
+    return None if controls is None else controls.describe()
 
 class SessionState(enum.Enum):
     OPEN = "open"
@@ -305,6 +310,7 @@ class StreamSession:
         self._held: list[tuple[int, int]] = []  # input frames held since the last answer (HandFrames.held)
         self._last_quats: np.ndarray | None = None  # (H, 4) the last hands answered
         self.controls = controls  # what the next window is submitted with (engine/controls.py)
+        self._controls_changed = False  # the next window is the first with new controls
         self._next_start = 0  # first model frame of the next window (where new controls apply)
 
     # --- properties the server reads ---------------------------------------
@@ -394,6 +400,7 @@ class StreamSession:
         with self._lock:
             if self.state is SessionState.CLOSED:
                 raise SessionError("closed", f"session {self.id} is closed")
+            self._controls_changed |= _described(controls) != _described(self.controls)
             self.controls = controls
             first = int(np.ceil(self.timeline.input_time(self._next_start) - 1e-9))
             return ControlsAck(self._windows, first, controls)
@@ -455,7 +462,11 @@ class StreamSession:
         body = normalize_body(body, self._body_stats).astype(np.float32)
         history = self._history if self._history is not None and len(self._history) == HISTORY_FRAMES else None
         self._in_flight = True
-        req = WindowRequest(self.options, body, history, emit, self._windows, self.window_done, session=self.id,
+        options = self.options
+        if self._controls_changed and history is not None:  # controls.CONTROL_SWITCH_HISTORY_WEIGHT
+            options = replace(options, history_weight=min(options.history_weight, CONTROL_SWITCH_HISTORY_WEIGHT))
+        self._controls_changed = False
+        req = WindowRequest(options, body, history, emit, self._windows, self.window_done, session=self.id,
                             group=self.group, controls=self.controls)
         self._windows += 1
         self._next_start = tl.done + emit

@@ -19,10 +19,10 @@ channels hold, as ``bvhcheck realfingers`` reads them):
   about the hand's own axis (wrist to middle knuckle: how far the palm is
   turned, pronation and supination) and its **swing** (how far the hand points
   elsewhere: flexion and deviation), and each clip's twist of the wrist about
-  the forearm next to the training data's (:func:`forearm_twist_deg`). The body
-  hardly shows the forearm's twist (the template's elbow only swings), so a clip
-  whose palms turn unlike the training data's has a wrist error the model
-  cannot be expected to remove;
+  the forearm next to the training data's (:func:`forearm_twist_deg`). A rig
+  that keeps the forearm's twist in its hand joint (Mixamo) shows the model
+  none of it (``retarget``'s docstring), so where such a clip's palms turn away
+  from its forearm the model's wrist is off by about that turn;
 - next to three baselines that need no model: the **straight wrist** and
   **flat fingers** (identity local rotations: the rig's rest), and the
   training data's **mean hand pose** (each hand joint's mean local rotation
@@ -194,9 +194,9 @@ def flexion_agreement(clip: CapturedClip, rotations: np.ndarray) -> dict:
 
 def forearm_twist_deg(clip: CapturedClip, rotations: np.ndarray) -> dict[str, np.ndarray]:
     """Per side, (T,) signed twist (deg) of the wrist about the forearm on the
-    template at 30 FPS, where the elbow only swings and the wrist carries all of
-    the forearm's twist whatever the rig did: the same quantity on every rig and
-    in the training data (:func:`training_hand_rotations`)."""
+    template at 30 FPS: the twist the hand turns beyond what the rig's forearm
+    bones carry, the quantity the model generates and the training data holds
+    (:func:`training_hand_rotations`)."""
     m = on_template(clip, rotations)
     return {side: forearm_twist(m.rotations[:, TEMPLATE.index(f"{side}_wrist")]) for side in SIDES}
 
@@ -572,8 +572,9 @@ def _wrist_split_lines(doc: dict) -> list[str]:
         "The wrist error's rotation split into its twist about the hand's axis (wrist to middle knuckle: the palm "
         "turned) and its swing (the hand pointing elsewhere), mean degrees; and the wrist's mean twist about the "
         "forearm on the template (deg, the same sign for mirror-image arms), captured, generated and over the "
-        "training data (mean ± std). The body hardly shows the forearm's twist, so where a clip's palms turn "
-        "unlike the training data's, the model's wrist is off by about that difference. The generated twist is "
+        "training data (mean ± std). A rig that keeps the forearm's twist in its hand shows the model none of it, "
+        "so where such a clip's palms turn away from the forearm, the model's wrist is off by about that turn. "
+        "The generated twist is "
         f"also given over the first and the last {FIRST_FRAMES} frames (1.5 s): the first from the body alone, "
         "before the model's own history feeds back.",
         "",

@@ -18,7 +18,6 @@ from handprior_runtime.core.retarget import (
     build_retargeter,
     bvh_to_motion,
     detect_rig,
-    forearm_twist_to_wrist,
     load_motion,
     measure_hinge,
     motion_to_bvh,
@@ -54,9 +53,7 @@ def test_template_rig_template_round_trip_on_mixamo_rig(fingers):
     rt_back = build_retargeter(back_src, detect_rig(back_src.skeleton.names))
     back = to_template(back_src, rt_back)
     rotating = [j for j, n in enumerate(TEMPLATE.names) if not n.endswith("_tip")]
-    # The template keeps a forearm's twist in its wrist (retarget docstring).
-    expected = forearm_twist_to_wrist(template.rotations)
-    np.testing.assert_allclose(back.rotations[:, rotating], expected[:, rotating], atol=1e-4)
+    np.testing.assert_allclose(back.rotations[:, rotating], template.rotations[:, rotating], atol=1e-4)
     np.testing.assert_allclose(back.positions[:, 0], template.positions[:, 0], atol=1e-3)
 
 

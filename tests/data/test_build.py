@@ -18,7 +18,6 @@ from handprior_runtime.core.retarget import (
     build_retargeter,
     bvh_to_motion,
     detect_rig,
-    forearm_twist_to_wrist,
     motion_to_bvh,
     to_source,
 )
@@ -163,5 +162,5 @@ def test_a_rig_with_fingers_keeps_them_even_when_others_need_synthetic_ones(band
     assert "Finger rotations are captured in 1 clips and SYNTHETIC in" in m["hands_note"]
     c = clips["studio_take_002"]
     got = np.load(out / "hands.npy")[c["start"] : c["start"] + c["length"]]
-    expected = hand_state(Motion(TEMPLATE, forearm_twist_to_wrist(template.rotations), template.positions, 30.0))
+    expected = hand_state(template)
     np.testing.assert_allclose(got[:, 1:16], expected[:, 1:16], atol=2e-3)  # the left fingers, as captured

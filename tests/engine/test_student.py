@@ -233,4 +233,6 @@ def test_history_weight_leaves_the_first_window_and_the_batch_alone(engine, clip
                                    (replace(base, seed=11, history_weight=0.0, sampler="ddim"), None)])
     np.testing.assert_array_equal(lively[:15], plain[:15])
     assert np.abs(lively[15:] - plain[15:]).max() > 1e-4
-    np.testing.assert_allclose(crowd[0], lively, atol=1e-5)
+    # A batch of three sums float32 products in another order than a batch of one, and the
+    # stream carries each window's last bits into the next window's history.
+    np.testing.assert_allclose(crowd[0], lively, atol=2e-4)

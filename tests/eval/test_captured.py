@@ -76,9 +76,11 @@ def test_the_wrist_error_splits_into_twist_and_swing(captured_dir):
 
 
 def test_the_forearm_twist_reads_the_same_on_any_rig(shared_data, captured_dir):
-    """The waving clip went onto a Mixamo-named rig with twist bones at 60 FPS;
-    its wrists' twist about the forearm reads as the template clip's."""
+    """The waving clip went onto a Mixamo-named rig with twist bones at 60 FPS
+    (half of each forearm's twist in its twist bone); the forearm's twist and
+    the wrist's twist about it read as the template clip's."""
     from handprior_runtime.data.synthetic_hands import synthesize_hands
+    from handprior_runtime.eval.captured import on_template
     from handprior_runtime.eval.metrics import forearm_twist
 
     motion, _, _ = load_motion(shared_data / "dataset-2" / "data" / "dataset-2_wave-right-hand_normal_001.bvh")
@@ -86,10 +88,16 @@ def test_the_forearm_twist_reads_the_same_on_any_rig(shared_data, captured_dir):
     clip = next(c for c in find_captured_clips(captured_dir)[0] if c.name == "waving")
     read = forearm_twist_deg(clip, clip.motion.rotations)
     own = {side: forearm_twist(motion.rotations[:, TEMPLATE.index(f"{side}_wrist")]) for side in read}
-    assert max(abs(t.mean()) for t in own.values()) > 10.0  # a turned wrist, so the comparison means something
+    back = on_template(clip, clip.motion.rotations)
     for side in read:
         assert read[side].mean() == pytest.approx(own[side].mean(), abs=0.5)
         assert read[side].std() == pytest.approx(own[side].std(), abs=0.5)
+        e, w = TEMPLATE.index(f"{side}_elbow"), TEMPLATE.index(f"{side}_wrist")
+        axis = TEMPLATE.offsets[w] / np.linalg.norm(TEMPLATE.offsets[w])
+        forearm = rot.twist_deg(motion.rotations[:, e], axis)
+        assert rot.twist_deg(back.rotations[:, e], axis).mean() == pytest.approx(forearm.mean(), abs=0.5)
+    # A turned forearm (the Bandai rig keeps the pronation there), so the comparison means something.
+    assert max(abs(rot.twist_deg(motion.rotations[:, TEMPLATE.index(f"{s}_elbow")], axis).mean()) for s in read) > 10.0
 
 
 def test_evaluation_report_per_clip_and_overall(captured_dir, engine, tmp_path):

@@ -95,10 +95,8 @@ def test_a_vmc_stream_retargets_back_to_the_template_it_came_from():
         P.append(pos)
     src = Motion(rt.source, np.array(R), np.array(P), m.fps)
     back = to_template(src, rt)
-    # Every bone's orientation comes back, the hands' included; the forearms only up
-    # to their twist (the retargeter keeps the twist in the wrist, not the elbow).
-    twist = ("Hips", "LeftLowerArm", "RightLowerArm")
-    joints = [TEMPLATE.index(TEMPLATE_JOINT[b]) for b in clip.bones if b not in twist]
+    # Every bone's orientation comes back, the forearms' twist and the hands' included.
+    joints = [TEMPLATE.index(TEMPLATE_JOINT[b]) for b in clip.bones if b != "Hips"]
     g0, p0 = m.fk()
     g1, p1 = back.fk()
     assert np.abs(g1[:, joints] - g0[:, joints]).max() < 1e-6
