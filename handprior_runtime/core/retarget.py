@@ -72,6 +72,7 @@ from __future__ import annotations
 import json
 import re
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -396,6 +397,17 @@ class Retargeter:
     scale: float  # template cm per source unit
     has_fingers: bool
     rolls: dict[str, float] = field(default_factory=dict)  # limb top joint -> roll (rad) about its bone, see module docstring
+
+    @cached_property
+    def template_sources(self) -> tuple[list[int], list[int], np.ndarray]:
+        """What :func:`to_template` reads, fixed by the rig: the template joints it maps, the
+        source joint each takes its orientation from (an elbow: :func:`forearm_carrier`) and
+        each one's alignment transposed, (M, 3, 3)."""
+        mapped = [j for j, n in enumerate(TEMPLATE.names) if n in self.mapping]
+        src = [self.mapping[TEMPLATE.names[j]] for j in mapped]
+        carriers = [forearm_carrier(self, TEMPLATE.names[j][:-6]) if TEMPLATE.names[j].endswith("_elbow") else s
+                    for j, s in zip(mapped, src)]
+        return mapped, carriers, np.asarray(self.align)[src].transpose(0, 2, 1)
 
 
 def _bone_length(skel: Skeleton, a: int, b: int) -> float:
@@ -747,11 +759,8 @@ def to_template(source: Motion, rt: Retargeter) -> Motion:
     g_t = np.zeros((T, len(TEMPLATE), 3, 3))
     # Mapped joints in one batched product (a stream converts a few frames per
     # window, where a loop over the template's joints cost more than the math).
-    mapped = [j for j, n in enumerate(TEMPLATE.names) if n in rt.mapping]
-    src = [rt.mapping[TEMPLATE.names[j]] for j in mapped]
-    carriers = [forearm_carrier(rt, n[:-6]) if n.endswith("_elbow") else s for n, s in
-                ((TEMPLATE.names[j], s) for j, s in zip(mapped, src))]
-    g_t[:, mapped] = rt.world @ g_src[:, carriers] @ np.asarray(rt.align)[src].transpose(0, 2, 1)
+    mapped, carriers, align_t = rt.template_sources
+    g_t[:, mapped] = rt.world @ g_src[:, carriers] @ align_t
     for j, p in enumerate(TEMPLATE.parents):  # parents first: an unmapped joint follows its parent
         if TEMPLATE.names[j] not in rt.mapping:
             g_t[:, j] = g_t[:, p] if p >= 0 else np.eye(3)
