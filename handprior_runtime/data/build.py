@@ -43,6 +43,7 @@ from handprior_runtime.core.constants import HISTORY_FRAMES  # hand history give
 from handprior_runtime.core.retarget import RetargetError, RigMap, get_rig, load_motion
 from handprior_runtime.core.skeleton import FINGER_JOINTS, TEMPLATE
 from handprior_runtime.data.anatomy import FIST_CURL, check_fist_curl
+from handprior_runtime.data.dataset import DATA_FORMAT
 from handprior_runtime.data.labels import clip_labels
 
 SPAN = HISTORY_FRAMES + WINDOW_FRAMES  # 55 consecutive frames per training example
@@ -256,7 +257,7 @@ def build_dataset(
     wrist_counts = {k: sum(1 for c in clips if c.wrists == k) for k in sorted({c.wrists for c in clips})}
     finger_counts = {k: sum(1 for c in clips if c.fingers == k) for k in sorted({c.fingers for c in clips})}
     manifest = {
-        "format": "handprior-data/1",
+        "format": DATA_FORMAT,
         "sources": [str(Path(d)) for d in bvh_dirs],
         "files": len(files),
         "clips": len(originals),

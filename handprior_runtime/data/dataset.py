@@ -30,6 +30,35 @@ from handprior_runtime.core.constants import L, P
 
 WRIST_INDICES = (sk.BODY_JOINTS.index("left_wrist"), sk.BODY_JOINTS.index("right_wrist"))
 
+# The layout and meaning of a built directory's arrays. 2: the template's elbows
+# keep the twist the rig's forearm bones carry (core/retarget.py forearm_carrier),
+# where format 1 moved it into the wrist; the arrays' shapes are the same, so
+# only this tells a model trained on the one from the template's features of
+# the other.
+DATA_FORMAT = "handprior-data/2"
+_FORMAT_CHANGES = {"handprior-data/1": "its elbows carry no forearm twist (built before the forearm-twist change)"}
+
+
+class DataFormatError(ValueError):
+    pass
+
+
+def check_data_format(data_dir: str | Path) -> None:
+    """Refuse a directory built by another version of ``handprior data build``
+    (its manifest's ``format``); one whose manifest names no format, or that has
+    none (a test fixture, a hand-made directory), is taken as it is."""
+    path = Path(data_dir) / "manifest.json"
+    if not path.is_file():
+        return
+    try:
+        found = json.loads(path.read_text()).get("format")
+    except (ValueError, AttributeError) as e:
+        raise DataFormatError(f"{path}: not a readable manifest ({e})") from None
+    if found is not None and found != DATA_FORMAT:
+        why = _FORMAT_CHANGES.get(found, "an unknown format")
+        raise DataFormatError(f"{data_dir}: built as {found!r}, this handprior reads {DATA_FORMAT!r}: {why}; "
+                              f"rebuild it with `handprior data build`")
+
 
 def load_stats(data_dir: str | Path) -> dict:
     """stats.json with body_mean / body_std as float32 (22, 12) arrays (other keys as stored)."""
@@ -64,6 +93,7 @@ class HandWindowDataset(torch.utils.data.Dataset):
         if split not in ("train", "test"):
             raise ValueError(f"split must be 'train' or 'test', got {split!r}")
         self.data_dir = Path(data_dir)
+        check_data_format(self.data_dir)
         self.split = split
         self.P, self.L = history_frames, window_frames
         self.body = np.load(self.data_dir / "body.npy", mmap_mode="r", allow_pickle=False)

@@ -310,7 +310,7 @@ class StreamSession:
         self._held: list[tuple[int, int]] = []  # input frames held since the last answer (HandFrames.held)
         self._last_quats: np.ndarray | None = None  # (H, 4) the last hands answered
         self.controls = controls  # what the next window is submitted with (engine/controls.py)
-        self._controls_changed = False  # the next window is the first with new controls
+        self._window_controls = _described(controls)  # what the last window was submitted with
         self._next_start = 0  # first model frame of the next window (where new controls apply)
 
     # --- properties the server reads ---------------------------------------
@@ -400,7 +400,6 @@ class StreamSession:
         with self._lock:
             if self.state is SessionState.CLOSED:
                 raise SessionError("closed", f"session {self.id} is closed")
-            self._controls_changed |= _described(controls) != _described(self.controls)
             self.controls = controls
             first = int(np.ceil(self.timeline.input_time(self._next_start) - 1e-9))
             return ControlsAck(self._windows, first, controls)
@@ -463,9 +462,10 @@ class StreamSession:
         history = self._history if self._history is not None and len(self._history) == HISTORY_FRAMES else None
         self._in_flight = True
         options = self.options
-        if self._controls_changed and history is not None:  # controls.CONTROL_SWITCH_HISTORY_WEIGHT
+        described = _described(self.controls)
+        if described != self._window_controls and history is not None:  # controls.CONTROL_SWITCH_HISTORY_WEIGHT
             options = replace(options, history_weight=min(options.history_weight, CONTROL_SWITCH_HISTORY_WEIGHT))
-        self._controls_changed = False
+        self._window_controls = described
         req = WindowRequest(options, body, history, emit, self._windows, self.window_done, session=self.id,
                             group=self.group, controls=self.controls)
         self._windows += 1

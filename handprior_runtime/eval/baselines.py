@@ -44,6 +44,7 @@ from handprior_runtime.core import rotations as rot
 from handprior_runtime.model.checkpoint import sha256_file
 from handprior_runtime.core.features import normalize_body
 from handprior_runtime.core.constants import HAND_DIM
+from handprior_runtime.data.dataset import check_data_format
 from handprior_runtime.eval.motion_embedding import data_fingerprint
 
 BODY_IN = 22 * 12
@@ -77,6 +78,7 @@ def load_clips(data_dir: str | Path, split: str | None = None) -> list[Clip]:
     path = d / "clips.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: not found; is {d} a directory written by `handprior data build`?")
+    check_data_format(d)
     body = np.load(d / "body.npy", mmap_mode="r", allow_pickle=False)
     hands = np.load(d / "hands.npy", mmap_mode="r", allow_pickle=False)
     out = []

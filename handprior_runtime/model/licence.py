@@ -25,7 +25,7 @@ def model_metadata(data_dir: str | Path) -> dict:
     licences = manifest.get("licences", [])
     bandai = any("bandai" in l.lower() for l in licences) or any("bandai" in s.lower() for s in manifest.get("sources", []))
     meta = {
-        "dataset": {k: manifest.get(k) for k in ("sources", "clips", "frames", "hours_source", "hours_total", "parts", "hands",
+        "dataset": {k: manifest.get(k) for k in ("format", "sources", "clips", "frames", "hours_source", "hours_total", "parts", "hands",
                                                  "hands_note") + (("generator",) if "generator" in manifest else ())},
         "licence": "CC BY-NC 4.0 (derived from the training data)" if bandai else "see the training data's licences",
         "attribution": BANDAI_ATTRIBUTION if bandai else "; ".join(licences) or "unknown training data",

@@ -11,9 +11,9 @@ import pytest
 from handprior_runtime.core.bvh import format_bvh
 from handprior_runtime.cli import main
 from handprior_runtime.data.build import SPAN, build_dataset, build_fist_curl
+from handprior_runtime.data.dataset import DATA_FORMAT
 from handprior_runtime.model.licence import model_metadata
 from handprior_runtime.core.features import hand_state
-from handprior_runtime.core.kinematics import Motion
 from handprior_runtime.core.retarget import (
     build_retargeter,
     bvh_to_motion,
@@ -108,6 +108,22 @@ def test_fist_curl_reaches_the_generator_and_the_manifest(bandai_dir, tmp_path, 
         assert build_fist_curl(tmp_path / f"c{c}") == c
         out[c] = np.load(tmp_path / f"c{c}" / "hands.npy")
     assert out[1.0].shape == out[0.78].shape and not np.allclose(out[1.0], out[0.78])
+
+
+def test_a_build_of_another_format_is_refused_by_training_and_evaluation(bandai_dir, tmp_path, capsys):
+    # A format-1 build has the same array shapes, but elbows without the
+    # forearm's twist: a model trained on it would be fed features it never saw.
+    d = tmp_path / "old"
+    build_dataset([bandai_dir], d, synthetic_hands=True, mirror=False, progress=False)
+    assert model_metadata(d)["dataset"]["format"] == DATA_FORMAT
+    manifest = json.loads((d / "manifest.json").read_text())
+    (d / "manifest.json").write_text(json.dumps({**manifest, "format": "handprior-data/1"}))
+    for argv in (["train", "prior", "--data", str(d), "--out", str(tmp_path / "run"), "--steps", "1"],
+                 ["eval", "--data", str(d), "--out", str(tmp_path / "eval"), "--quick", "--baselines", "none"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert "'handprior-data/1'" in err and "forearm twist" in err and "rebuild" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "run" / "checkpoint").exists()
 
 
 def test_a_rig_without_fingers_needs_synthetic_hands(bandai_dir, tmp_path, capsys):

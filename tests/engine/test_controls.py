@@ -124,6 +124,26 @@ def test_new_controls_apply_from_the_next_window(engine, rig, clip):
     assert np.abs(controlled[30:] - plain[30:]).max() > 1e-3
 
 
+def test_controls_taken_back_before_the_next_window_change_nothing(engine, rig, clip):
+    # A switch eases the next window off its history (CONTROL_SWITCH_HISTORY_WEIGHT);
+    # controls set and set back before that window are no switch.
+    def run(*controls):
+        got: list = []
+        s = engine.open_session(rig, SessionOptions(commit=15, steps=3, seed=9), got.append)
+        s.push_channels(clip.motion[:30])
+        engine.run_until_idle()
+        for c in controls:
+            engine.set_controls(s.id, c)
+        s.push_channels(clip.motion[30:75])
+        engine.run_until_idle()
+        engine.close_session(s.id)
+        return np.concatenate([f.rotations for f in got])
+
+    plain = run()
+    np.testing.assert_array_equal(run(ControlRequest({"fist": 1.0}), None), plain)
+    np.testing.assert_array_equal(run(None), plain)
+
+
 def test_a_window_in_flight_keeps_its_controls(engine, rig, clip):
     got: list = []
     s = engine.open_session(rig, SessionOptions(commit=15, steps=3, seed=4), got.append)
