@@ -195,6 +195,8 @@ class TorchBackend:
             if self.model.config.arm_aware_null:
                 # The null rows partner the first ``nulls`` rows: they take those rows' forearms.
                 null = null.with_wrist_basis(torch.cat([p.wrist_basis for p in parts])[:nulls])
+            if self.model.config.null_history:  # ... and their histories
+                null = null._replace(history_tokens=torch.cat([p.history_tokens for p in parts])[:nulls])
             parts.append(null)
         return parts[0] if len(parts) == 1 else Condition.cat(parts or [self._null_rows(0)])
 
@@ -282,6 +284,7 @@ class OnnxBackend:
         self._shape = (cfg.window_frames, cfg.num_body_joints, cfg.body_feat_dim, cfg.history_frames, cfg.hand_dim)
         self._null: dict | None = None
         self._arm_aware_null = cfg.arm_aware_null
+        self._null_history = cfg.null_history
 
     def _run_encoder(self, body, history, cond_mask, history_mask) -> dict[str, np.ndarray]:
         outs = self.encoder.run(None, {"body": body.astype(np.float32), "history": history.astype(np.float32),
@@ -306,6 +309,8 @@ class OnnxBackend:
         if nulls and self._arm_aware_null:
             # The null rows partner the first ``nulls`` rows: they take those rows' forearms.
             null["wrist_basis"] = np.concatenate([p["wrist_basis"] for p in parts])[:nulls]
+        if nulls and self._null_history:  # ... and their histories
+            null["history_tokens"] = np.concatenate([p["history_tokens"] for p in parts], axis=COND_BATCH_AXIS["history_tokens"])[:nulls]
         parts.append(null)
         return {k: np.concatenate([p[k] for p in parts], axis=COND_BATCH_AXIS[k]) for k in COND_OUTPUTS}
 

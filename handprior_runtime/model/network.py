@@ -115,6 +115,14 @@ class PriorConfig:
     # Measured there: better on Bandai (Root Error 22.8 -> 20.9, 17.0 with the
     # arm-aware null), further from the two captured Mixamo clips; not bundled.
     history_wrists: bool = True
+    # null_history: the CFG null row keeps its window's history and replaces the
+    # body alone, so guidance extrapolates along what the body adds and not along
+    # the history too. With the paper's null (False: body and history both
+    # replaced) a guidance above 1 also pushes a window further into its
+    # history's pose, and a stream holds one pose (README, "Hands that hold one
+    # pose"). Training gives half the null rows their history and half none
+    # (the partner of a cold start). It changes no weight.
+    null_history: bool = False
     # A distilled student (model/distillation.py): the classifier-free guidance
     # scale is an input of the denoiser, so one pass gives the guided x0 that the
     # teacher needs a conditional and an unconditional pass for.
@@ -186,7 +194,7 @@ class PriorConfig:
 # PriorConfig fields that change how the network is trained or run, not its weights:
 # a checkpoint of one setting fine-tunes into another (``train prior --init``).
 TRAINING_FIELDS = frozenset({"dropout", "p_uncond", "p_drop_history", "p_truncate_future", "null_wrist_frame",
-                             "history_wrists"})
+                             "history_wrists", "null_history"})
 
 
 # The wrist relative to its forearm and body orientations in the facing frame:
@@ -273,6 +281,8 @@ def sample_condition_masks(
     u = torch.rand(3, batch, generator=generator)
     keep = u[0] >= config.p_uncond
     keep_history = keep & (u[1] >= config.p_drop_history)
+    if config.null_history:  # half the null rows keep their history
+        keep_history = keep_history | (~keep & (u[1] >= 0.5))
     k = torch.randint(1, config.window_frames + 1, (batch,), generator=generator)
     known = torch.where(u[2] < config.p_truncate_future, k, torch.full_like(k, config.window_frames))
     return keep.to(device), keep_history.to(device), known.to(device)
@@ -598,7 +608,10 @@ class HandPrior(nn.Module):
             history = history.reshape(B, history.shape[1], -1)
         dev = body.device
         keep = torch.ones(B, dtype=torch.bool, device=dev) if keep is None else keep.to(dev, torch.bool)
-        keep_history = keep if keep_history is None else (keep_history.to(dev, torch.bool) & keep)
+        if keep_history is None:
+            keep_history = keep
+        else:  # a null row keeps a history only where the model's null does (null_history)
+            keep_history = keep_history.to(dev, torch.bool) & (True if cfg.null_history else keep)
 
         if cfg.body_rotations == "global" or cfg.wrist_frame == "forearm":
             orient = compose_chain(body_rotation_matrices(body))  # (B, L, 22, 3, 3)
@@ -609,8 +622,10 @@ class HandPrior(nn.Module):
             # predicts in the facing frame.
             wrist_basis = forearms if cfg.arm_aware_null else torch.where(keep[:, None, None, None, None], forearms, eye)
             # The history frames' own forearms are not part of the condition; the
-            # window's first frame stands in for them (exact at the seam).
-            history = rotate_wrists(history, wrist_basis[:, :1].expand(-1, history.shape[1], -1, -1, -1), inverse=True)
+            # window's first frame stands in for them (exact at the seam). A null
+            # row that keeps its history (null_history) sees it as its window's
+            # conditional row does, so that null_like can share the encoding.
+            history = rotate_wrists(history, forearms[:, :1].expand(-1, history.shape[1], -1, -1, -1), inverse=True)
         else:
             wrist_basis = eye
         if not cfg.history_wrists:
@@ -657,8 +672,10 @@ class HandPrior(nn.Module):
         return null
 
     def null_like(self, cond: Condition) -> Condition:
-        """The null condition for the rows of ``cond``: the CFG partner of each row."""
-        return self.null_condition(cond.batch_size, cond.hand_cond.device, wrist_basis=cond.wrist_basis)
+        """The null condition for the rows of ``cond``: the CFG partner of each row
+        (with ``null_history``, the row's own history tokens)."""
+        null = self.null_condition(cond.batch_size, cond.hand_cond.device, wrist_basis=cond.wrist_basis)
+        return null._replace(history_tokens=cond.history_tokens) if self.config.null_history else null
 
     # ------------------------------------------------------------------ denoiser
 

@@ -127,6 +127,9 @@ class TrainConfig:
     history_wrists: bool | None = _knob(None, "whether the network sees the wrists of the history, overriding the "
                                               "model config's (PriorConfig.history_wrists; --no-history-wrists: "
                                               "the window's wrist from the body alone; default: the config's)")
+    null_history: bool | None = _knob(None, "whether the null (CFG) row keeps its window's history, overriding "
+                                            "the model config's (PriorConfig.null_history; --null-history: "
+                                            "guidance along the body alone, not the history; default: the config's)")
     train_params: str = _knob("all", "which weights train: all, or null (the null (CFG) embeddings alone, every "
                                      "window given the null condition; validation too): the conditional branch "
                                      "stays bit-identical, for a change of how the null row works (PriorConfig "
@@ -177,7 +180,7 @@ class TrainConfig:
     @property
     def prior_config(self) -> PriorConfig:
         cfg = get_config(self.config)
-        overrides = {name: value for name in ("null_wrist_frame", "history_wrists")
+        overrides = {name: value for name in ("null_wrist_frame", "history_wrists", "null_history")
                      if (value := getattr(self, name)) is not None}
         return cfg.replace(**overrides)
 

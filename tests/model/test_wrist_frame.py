@@ -17,6 +17,7 @@ from handprior_runtime.model.network import (
     body_rotation_matrices,
     compose_chain,
     rotate_wrists,
+    sample_condition_masks,
 )
 
 from ..rigs import smooth_template_motion
@@ -136,4 +137,39 @@ def test_a_model_without_wrist_history_reads_the_fingers_of_the_history_but_not_
     tc = tb.batch([(tb.encode(b, hist.numpy().reshape(1, 10, 32, 6), has), 0)], nulls=1)
     oc = ob.batch([(ob.encode(b, other_wrists.numpy(), has), 0)], nulls=1)
     x, t = torch.randn(2, 45, 192), torch.tensor([40, 40])
+    np.testing.assert_allclose(ob.denoise(x, t, oc).numpy(), tb.denoise(x, t, tc).numpy(), atol=1e-4)
+
+
+def test_a_null_that_keeps_the_history_partners_each_row_with_its_own_history(tmp_path):
+    torch.manual_seed(3)
+    model = HandPrior(FOREARM.replace(null_history=True)).eval()
+    _, body, hands = _motion_features()
+    body = body.float().expand(2, -1, -1, -1)
+    hist = hands[:, :10].float().expand(2, -1, -1).clone()
+    hist[1] = torch.flip(hist[1], [0]) + 0.3  # another history in row 1
+    cond = model.encode_condition(body, hist)
+    # Training's null rows that keep their history are the partners the samplers pair with each row.
+    dropped = model.encode_condition(body, hist, keep=torch.tensor([False, False]), keep_history=torch.tensor([True, True]))
+    for name, a, b in zip(cond._fields, dropped, model.null_like(cond)):
+        torch.testing.assert_close(a, b, msg=name)
+    torch.testing.assert_close(dropped.history_tokens, cond.history_tokens)
+    assert not torch.allclose(dropped.hand_cond, cond.hand_cond, atol=1e-4)  # the body is dropped
+    # A cold start's partner is the paper's null; the paper's null ignores any history.
+    cold = model.encode_condition(body, hist, keep=torch.tensor([False, False]), keep_history=torch.tensor([False, False]))
+    torch.testing.assert_close(cold.history_tokens, model.null_condition(2).history_tokens)
+    paper = HandPrior(FOREARM).eval()
+    paper.load_state_dict(model.state_dict())
+    torch.testing.assert_close(paper.null_like(paper.encode_condition(body, hist)).history_tokens,
+                               paper.null_condition(2).history_tokens)
+    # Training draws all four kinds of row.
+    keep, keep_h, _ = sample_condition_masks(model.config, 20000, torch.Generator().manual_seed(0))
+    for k, h in ((True, True), (True, False), (False, True), (False, False)):
+        assert ((keep == k) & (keep_h == h)).sum() > 500
+    # The engine's null rows take the histories of the rows they partner, in torch and ONNX Runtime alike.
+    tb, ob = TorchBackend(model, torch.device("cpu")), OnnxBackend(model, tmp_path / "onnx")
+    b, h, has = body.numpy(), hist.numpy().reshape(2, 10, 32, 6), np.array([True, True])
+    tc = tb.batch([(tb.encode(b, h, has), k) for k in (1, 0)], nulls=2)
+    oc = ob.batch([(ob.encode(b, h, has), k) for k in (1, 0)], nulls=2)
+    torch.testing.assert_close(tc.history_tokens[2:], tc.history_tokens[:2])
+    x, t = torch.randn(4, 45, 192), torch.tensor([40, 3, 40, 3])
     np.testing.assert_allclose(ob.denoise(x, t, oc).numpy(), tb.denoise(x, t, tc).numpy(), atol=1e-4)
