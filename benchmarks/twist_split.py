@@ -48,8 +48,7 @@ def clips(paths: list[str], limit: int) -> list[Path]:
         found += sorted(p.rglob("*.bvh")) if p.is_dir() else [p]
     if not found:
         raise SystemExit("twist_split: no .bvh clips in " + ", ".join(paths))
-    step = max(1, len(found) // limit) if limit else 1
-    return found[::step][:limit] if limit else found
+    return found[:: max(1, len(found) // limit)][:limit] if limit else found
 
 
 def main() -> None:

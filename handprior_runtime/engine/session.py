@@ -73,10 +73,10 @@ _HAND_IDX = TEMPLATE.indices(HAND_JOINTS)  # the hand joints' rows in a template
 _UP_AXES = {"bandai": np.array([0.0, 1.0, 0.0])}  # presets whose zero pose does not stand up
 
 
-
 def _described(controls: SessionControls | None) -> dict | None:
     """Controls as compared (their vectors follow from what they describe)."""
     return None if controls is None else controls.describe()
+
 
 class SessionState(enum.Enum):
     OPEN = "open"

@@ -117,11 +117,11 @@ class PriorConfig:
     history_wrists: bool = True
     # null_history: the CFG null row keeps its window's history and replaces the
     # body alone, so guidance extrapolates along what the body adds and not along
-    # the history too. With the paper's null (False: body and history both
-    # replaced) a guidance above 1 also pushes a window further into its
-    # history's pose, and a stream holds one pose (README, "Hands that hold one
-    # pose"). Training gives half the null rows their history and half none
-    # (the partner of a cold start). It changes no weight.
+    # the history too (the paper's null, False, replaces both). Training gives
+    # half the null rows their history and half none (the partner of a cold
+    # start). It changes no weight. Measured against the paper's null on the same
+    # weights (README, "Hands that hold one pose"): no difference beyond the
+    # seeds' spread, so the held pose is not the guidance's; not bundled.
     null_history: bool = False
     # A distilled student (model/distillation.py): the classifier-free guidance
     # scale is an input of the denoiser, so one pass gives the guided x0 that the
@@ -600,7 +600,8 @@ class HandPrior(nn.Module):
         keep: (B,) bool, False -> the null condition (body AND history replaced
             by the learnable null embeddings). Default all True.
         keep_history: (B,) bool, False -> history alone replaced (cold start).
-            Default = keep; it is always ANDed with keep.
+            Default = keep; it is ANDed with keep unless the model's null keeps
+            its history (``null_history``).
         """
         cfg = self.config
         B = body.shape[0]
@@ -610,8 +611,10 @@ class HandPrior(nn.Module):
         keep = torch.ones(B, dtype=torch.bool, device=dev) if keep is None else keep.to(dev, torch.bool)
         if keep_history is None:
             keep_history = keep
-        else:  # a null row keeps a history only where the model's null does (null_history)
-            keep_history = keep_history.to(dev, torch.bool) & (True if cfg.null_history else keep)
+        else:
+            keep_history = keep_history.to(dev, torch.bool)
+            if not cfg.null_history:  # a null row has no history of its own
+                keep_history = keep_history & keep
 
         if cfg.body_rotations == "global" or cfg.wrist_frame == "forearm":
             orient = compose_chain(body_rotation_matrices(body))  # (B, L, 22, 3, 3)

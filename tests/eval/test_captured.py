@@ -92,12 +92,10 @@ def test_the_forearm_twist_reads_the_same_on_any_rig(shared_data, captured_dir):
     for side in read:
         assert read[side].mean() == pytest.approx(own[side].mean(), abs=0.5)
         assert read[side].std() == pytest.approx(own[side].std(), abs=0.5)
-        e, w = TEMPLATE.index(f"{side}_elbow"), TEMPLATE.index(f"{side}_wrist")
-        axis = TEMPLATE.offsets[w] / np.linalg.norm(TEMPLATE.offsets[w])
-        forearm = rot.twist_deg(motion.rotations[:, e], axis)
-        assert rot.twist_deg(back.rotations[:, e], axis).mean() == pytest.approx(forearm.mean(), abs=0.5)
+        e = TEMPLATE.index(f"{side}_elbow")
+        assert forearm_twist(back.rotations[:, e]).mean() == pytest.approx(forearm_twist(motion.rotations[:, e]).mean(), abs=0.5)
     # A turned forearm (the Bandai rig keeps the pronation there), so the comparison means something.
-    assert max(abs(rot.twist_deg(motion.rotations[:, TEMPLATE.index(f"{s}_elbow")], axis).mean()) for s in read) > 10.0
+    assert max(abs(forearm_twist(motion.rotations[:, TEMPLATE.index(f"{s}_elbow")]).mean()) for s in read) > 10.0
 
 
 def test_evaluation_report_per_clip_and_overall(captured_dir, engine, tmp_path):
