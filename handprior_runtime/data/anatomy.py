@@ -48,7 +48,15 @@ import numpy as np
 
 from handprior_runtime.core import rotations as rot
 from handprior_runtime.core.kinematics import forward_kinematics
-from handprior_runtime.core.skeleton import FINGERS, TEMPLATE, Skeleton, hand_rot_joints, hand_subtree, hand_tip_joints
+from handprior_runtime.core.skeleton import (
+    FINGERS,
+    HAND_WRISTS,
+    TEMPLATE,
+    Skeleton,
+    hand_rot_joints,
+    hand_subtree,
+    hand_tip_joints,
+)
 
 HAND_JOINT_NAMES: tuple[str, ...] = tuple(n[len("left_"):] for n in hand_rot_joints("left"))  # 16
 NUM_HAND_JOINTS = len(HAND_JOINT_NAMES)  # 16: wrist + 15 finger joints
@@ -246,6 +254,34 @@ def clamp_angles(angles: np.ndarray, margin_deg: float = 0.0) -> np.ndarray:
     """Clamp ``(..., N, 3)`` anatomical angles (degrees) into the limits."""
     lim = LIMITS_DEG[_joint_slice(angles.shape[-2])]
     return np.clip(angles, lim[..., 0] + margin_deg, lim[..., 1] - margin_deg)
+
+
+def clamp_finger_state(x: np.ndarray) -> np.ndarray:
+    """A ``(..., 32, 6)`` hand state (order ``skeleton.HAND_JOINTS``) with each
+    finger joint that leaves its range projected onto it (:func:`clamp_to_limits`).
+    Joints inside their range and the wrists (not local rotations in the state)
+    are kept bit for bit.
+
+    Why: the model's fingers are a sample, and an open hand's hinges come out bent
+    backwards by a few degrees (measured on a wild Mixamo clip: PIP/DIP at up to
+    -3.9 deg, in 8-42% of the frames, where no hand can bend), which a renderer
+    shows as a broken finger."""
+    out = np.array(x, copy=True)
+    lim = LIMITS_DEG[_joint_slice(NUM_HAND_JOINTS - 1)]
+    flat = out.reshape(-1, *out.shape[-2:])  # a view: (frames, 32, 6)
+    for side, wrist in zip(("left", "right"), HAND_WRISTS):
+        fingers = slice(wrist + 1, wrist + NUM_HAND_JOINTS)
+        ang = hand_angles(side, rot.r6d_to_matrix(flat[:, fingers].astype(np.float64)))
+        inside = _clamp_circular(ang, lim[..., 0], lim[..., 1])
+        # 1e-3 deg: a joint on its bound (a state clamped before, in float32) stays as it is.
+        bad = (np.abs(inside - ang) > 1e-3).any(axis=-1)  # (frames, 15)
+        frames = np.flatnonzero(bad.any(axis=-1))
+        if len(frames):
+            fixed = rot.matrix_to_r6d(hand_rotations(side, inside[frames])).astype(out.dtype)
+            rows = flat[frames, fingers]
+            rows[bad[frames]] = fixed[bad[frames]]
+            flat[frames, fingers] = rows
+    return out
 
 
 # --- the pose parameterisation ----------------------------------------------

@@ -6,7 +6,8 @@ the known body frames are the pending ones (at most L), the rest of the L-frame
 window holds the last known frame, and the P-frame hand history is the last P
 frames it emitted (the null history before it has emitted P: cold start). Of
 the window it emits the first ``commit`` frames, converted back to local
-rotations of the rig's hand joints, in order, exactly once each.
+rotations of the rig's hand joints (each finger projected into its joint range),
+in order, exactly once each.
 
 Streams at another frame rate are resampled to the model's 30 FPS on the way
 in and the hands back to the stream's own frames on the way out.
@@ -50,6 +51,7 @@ from handprior_runtime.core.retarget import (
     to_template,
 )
 from handprior_runtime.core.skeleton import HAND_JOINTS, TEMPLATE
+from handprior_runtime.data.anatomy import clamp_finger_state
 
 from handprior_runtime.core.constants import BODY_FEAT_DIM, HISTORY_FRAMES, MODEL_FPS, NUM_BODY_JOINTS, WINDOW_FRAMES
 from handprior_runtime.core.interpolation import interpolate
@@ -483,6 +485,7 @@ class StreamSession:
             tm = Motion(TEMPLATE, m.span("rot", tl.done, tl.done + emit), m.span("pos", tl.done, tl.done + emit), MODEL_FPS)
             x = ease_in(hands[:emit], self._history, self.options.blend)
             if np.isfinite(x).all():
+                x = clamp_finger_state(x)  # emitted and fed back as history: no finger bent past its range
                 self._history = x[-HISTORY_FRAMES:] if self._history is None else np.concatenate([self._history, x])[-HISTORY_FRAMES:]
             else:
                 # A non-finite window must not reach the client, nor the history (every later

@@ -39,6 +39,31 @@ def test_random_rotations_clamped_are_within_limits(side):
     np.testing.assert_allclose(C @ np.swapaxes(C, -1, -2), np.broadcast_to(np.eye(3), C.shape), atol=1e-9)
 
 
+def test_a_hand_state_keeps_its_wrists_and_inside_fingers_and_has_the_rest_projected():
+    rng = np.random.default_rng(3)
+    lim = ha.LIMITS_DEG[1:]
+    inside = {s: ha.hand_rotations(s, rng.uniform(lim[..., 0] + 1, lim[..., 1] - 1, size=(2, 20, 15, 3))) for s in SIDES}
+    x = np.empty((2, 20, 32, 6), np.float32)
+    x[..., [0, 16], :] = rng.normal(size=(2, 20, 2, 6))  # wrists: raw model output, not local rotations
+    x[..., 1:16, :] = rot.matrix_to_r6d(inside["left"])
+    x[..., 17:32, :] = rot.matrix_to_r6d(inside["right"])
+    broken = x.copy()
+    bent_back = ha.hand_rotations("left", np.array([[-4.0, 0.0, 0.0]] * 15))  # every left joint past its flexion range
+    broken[1, 5, 1:16] = rot.matrix_to_r6d(bent_back)
+    broken[0, 7, 17 + 4] = rot.matrix_to_r6d(_random_rotations((1,), seed=9))[0]  # one right joint anywhere
+
+    y = ha.clamp_finger_state(broken)
+    assert y.shape == broken.shape and y.dtype == broken.dtype
+    changed = (y != broken).any(axis=-1)
+    assert changed[1, 5, 1:16].sum() >= 4 and changed[0, 7, 21]  # the thumb CMC/MCP range starts below -4
+    changed[1, 5, 1:16] = changed[0, 7, 21] = False
+    assert not changed.any()  # wrists and joints inside are kept bit for bit
+    for side, fingers in zip(SIDES, (slice(1, 16), slice(17, 32))):
+        R = rot.r6d_to_matrix(y[..., fingers, :].astype(np.float64))
+        assert ha.limit_violation(side, R).max() < 1e-3
+    np.testing.assert_array_equal(ha.clamp_finger_state(y), y)  # a projection: once is enough
+
+
 @settings(max_examples=25, deadline=None)
 @given(st.lists(st.floats(-1.0, 1.0, allow_nan=False), min_size=4, max_size=4), st.sampled_from(SIDES),
        st.integers(0, 15))

@@ -11,6 +11,7 @@ from handprior_runtime.core import rotations as rot
 from handprior_runtime.core.features import apply_hands, normalize_body
 from handprior_runtime.core.retarget import to_source
 from handprior_runtime.core.skeleton import HAND_JOINTS
+from handprior_runtime.data.anatomy import clamp_finger_state, limit_violation
 from handprior_runtime.engine import samplers
 from handprior_runtime.engine.core import _window_seed
 from handprior_runtime.engine.options import SessionOptions
@@ -36,7 +37,8 @@ def test_rig_round_trip_of_hand_quaternions(template_clips):
 
 def test_generation_is_the_model_through_engine_sessions(engine, template_clips):
     """What the evaluator scores is exactly the prior's sample for the window
-    (first window: cold start, commit 45), reached through sessions."""
+    (first window: cold start, commit 45), reached through sessions, its
+    fingers projected into their ranges."""
     _, clips = template_clips
     opts = SessionOptions(commit=45, steps=4, guidance=1.5)
     preds, wall = generate(engine, clips, [3, 4], opts)
@@ -53,7 +55,7 @@ def test_generation_is_the_model_through_engine_sessions(engine, template_clips)
         x = torch.randn((1, 45, 192), generator=gen)
         x0 = samplers.sample(samplers.guided(lambda xt, t: model.denoise(xt, t, both), 1.5), x,
                              SessionOptions(sampler="ddim", steps=4, guidance=1.5), generator=gen)
-    direct = M.orthonormalize(x0[0].reshape(45, 32, 6).numpy())
+    direct = clamp_finger_state(M.orthonormalize(x0[0].reshape(45, 32, 6).numpy()))  # as sessions emit it
     assert M.root_error(direct, p[:45], c.body[:45]) < 0.05
     np.testing.assert_allclose(direct, p[:45], atol=1e-3)
     assert np.abs(preds[1][0] - p).max() > 1e-3  # another seed, another sample
@@ -64,3 +66,15 @@ def test_generation_with_short_commit_covers_every_frame(engine, template_clips)
     preds, _ = generate(engine, clips, [0], SessionOptions(commit=5, steps=2))
     assert all(p.shape == (c.num_frames, 32, 6) and np.isfinite(p).all() for p, c in zip(preds[0], clips))
     assert not engine.sessions  # all closed
+
+
+def test_generated_fingers_stay_inside_their_joint_ranges(engine, template_clips):
+    """The tiny model's random weights bend fingers anywhere; what a session emits
+    (and feeds back as history) is projected onto the joint limits."""
+    _, clips = template_clips
+    hands, _ = generate(engine, clips, [0, 1], SessionOptions())
+    for per_clip in hands:
+        for h, clip in zip(per_clip, clips):
+            R = M.local_hand_rotations(h, clip.body)
+            for side, fingers in zip(("left", "right"), (slice(1, 16), slice(17, 32))):
+                assert limit_violation(side, R[:, fingers]).max() < 0.05  # float32 state, rig round trip
