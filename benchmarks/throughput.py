@@ -168,23 +168,19 @@ def denoiser_rate(engine: Engine, batch: int, seconds: float = 1.0, student: boo
 def controlled_denoiser_ms(engine: Engine, batch: int, controls, repeats: int = 15) -> float:
     """Best-of time (ms) of one engine step's denoiser work for ``batch`` windows that all have
     ``controls`` (None: none): the call the runner makes, rows and hooks included."""
-    from handprior_runtime.engine import control_batch, samplers
+    from handprior_runtime.engine import guided_call
 
     cfg = engine.loaded.config
     body = np.zeros((batch, cfg.window_frames, cfg.num_body_joints, cfg.body_feat_dim), np.float32)
     hist = np.zeros((batch, cfg.history_frames, 32, 6), np.float32)
     c = engine.backend.encode(body, hist, np.ones(batch, bool))
-    g = torch.full((batch,), SessionOptions().guidance)
-    plan = control_batch.plan(engine.backend, [controls] * batch, g.tolist())
-    rows = [(c, k) for k in range(batch)] + ([] if plan is None else [(c, k) for k in plan.body_rows])
-    cond = engine.backend.batch(rows, nulls=batch)
+    call = guided_call.plan(engine.backend, [(c, k) for k in range(batch)], [controls] * batch,
+                            [SessionOptions().guidance] * batch)
     x = torch.randn(batch, cfg.window_frames, cfg.hand_dim)
     t = torch.full((batch,), 10, dtype=torch.long)
 
     def step():
-        if plan is None:
-            return samplers.combine_guidance(engine.backend.denoise(torch.cat([x, x]), torch.cat([t, t]), cond), g)
-        return plan.denoise(engine.backend, x, t, cond, g)
+        return call.denoise(engine.backend, x, t)
 
     best = float("inf")
     for _ in range(repeats):

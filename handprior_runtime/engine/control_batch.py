@@ -2,15 +2,17 @@
 
 Every due window of every session shares one denoiser call, whatever its
 controls. Without any controlled window the call is the prior's ``[cond ; null]``
-(2B rows), untouched. With some, the call's rows are::
+(B + N rows: engine/guided_call.py), untouched. With some, the call's rows are::
 
-    [ cond, B rows ][ body-only, C rows ][ null, B rows ]
+    [ cond, B rows ][ body-only, C rows ][ null, N rows ]
 
 - cond: each window's condition; a controlled window's control ON, another's OFF;
 - body-only: the condition again, control NULL, for the C controlled windows
   whose control guidance differs from their body guidance (where they are equal
   the body-only branch has weight 0: x = x_u + s (x_control - x_u));
-- null: the null condition; control NULL for controlled windows, OFF otherwise;
+- null: the null condition; control NULL for controlled windows, OFF otherwise,
+  for the first N windows: those whose body guidance is not 1 (engine/guided_call.py;
+  at s_body = 1 x_u drops out, and x_body stands in for it);
 
 and each window's x0 is (model/adapters.py ``combine_guidance``)::
 
@@ -40,9 +42,11 @@ ControlRows = dict[str, tuple[np.ndarray, np.ndarray]]
 
 
 def control_rows(controls: Sequence[SessionControls | None], body_rows: Sequence[int],
-                 dims: dict[str, int]) -> ControlRows:
-    """The per-kind states and vectors of the layout above (``dims``: kind -> control_dim)."""
+                 dims: dict[str, int], nulls: int | None = None) -> ControlRows:
+    """The per-kind states and vectors of the layout above (``dims``: kind -> control_dim;
+    ``nulls``: N, default B)."""
     B = len(controls)
+    n = B if nulls is None else nulls
     out: ControlRows = {}
     for kind, dim in dims.items():
         has = np.array([c is not None and kind in c.vectors for c in controls], dtype=bool)
@@ -54,8 +58,8 @@ def control_rows(controls: Sequence[SessionControls | None], body_rows: Sequence
         on = np.where(has, ad.ON, ad.OFF)
         null = np.where(has, ad.NULL, ad.OFF)
         rows = np.asarray(body_rows, dtype=np.int64)
-        states = np.concatenate([on, null[rows], null]).astype(np.int64)
-        vectors = np.concatenate([vec, vec[rows], vec])
+        states = np.concatenate([on, null[rows], null[:n]]).astype(np.int64)
+        vectors = np.concatenate([vec, vec[rows], vec[:n]])
         out[kind] = (states, vectors)
     return out
 
@@ -69,24 +73,31 @@ class ControlledBatch:
     control_guidance: torch.Tensor  # (B,) s_control; 0 for windows without controls
     bound: Any  # what Backend.controls returned
 
-    def denoise(self, backend, x: torch.Tensor, t: torch.Tensor, cond: Any, body_guidance: torch.Tensor) -> torch.Tensor:
-        """x (B, L, D), t (B,), cond of 2B + C rows (cond, body-only, null) -> guided x0 (B, L, D)."""
+    def denoise(self, backend, x: torch.Tensor, t: torch.Tensor, cond: Any, body_guidance: torch.Tensor,
+                nulls: int | None = None) -> torch.Tensor:
+        """x (B, L, D), t (B,), cond of B + C + N rows (cond, body-only, null; N = ``nulls``,
+        default B) -> guided x0 (B, L, D)."""
         B = x.shape[0]
+        n = B if nulls is None else nulls
         sel = torch.tensor(self.body_rows, dtype=torch.long)
-        out = backend.denoise(torch.cat([x, x.index_select(0, sel), x]), torch.cat([t, t.index_select(0, sel), t]),
-                              cond, controls=self.bound)
+        out = backend.denoise(torch.cat([x, x.index_select(0, sel), x[:n]]),
+                              torch.cat([t, t.index_select(0, sel), t[:n]]), cond, controls=self.bound)
         C = len(self.body_rows)
-        x_ctl, x_body_rows, x_u = out[:B], out[B : B + C], out[B + C :]
+        x_ctl, x_body_rows, x_u_rows = out[:B], out[B : B + C], out[B + C :]
         x_body = x_ctl.index_copy(0, sel, x_body_rows) if C else x_ctl
+        # Windows without a null row are guided at s_body = 1, where x_u has weight 0.
+        x_u = x_u_rows if n == B else torch.cat([x_u_rows, x_body[n:]])
         return ad.combine_guidance(x_u, x_body, x_ctl, body_guidance, self.control_guidance)
 
 
-def plan(backend, controls: Sequence[SessionControls | None], body_guidance: Sequence[float]) -> ControlledBatch | None:
+def plan(backend, controls: Sequence[SessionControls | None], body_guidance: Sequence[float],
+         nulls: int | None = None) -> ControlledBatch | None:
     """The controls of a batch of windows, or None when none of them is controlled (the
-    call is then the prior's own, unchanged)."""
+    call is then the prior's own, unchanged); ``nulls``: the windows with a null row, the
+    first ones (default: all)."""
     if all(c is None for c in controls):
         return None
     body_rows = [k for k, c in enumerate(controls) if c is not None and c.guidance != body_guidance[k]]
     s_control = torch.tensor([0.0 if c is None else c.guidance for c in controls])
-    rows = control_rows(controls, body_rows, backend.control_dims())
+    rows = control_rows(controls, body_rows, backend.control_dims(), nulls)
     return ControlledBatch(body_rows, s_control, backend.controls(rows))

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from handprior_runtime.core.constants import HAND_DIM, HAND_STATE_JOINTS, HISTORY_FRAMES, ROT6D, WINDOW_FRAMES
-from handprior_runtime.engine import control_batch, precision, samplers
+from handprior_runtime.engine import guided_call, precision, samplers
 from handprior_runtime.engine.control_adapters import EngineControls, load_controls
 from handprior_runtime.engine.controls import ControlRequest, ControlsAck, SessionControls, unchanged
 from handprior_runtime.engine.backends import Backend, OnnxBackend, TorchBackend, pick_device, set_cpu_threads
@@ -118,13 +118,14 @@ class _Batch:
 
     def __init__(self) -> None:
         self.key: tuple[int, ...] = ()
-        self.cond = None
-        self.controls: control_batch.ControlledBatch | None = None  # None: no window is controlled
+        self.cond = None  # the student's rows
+        self.call: guided_call.GuidedCall | None = None  # the prior's
 
 
 class Runner:
     """Executes plans on a backend: encodes new windows, runs one denoiser call over
-    all stepping windows of the prior (both guidance branches) and one over those of
+    all stepping windows of the prior (a null row for each window guided at s != 1:
+    engine/guided_call.py) and one over those of
     the student (if any), advances each window's sampler. The sampling arithmetic
     is ``samplers``' (the functions the reference sampler is tested with); the array
     format is the backend's. The student's backend takes the prior's conditions
@@ -173,15 +174,10 @@ class Runner:
         b = self._batches[False, cold]
         key = tuple(wids)
         if key != b.key:  # the batch changed: gather its condition (and control) rows once
-            conds = [w.cold if cold else w.cond for w in ws]
-            b.controls = control_batch.plan(self.backend, [w.request.controls for w in ws], [w.opts.guidance for w in ws])
-            body_rows = [] if b.controls is None else [conds[k] for k in b.controls.body_rows]
-            b.cond = self.backend.batch(conds + body_rows, nulls=len(ws))
+            b.call = guided_call.plan(self.backend, [w.cold if cold else w.cond for w in ws],
+                                      [w.request.controls for w in ws], [w.opts.guidance for w in ws])
             b.key = key
-        guidance = torch.tensor([w.opts.guidance for w in ws])
-        if b.controls is None:
-            return samplers.combine_guidance(self.backend.denoise(torch.cat([x, x]), torch.cat([t, t]), b.cond), guidance)
-        return b.controls.denoise(self.backend, x, t, b.cond, guidance)
+        return b.call.denoise(self.backend, x, t)
 
     def _student_x0(self, wids: list[int], ws: list[_Window], x: torch.Tensor, t: torch.Tensor,
                     cold: bool = False) -> torch.Tensor:

@@ -103,7 +103,9 @@ def test_windows_with_different_options_shared_denoiser_calls(sampled):
     out, backend = sampled
     windows = len(CASES) * len(MEANS) * WINDOWS
     assert sum(len(v) for v in out.values()) == windows
-    assert max(backend.calls) == 2 * windows  # one call carried every window (and its null rows)
+    # One call carried every window, and a null row for each guided at s != 1 (guidance 1 needs none).
+    guided = sum(o.guidance != 1.0 for o, _ in CASES) * len(MEANS) * WINDOWS
+    assert max(backend.calls) == windows + guided
     assert len(backend.calls) == max(o.steps for o, _ in CASES)
 
 
@@ -162,9 +164,10 @@ def test_history_weight_samples_between_the_cold_start_and_the_history(opts):
         expected = MU_NULL + opts.guidance * (mixed - MU_NULL)
         assert abs(np.stack(out[w]).mean() - expected) < 0.02, (w, np.stack(out[w]).mean(), expected)
     # Each step is one call for every window and one more for the cold starts of those that mix
-    # (weight 1 does not), each row with its null row.
+    # (weight 1 does not), each row with its null row where the guidance is not 1.
     windows, mixing = len(weights) * WINDOWS, (len(weights) - 1) * WINDOWS
-    assert backend.calls == [2 * windows, 2 * mixing] * opts.steps
+    rows = 2 if opts.guidance != 1.0 else 1
+    assert backend.calls == [rows * windows, rows * mixing] * opts.steps
 
 
 def test_history_weight_needs_a_history_and_costs_nothing_at_one():

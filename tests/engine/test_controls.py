@@ -77,7 +77,8 @@ def _stream(engine, rig, clip, plans, T=90, offset=0):
 
 
 def test_mixed_controls_in_one_batch_are_batch_invariant(engine, rig, clip):
-    fist = engine.resolve_controls(ControlRequest({"fist": 0.9}, guidance=1.5))  # == body guidance: no body-only row
+    body_guidance = SessionOptions().guidance
+    fist = engine.resolve_controls(ControlRequest({"fist": 0.9}, guidance=body_guidance))  # no body-only row
     both = SessionControls({"spread_left": 0.2}, "prompt 7", 3.0,
                            {**engine.resolve_controls(ControlRequest({"spread_left": 0.2})).vectors,
                             **_text(engine, 7).vectors})
@@ -268,3 +269,36 @@ def test_stale_bundled_adapters_on_the_bundled_prior_are_refused_with_the_retrai
         for k, v in train.items():  # its own recipe, where it differs from the defaults
             if v != getattr(ca.AdapterTrainConfig(), k, v) and not isinstance(v, bool):
                 assert f"--{k.replace('_', '-')} {v}" in command
+
+
+@pytest.mark.parametrize("controlled", [False, True])
+def test_windows_guided_at_1_skip_the_null_row_and_get_the_same_x0(engine, controlled):
+    """Guidance 1 gives x_u weight 0: the call leaves those windows' null rows out
+    (engine/guided_call.py) and each window's x0 is what the full layout gives."""
+    from handprior_runtime.engine import control_batch, guided_call, samplers
+
+    cfg, backend = engine.loaded.config, engine.backend
+    rng = np.random.default_rng(4)
+    B = 5
+    enc = backend.encode(rng.normal(size=(B, cfg.window_frames, cfg.num_body_joints, cfg.body_feat_dim)).astype(np.float32),
+                         rng.normal(size=(B, cfg.history_frames, 32, 6)).astype(np.float32), np.ones(B, bool))
+    conds = [(enc, k) for k in range(B)]
+    guidance = [1.0, 1.5, 1.0, 2.0, 1.0]
+    fist = engine.resolve_controls(ControlRequest({"fist": 0.9}, guidance=2.0))
+    controls = [fist, None, _text(engine, 3, 1.5), _text(engine, 5, 1.0), None] if controlled else [None] * B
+    x = torch.from_numpy(rng.normal(size=(B, cfg.window_frames, cfg.hand_dim)).astype(np.float32))
+    t = torch.tensor([30, 30, 10, 49, 0])
+
+    call = guided_call.plan(backend, conds, controls, guidance)
+    body_rows = 0 if call.controls is None else len(call.controls.body_rows)
+    assert call.nulls == 2 and call.cond.batch_size == B + body_rows + 2  # the two windows at 1.5 and 2
+    got = call.denoise(backend, x, t)
+
+    g = torch.tensor(guidance)
+    full = control_batch.plan(backend, controls, guidance)  # every window with its null row
+    if full is None:
+        want = samplers.combine_guidance(backend.denoise(torch.cat([x, x]), torch.cat([t, t]), backend.batch(conds, nulls=B)), g)
+    else:
+        rows = backend.batch(conds + [conds[k] for k in full.body_rows], nulls=B)
+        want = full.denoise(backend, x, t, rows, g)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
