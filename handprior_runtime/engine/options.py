@@ -40,7 +40,8 @@ class SessionOptions:
 
     commit: int = _option(15, "frames emitted per window; lower: less latency, "
                               f"{WINDOW_FRAMES}: the paper's whole windows", 1, WINDOW_FRAMES)
-    steps: int = _option(8, "steps of the prior's sampler ('ddim', 'ddpm'; each two denoiser passes); "
+    steps: int = _option(8, "steps of the prior's sampler ('ddim', 'ddpm'; each two denoiser passes, one at "
+                            "guidance 1); "
                             "8 is chosen by measurement (README, quality against speed); the distilled "
                             "student has its own", 1, DIFFUSION_STEPS)
     sampler: Sampler = _option("auto", "'distilled' (the few-step student of the prior: one pass per step, "
@@ -48,8 +49,14 @@ class SessionOptions:
                                        "ancestral: the paper's), or 'auto': 'distilled' where the model has a "
                                        "student and the window has no controls and a guidance it was trained "
                                        "for, else 'ddim'")
-    guidance: float = _option(1.5, "classifier-free guidance scale s (paper eq. 9); 1: the conditional "
-                                   "branch alone, 0: the unconditional one", 0.0, 20.0)
+    # 1 by measurement (README, "How much guidance"; 40 test clips x 3 seeds): against 1.5, the
+    # student's wrist 13.5 deg from the capture instead of 17.3, MPJPE 3.53 cm instead of 4.19,
+    # jerk 0.825 instead of 0.858 at the same FID (0.226 / 0.220), diversity 0.43 instead of
+    # 0.54. Guidance pushes the sample away from the unconditional branch, the wrist too far.
+    guidance: float = _option(1.0, "classifier-free guidance scale s (paper eq. 9); 1: the conditional "
+                                   "branch alone (chosen by measurement: README, how much guidance), "
+                                   "above 1: more varied hands further from the body's, 0: the "
+                                   "unconditional branch", 0.0, 20.0)
     history_weight: float = _option(1.0, "how firmly a window keeps to the hands before it: each denoising step "
                                          "mixes the prediction given the P-frame history (h) with the one given "
                                          "none (c, the cold start the prior is trained for) as c + w (h - c); "

@@ -220,11 +220,12 @@ def _model_row(engine, clips, seeds: list[int], opts: SessionOptions, label: str
 
 def _other_sampler(engine, opts: SessionOptions) -> tuple[str, str, SessionOptions] | None:
     """(methods key, label, options) of the model's other sampler, where the engine serves
-    a student: the prior's default sampler when ``opts`` runs the student, else the student."""
+    a student: the prior's default sampler when ``opts`` runs the student, else the student
+    (None where the student is not trained for ``opts``' guidance)."""
     from handprior_runtime.engine.core import runs_distilled
 
     student = getattr(engine, "student", None)
-    if student is None:
+    if student is None or not student.fits(opts.guidance):
         return None
     if runs_distilled(opts, None, student):
         o = replace(opts, sampler="ddim")

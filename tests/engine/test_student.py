@@ -125,6 +125,11 @@ def test_guidance_outside_the_trained_range(engine, clip):
     with pytest.raises(SessionError, match=r"trained for guidance in \[1, 3\]") as e:
         _stream(engine, clip, [(SessionOptions(guidance=5.0, sampler="distilled"), None)])
     assert e.value.code == "bad_options"
+    # The evaluation's second row (the student beside the prior) is left out, not an error.
+    from handprior_runtime.eval.evaluate import _other_sampler
+
+    assert _other_sampler(engine, SessionOptions(guidance=5.0, sampler="ddim")) is None
+    assert _other_sampler(engine, SessionOptions(guidance=1.5, sampler="ddim"))[0] == "model_distilled"
 
 
 def test_without_a_student(tiny_checkpoint, clip):

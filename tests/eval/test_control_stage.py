@@ -15,6 +15,8 @@ import torch
 
 from handprior_runtime.cli import main
 from handprior_runtime.data import attributes as attr
+from handprior_runtime.engine.controls import DEFAULT_CONTROL_GUIDANCE
+from handprior_runtime.engine.options import SessionOptions
 from handprior_runtime.model import adapters as ad
 from handprior_runtime.model import text_encoder
 from handprior_runtime.model.adapter_training import AdapterTrainConfig, train_adapter
@@ -77,7 +79,8 @@ def test_the_stage_writes_its_tables_and_plot(stage_run):
     doc = json.loads((out / "controllability.json").read_text())
     assert doc == json.loads((out / "metrics.json").read_text())["controllability"]
     fist = [r for r in doc["attribute"] if r["attribute"] == "fist"]
-    assert [r["settings"]["control_scale"] for r in fist] == [1.0, 1.5, 2.0]  # 1, the body's, the default
+    body, default = SessionOptions().guidance, DEFAULT_CONTROL_GUIDANCE["attribute"]
+    assert [r["settings"]["control_scale"] for r in fist] == sorted({1.0, body, default})  # 1, the body's, the default
     assert all(len(r["measured_mean"]) == 5 and r["windows"] == 3 for r in fist)
     assert (out / "controllability_fist.png").stat().st_size > 1000
     md = (out / "controllability.md").read_text()

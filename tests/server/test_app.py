@@ -10,6 +10,7 @@ import pytest
 
 from handprior_runtime.core.bvh import BvhData, format_bvh, parse_bvh
 from handprior_runtime.core.example_rigs import mixamo_rig
+from handprior_runtime.engine.options import SessionOptions
 from handprior_server import protocol as P
 from handprior_server.app import create_app
 from handprior_server.settings import Settings
@@ -184,7 +185,7 @@ def test_options_reach_the_session_and_the_step_cap_is_the_settings(client, clip
         assert opened["type"] == "opened", opened
         assert opened["options"]["eta"] == 0.5 and opened["options"]["blend"] == 0
         assert opened["options"]["history_weight"] == 0.5
-        assert opened["options"]["steps"] == MAX_STEPS and opened["options"]["guidance"] == 1.5  # the default
+        assert opened["options"]["steps"] == MAX_STEPS and opened["options"]["guidance"] == SessionOptions().guidance
         for bad, words in ((dict(steps=MAX_STEPS + 1), f"[1, {MAX_STEPS}]"), (dict(eta=2.0), "eta"),
                            (dict(blend=-1), "blend"), (dict(history_weight=2.5), "history_weight")):
             ws.send_text(json.dumps({"type": "open", "session": "x", "rig": {"hierarchy": header}, **bad}))
