@@ -1,6 +1,7 @@
 """Throughput of the inference engine, measured in one run on one machine.
 
     python benchmarks/throughput.py [--quick] [--json FILE] [--model DIR] [--steps 8] [--samplers distilled,ddim]
+                                    [--guidance 1]
     python benchmarks/throughput.py --controls [--quick] [--json FILE]
 
 Reports generated hand frames per second for one stream and in aggregate for
@@ -9,7 +10,7 @@ own sampler: 45, 15 and 5), per-window latency p50/p99, the denoiser's FLOPs per
 generated frame and the fraction of this machine's matrix-multiply peak it
 reaches (against the peak measured at the start of the run, and against the
 larger of the peaks measured just before and after it), for each sampler (the distilled
-student: one pass per step; the prior's 'ddim': two) and backend (torch; ONNX
+student: one pass per step; the prior's 'ddim': two, one at ``--guidance`` 1) and backend (torch; ONNX
 Runtime runs the prior only). Real model, real BVH bodies. The torch engine runs the
 compiled denoisers ``handprior serve`` runs (``--compile aot``, engine/aot.py; built
 first if missing), and the denoiser's rate is measured for the eager module too,
@@ -45,6 +46,7 @@ from handprior_runtime.core.bvh import read_bvh  # noqa: E402
 from handprior_runtime.model.checkpoint import load_checkpoint  # noqa: E402
 from handprior_runtime.engine.core import BUNDLED_MODEL, Engine, EngineConfig  # noqa: E402
 from handprior_runtime.model.network import denoiser_flops  # noqa: E402
+from handprior_runtime.engine.guided_call import needs_null  # noqa: E402
 from handprior_runtime.engine.options import BATCH_COMMIT, DEFAULTS  # noqa: E402
 from handprior_runtime.engine.session import RigSpec, SessionOptions  # noqa: E402
 
@@ -73,7 +75,7 @@ def _clip():
 
 
 def run_case(engine: Engine, body, hierarchy: str, sessions: int, commit: int, steps: int, frames: int,
-             controls=None, sampler: str = "ddim") -> dict:
+             controls=None, sampler: str = "ddim", guidance: float = DEFAULTS.guidance) -> dict:
     """``sessions`` streams each pushing ``frames`` frames in chunks of ``commit``
     (as a live source would), all served by one engine, each with ``controls``
     (None: none); wall time until every frame is answered."""
@@ -85,7 +87,7 @@ def run_case(engine: Engine, body, hierarchy: str, sessions: int, commit: int, s
 
         opened.append(engine.open_session(RigSpec(preset="bandai", hierarchy=hierarchy),
                                           SessionOptions(commit=commit, steps=steps, seed=k, max_pending=10**6,
-                                                         sampler=sampler), cb,
+                                                         sampler=sampler, guidance=guidance), cb,
                                           controls=controls))
     engine.stats()  # reset counters
     motion = body.motion
@@ -113,11 +115,13 @@ def run_case(engine: Engine, body, hierarchy: str, sessions: int, commit: int, s
     }
 
 
-def one_stream(engine: Engine, body, hierarchy: str, steps: int, frames: int, sampler: str = "ddim") -> dict:
+def one_stream(engine: Engine, body, hierarchy: str, steps: int, frames: int, sampler: str = "ddim",
+               guidance: float = DEFAULTS.guidance) -> dict:
     """A whole clip through one session, windows back to back (commit 45)."""
     got = []
     s = engine.open_session(RigSpec(preset="bandai", hierarchy=hierarchy),
-                            SessionOptions(commit=BATCH_COMMIT, steps=steps, max_pending=10**6, sampler=sampler),
+                            SessionOptions(commit=BATCH_COMMIT, steps=steps, max_pending=10**6, sampler=sampler,
+                                           guidance=guidance),
                             got.append)
     motion = np.concatenate([body.motion] * (frames // len(body.motion) + 1))[:frames]
     engine.stats()
@@ -134,16 +138,17 @@ def one_stream(engine: Engine, body, hierarchy: str, steps: int, frames: int, sa
             "window_ms_p50": round(float(np.percentile(lat, 50)), 2), "window_ms_p99": round(float(np.percentile(lat, 99)), 2)}
 
 
-def denoiser_rate(engine: Engine, batch: int, seconds: float = 1.0, student: bool = False, eager: bool = False) -> float:
-    """Denoiser calls per second at ``batch`` windows: the prior's call has 2x rows
-    (both guidance branches), the student's one row per window. ``eager``: the model's own
-    torch module, not the compiled package the engine runs."""
+def denoiser_rate(engine: Engine, batch: int, seconds: float = 1.0, student: bool = False, eager: bool = False,
+                  rows: int | None = None) -> float:
+    """Denoiser calls per second at ``batch`` windows of ``rows`` rows in all (default: one
+    row per window for the student, two for the prior: both guidance branches). ``eager``:
+    the model's own torch module, not the compiled package the engine runs."""
     cfg = engine.loaded.config
     body = np.zeros((batch, cfg.window_frames, cfg.num_body_joints, cfg.body_feat_dim), np.float32)
     hist = np.zeros((batch, cfg.history_frames, 32, 6), np.float32)
     c = engine.backend.encode(body, hist, np.ones(batch, bool))
-    rows = batch if student else 2 * batch
-    cond = engine.backend.batch([(c, k) for k in range(batch)], nulls=0 if student else batch)
+    rows = rows or (batch if student else 2 * batch)
+    cond = engine.backend.batch([(c, k) for k in range(batch)], nulls=rows - batch)
     x = torch.randn(rows, cfg.window_frames, cfg.hand_dim)
     t = torch.full((rows,), 10, dtype=torch.long)
     backend = engine.runner.student_backend if student else engine.backend
@@ -246,17 +251,19 @@ COMMITS = {"distilled": (45, 15, 5, 2, 1), "ddim": (45, 15, 5)}
 
 
 def sampler_cases(engine: Engine, body, hierarchy: str, sampler: str, steps: int, counts: list[int], frames: int,
-                  quick: bool, peak: float) -> dict:
+                  quick: bool, peak: float, guidance: float = DEFAULTS.guidance) -> dict:
     """One sampler on one engine: one stream, the session/commit grid, the denoiser's rate."""
-    r: dict = {"cases": []}
+    r: dict = {"cases": [], "guidance": guidance}
     if counts:
-        one_stream(engine, body, hierarchy, steps, 90, sampler)  # warm up
-        r["one_stream"] = one_stream(engine, body, hierarchy, steps, 900 if quick else 2700, sampler)
+        one_stream(engine, body, hierarchy, steps, 90, sampler, guidance)  # warm up
+        r["one_stream"] = one_stream(engine, body, hierarchy, steps, 900 if quick else 2700, sampler, guidance)
     for commit in COMMITS[sampler] if counts else ():
         for n in counts:
-            r["cases"].append(run_case(engine, body, hierarchy, n, commit, steps, frames, sampler=sampler))
+            r["cases"].append(run_case(engine, body, hierarchy, n, commit, steps, frames, sampler=sampler,
+                                       guidance=guidance))
     student = sampler == "distilled"
-    passes = engine.student.steps if student else 2 * steps  # denoiser passes (rows per window) per window
+    branches = 1 if student or not needs_null(guidance) else 2  # rows per window of a prior's call
+    passes = engine.student.steps if student else branches * steps  # denoiser passes (rows per window) per window
     flops_call = denoiser_flops(engine.loaded.config, batch=1, guidance_input=student)
     compiled = engine.compiled()["student" if student else "prior"]
     for b in (1, 16, 64, 128):
@@ -268,10 +275,10 @@ def sampler_cases(engine: Engine, body, hierarchy: str, sampler: str, steps: int
         rounds = []
         for _ in range(3):
             before = matmul_peak_gflops(1.0)
-            rate = denoiser_rate(engine, b, student=student)
-            eager = denoiser_rate(engine, b, student=student, eager=True) if compiled != "none" else rate
+            rate = denoiser_rate(engine, b, student=student, rows=branches * b)
+            eager = denoiser_rate(engine, b, student=student, eager=True, rows=branches * b) if compiled != "none" else rate
             rounds.append((rate, eager, max(before, matmul_peak_gflops(1.0))))
-        rows = b if student else 2 * b
+        rows = branches * b
         gf = lambda calls: calls * rows * flops_call / 1e9  # noqa: E731
         med = lambda xs: float(np.median(xs))  # noqa: E731
         rate, eager = med([x[0] for x in rounds]), med([x[1] for x in rounds])
@@ -338,6 +345,8 @@ def main(argv=None) -> int:
     ap.add_argument("--student", default=None, help="student directory (default: the bundled one where it fits)")
     ap.add_argument("--steps", type=int, default=DEFAULTS.steps, help="steps of the prior's sampler")
     ap.add_argument("--samplers", default="distilled,ddim")
+    ap.add_argument("--guidance", type=float, default=DEFAULTS.guidance,
+                    help="the sessions' body guidance (the prior's call has a null row per window where it is not 1)")
     ap.add_argument("--quick", action="store_true", help="fewer frames and session counts (a few minutes)")
     ap.add_argument("--backends", default="torch,onnx")
     ap.add_argument("--json", default=None, help="write the results here")
@@ -386,7 +395,7 @@ def main(argv=None) -> int:
                 print(f"[{name}] no student served: sampler 'distilled' skipped")
                 continue
             out[sampler] = sampler_cases(engine, body, hierarchy, sampler, args.steps, counts, frames, args.quick,
-                                         peak)
+                                         peak, args.guidance)
         if engine.student is not None:
             results["student"] = engine.model_info["student"]
         results["backends"][name] = out
@@ -394,7 +403,8 @@ def main(argv=None) -> int:
 
     print(f"\nmatmul peak {peak:.1f} GFLOP/s float32" + (f", {peak_bf16:.1f} bfloat16" if peak_bf16 else "") +
           f" ({threads} threads); engine precision {results['precisions']}; prior denoiser "
-          f"{denoiser_flops(cfg, batch=1) / 1e6:.1f} MFLOP per window-pass; prior sampler {args.steps} steps x 2 passes")
+          f"{denoiser_flops(cfg, batch=1) / 1e6:.1f} MFLOP per window-pass; prior sampler {args.steps} steps at "
+          f"guidance {args.guidance:g}")
     for name, samplers in results["backends"].items():
         for sampler, r in samplers.items():
             print(f"\n[{name}, {sampler}: {r['passes_per_window']} passes/window]")
