@@ -34,7 +34,7 @@ SWEEP_CONFIGS: tuple[tuple[str, int, float, int], ...] = (
     _vary(sampler="ddim"),
     _vary(sampler="ddim", steps=4),
     _vary(sampler="ddim", steps=16),
-    _vary(guidance=1.0),
+    _vary(guidance=1.5),  # the default before 2026-12-24 (README, how much guidance)
     _vary(guidance=2.5),
     _vary(guidance=4.0),
     _vary(commit=WINDOW_FRAMES),
