@@ -125,11 +125,11 @@ class _Batch:
 class Runner:
     """Executes plans on a backend: encodes new windows, runs one denoiser call over
     all stepping windows of the prior (a null row for each window guided at s != 1:
-    engine/guided_call.py) and one over those of
-    the student (if any), advances each window's sampler. The sampling arithmetic
-    is ``samplers``' (the functions the reference sampler is tested with); the array
-    format is the backend's. The student's backend takes the prior's conditions
-    (they share the condition encoder: engine/student.py)."""
+    engine/guided_call.py) and one over those of the student (if any), advances
+    each window's sampler. The sampling arithmetic is ``samplers``' (the functions
+    the reference sampler is tested with); the array format is the backend's. The
+    student's backend takes the prior's conditions (they share the condition
+    encoder: engine/student.py)."""
 
     def __init__(self, backend: Backend, student: Student | None = None, student_backend: Backend | None = None) -> None:
         self.backend = backend
