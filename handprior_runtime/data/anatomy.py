@@ -51,6 +51,7 @@ from handprior_runtime.core.kinematics import forward_kinematics
 from handprior_runtime.core.skeleton import (
     FINGERS,
     HAND_WRISTS,
+    SIDES,
     TEMPLATE,
     Skeleton,
     hand_rot_joints,
@@ -269,7 +270,7 @@ def clamp_finger_state(x: np.ndarray) -> np.ndarray:
     out = np.array(x, copy=True)
     lim = LIMITS_DEG[_joint_slice(NUM_HAND_JOINTS - 1)]
     flat = out.reshape(-1, *out.shape[-2:])  # a view: (frames, 32, 6)
-    for side, wrist in zip(("left", "right"), HAND_WRISTS):
+    for side, wrist in zip(SIDES, HAND_WRISTS):
         fingers = slice(wrist + 1, wrist + NUM_HAND_JOINTS)
         ang = hand_angles(side, rot.r6d_to_matrix(flat[:, fingers].astype(np.float64)))
         inside = _clamp_circular(ang, lim[..., 0], lim[..., 1])
