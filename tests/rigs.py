@@ -10,6 +10,7 @@ from handprior_runtime.core import rotations as rot
 from handprior_runtime.core.bvh import BvhData, BvhJoint
 from handprior_runtime.core.example_rigs import mixamo_name, mixamo_rig  # noqa: F401  (re-exported for tests)
 from handprior_runtime.core.kinematics import Motion
+from handprior_runtime.core.retarget import PRESETS
 from handprior_runtime.core.skeleton import TEMPLATE
 
 
@@ -141,7 +142,12 @@ class RigVariant:
         if self.rest == "A":
             return _a_pose_lift(t, 40.0) @ self.world
         if t.endswith("_wrist") and not self.fingers:
-            return self.truth(t.replace("wrist", "elbow"))  # a hand bone continues its forearm
+            forearm = self.truth(t.replace("wrist", "elbow"))  # a hand bone continues its forearm
+            if self.naming != "bandai":
+                return forearm
+            # ... turned about it by the preset's held twist, as the Bandai solver's hands are.
+            held = np.radians(PRESETS["bandai"].held_twist[t]) * np.sign(_bone(t)[0])
+            return rot.axis_angle_to_matrix(_bone(t) * held) @ forearm
         if (_part(t) == "hand" and not t.endswith("_wrist")) or t.endswith(("_ankle", "_foot")):
             # Fingers and feet: the parent's frame swung onto the joint's bone; a
             # finger's last segment keeps its parent's (a rig whose fingertips are

@@ -60,6 +60,14 @@ the wrist the model generates is relative to it. A rig that keeps the twist in
 its hand shows the model none, and the generated wrist then follows the
 forearm, as such a rig's hand does at rest.
 
+A solver may also hold a hand joint turned about its bone by a constant: the
+Bandai-Namco hands keep their roll at 5.4 degrees in every frame of every clip.
+That is the rig's, not motion (``RigMap.held_twist``, stated by the preset):
+the template takes it as the wrist's rest (a roll of the hand's alignment, so
+such a clip's own hands still come back channel for channel), where otherwise
+the model would learn it as a palm turned 5.4 degrees and write that turn onto
+every rig whose hand carries the twist.
+
 A rig without fingers gets the template hand attached at its wrist: on the
 template side the hand hangs off the retargeted wrist, and
 :func:`add_template_hands` adds the finger joints to the user's rig with offsets
@@ -129,6 +137,11 @@ class RigMap:
     rotation about it.
     ``facing``: the axis of a spine, neck or head joint's own frame that points
     forward while the character stands.
+    ``held_twist``: degrees by which the rig's hand joint (template wrist name)
+    is turned about its forearm in every frame: a solver's constant, not
+    motion (the Bandai-Namco hands hold 5.4). Signed as the template's twist
+    about +X, the same for mirror-image arms. The template takes it as the
+    wrist's rest, so the model's wrists carry no rig's constant onto another.
 
     What is left out is measured from the clip's motion. ``axes_up``: the up
     axis of the files the axes were stated for (a preset's); a BVH joint's frame
@@ -141,6 +154,7 @@ class RigMap:
     hinges: dict[str, tuple[float, float, float]] = field(default_factory=dict)
     facing: dict[str, tuple[float, float, float]] = field(default_factory=dict)
     axes_up: tuple[float, float, float] | None = None
+    held_twist: dict[str, float] = field(default_factory=dict)
 
     @classmethod
     def from_json(cls, path: str | Path) -> "RigMap":
@@ -153,7 +167,8 @@ class RigMap:
     @classmethod
     def from_mapping(cls, raw: dict, name: str = "custom") -> "RigMap":
         joints = raw.get("joints", raw) if isinstance(raw, dict) else None
-        hints = {k: raw.get(k, {}) for k in ("hinges", "facing")} if isinstance(raw, dict) and "joints" in raw else {}
+        hints = ({k: raw.get(k, {}) for k in ("hinges", "facing", "held_twist")}
+                 if isinstance(raw, dict) and "joints" in raw else {})
         if not isinstance(joints, dict) or not joints:
             raise RetargetError(f"rig map {name!r}: expected an object of template joint -> rig joint name(s)")
         out: dict[str, tuple[str, ...]] = {}
@@ -165,7 +180,7 @@ class RigMap:
                 raise RetargetError(f"rig map {name!r}: joint {t!r} must map to a name or a list of names")
             out[t] = names
         axes = {k: _axes(name, k, hints.get(k, {}), valid) for k, valid in (("hinges", HINGES), ("facing", SPINE))}
-        return cls(name, out, axes["hinges"], axes["facing"])
+        return cls(name, out, axes["hinges"], axes["facing"], held_twist=_held_twist(name, hints.get("held_twist", {})))
 
 
 def _axes(name: str, key: str, raw: object, valid) -> dict[str, tuple[float, float, float]]:
@@ -178,6 +193,20 @@ def _axes(name: str, key: str, raw: object, valid) -> dict[str, tuple[float, flo
             raise RetargetError(f"rig map {name!r}: {key} {t!r} must be one of {', '.join(valid)} "
                                 "with a non-zero [x, y, z] axis")
         out[t] = tuple(float(x) for x in a / np.linalg.norm(a))
+    return out
+
+
+def _held_twist(name: str, raw: object) -> dict[str, float]:
+    wrists = ("left_wrist", "right_wrist")
+    bad = RetargetError(f"rig map {name!r}: 'held_twist' must be an object of {' or '.join(wrists)} -> "
+                        "degrees between -90 and 90")
+    if not isinstance(raw, dict):
+        raise bad
+    out = {}
+    for t, v in raw.items():
+        if t not in wrists or isinstance(v, bool) or not isinstance(v, (int, float)) or not abs(v) < 90:
+            raise bad
+        out[t] = float(v)
     return out
 
 
@@ -220,6 +249,12 @@ PRESETS: dict[str, RigMap] = {
                 "left_knee": (0.0, 1.0, 0.0), "right_knee": (0.0, 1.0, 0.0)},
         facing={t: (0.0, 1.0, 0.0) for t in ("spine1", "spine3", "neck", "head")},
         axes_up=(0.0, 1.0, 0.0),
+        # Every Hand_L / Hand_R holds its X channel (its roll about the bone) at
+        # 5.4 degrees: the median over the 779 clips is 5.29 / 5.41, 96% / 98%
+        # of them within 1 degree of it, 0.05 degrees of spread within a clip
+        # (the forearm twists by 7). A solver's constant: as motion it would
+        # turn every generated palm by it on rigs whose hands carry the twist.
+        held_twist={"left_wrist": 5.4, "right_wrist": 5.4},
     ),
     # Mixamo ("mixamorig:" prefix optional): fingers LeftHandIndex1..4 (4 = tip).
     "mixamo": RigMap(
@@ -643,6 +678,9 @@ def rest_rolls(source: Motion, rig: RigMap, mapping: dict[str, int], world: np.n
         # smaller twist is how the clip stands.
         if angle and (stated is not None or np.isclose(angle, round(angle / (np.pi / 2)) * np.pi / 2)):
             rolls[t] = rolls.get(t, 0.0) + angle
+    for t, deg in rig.held_twist.items():
+        if t in mapping:  # about the wrist's own bone: +X on the left, -X on the right
+            rolls[t] = rolls.get(t, 0.0) + np.radians(deg) * float(np.sign(_bone_axis(t)[0]))
     if aligned_with != rolls:
         align = tpose_alignment(source.skeleton, mapping, world, rolls)
     return rolls, align

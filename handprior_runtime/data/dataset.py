@@ -32,11 +32,17 @@ WRIST_INDICES = (sk.BODY_JOINTS.index("left_wrist"), sk.BODY_JOINTS.index("right
 
 # The layout and meaning of a built directory's arrays. 2: the template's elbows
 # keep the twist the rig's forearm bones carry (core/retarget.py forearm_carrier),
-# where format 1 moved it into the wrist; the arrays' shapes are the same, so
-# only this tells a model trained on the one from the template's features of
-# the other.
-DATA_FORMAT = "handprior-data/2"
-_FORMAT_CHANGES = {"handprior-data/1": "its elbows carry no forearm twist (built before the forearm-twist change)"}
+# where format 1 moved it into the wrist. 3: a hand roll the rig's solver holds
+# (RigMap.held_twist, the Bandai-Namco hands' 5.4 degrees) is the wrist's rest,
+# where format 2 kept it in the captured wrists. The arrays' shapes are the
+# same, so only this tells a model trained on the one from the template's
+# features of the other.
+DATA_FORMAT = "handprior-data/3"
+_FORMAT_CHANGES = {
+    "handprior-data/1": "its elbows carry no forearm twist (built before the forearm-twist change)",
+    "handprior-data/2": "its wrists keep the Bandai-Namco solver's constant 5.4-degree hand roll as motion "
+                        "(built before the held-twist change)",
+}
 
 
 class DataFormatError(ValueError):

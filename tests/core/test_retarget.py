@@ -302,3 +302,38 @@ def test_a_bandai_rig_in_a_z_up_world_reads_as_the_same_motion(real_bvh):
     _, pa = a.fk()
     _, pb = b.fk()
     np.testing.assert_allclose(pa - pa[:, :1], pb - pb[:, :1], atol=1e-2)  # cm
+
+
+def test_a_hand_twist_the_solver_holds_is_the_wrists_rest(real_bvh):
+    """The Bandai-Namco solver holds every hand's roll about its bone at 5.4 deg
+    (the X channel, 0.05 deg of spread in a clip): a rig constant, which the
+    bandai preset states. On the template the wrists then twist about their
+    forearms by about 0 (they read 5-6 deg before, and the model carried that
+    onto every rig whose hand takes the twist), and the clip's own hands are
+    written back channel for channel."""
+    from handprior_runtime.core.bvh import read_bvh
+    from handprior_runtime.eval.metrics import forearm_twist
+
+    data = read_bvh(real_bvh)
+    src = bvh_to_motion(data)
+    x = data.rotations_deg()[:, [data.names.index("Hand_L"), data.names.index("Hand_R")], 1]
+    assert np.abs(x - 5.4).max() < 0.5  # what the preset says of this rig
+    rt = build_retargeter(src)
+    template = to_template(src, rt)
+    for side in ("left", "right"):
+        twist = forearm_twist(template.rotations[:, TEMPLATE.index(f"{side}_wrist")])
+        assert abs(twist.mean()) < 1.5, side
+    plain = replace(rt.rig, held_twist={})
+    unheld = to_template(src, build_retargeter(src, plain))
+    assert forearm_twist(unheld.rotations[:, TEMPLATE.index("left_wrist")]).mean() > 4.0  # the constant, as motion
+    back = motion_to_bvh(to_source(template, src, rt, HAND_JOINTS), data)
+    hands = [data.names.index("Hand_L"), data.names.index("Hand_R")]
+    assert _geodesic_deg(bvh_to_motion(back).rotations[:, hands], src.rotations[:, hands]).max() < 1e-4
+
+
+def test_rig_maps_state_a_held_twist():
+    m = RigMap.from_mapping({"joints": {"pelvis": "Hips"}, "held_twist": {"left_wrist": 5, "right_wrist": -3.5}})
+    assert m.held_twist == {"left_wrist": 5.0, "right_wrist": -3.5}
+    for bad in ({"left_elbow": 5}, {"left_wrist": "5"}, {"left_wrist": 120}, [5]):
+        with pytest.raises(RetargetError, match="'held_twist' must be an object of left_wrist or right_wrist"):
+            RigMap.from_mapping({"joints": {"pelvis": "Hips"}, "held_twist": bad})

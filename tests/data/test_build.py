@@ -112,17 +112,19 @@ def test_fist_curl_reaches_the_generator_and_the_manifest(bandai_dir, tmp_path, 
 
 def test_a_build_of_another_format_is_refused_by_training_and_evaluation(bandai_dir, tmp_path, capsys):
     # A format-1 build has the same array shapes, but elbows without the
-    # forearm's twist: a model trained on it would be fed features it never saw.
+    # forearm's twist: a model trained on it would be fed features it never saw;
+    # a format-2 one keeps the Bandai solver's hand roll in its wrists.
     d = tmp_path / "old"
     build_dataset([bandai_dir], d, synthetic_hands=True, mirror=False, progress=False)
     assert model_metadata(d)["dataset"]["format"] == DATA_FORMAT
     manifest = json.loads((d / "manifest.json").read_text())
-    (d / "manifest.json").write_text(json.dumps({**manifest, "format": "handprior-data/1"}))
-    for argv in (["train", "prior", "--data", str(d), "--out", str(tmp_path / "run"), "--steps", "1"],
-                 ["eval", "--data", str(d), "--out", str(tmp_path / "eval"), "--quick", "--baselines", "none"]):
-        assert main(argv) == 2
-        err = capsys.readouterr().err.strip()
-        assert "'handprior-data/1'" in err and "forearm twist" in err and "rebuild" in err and len(err.splitlines()) == 1
+    for old, why in (("handprior-data/1", "forearm twist"), ("handprior-data/2", "5.4-degree hand roll")):
+        (d / "manifest.json").write_text(json.dumps({**manifest, "format": old}))
+        for argv in (["train", "prior", "--data", str(d), "--out", str(tmp_path / "run"), "--steps", "1"],
+                     ["eval", "--data", str(d), "--out", str(tmp_path / "eval"), "--quick", "--baselines", "none"]):
+            assert main(argv) == 2
+            err = capsys.readouterr().err.strip()
+            assert f"'{old}'" in err and why in err and "rebuild" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "run" / "checkpoint").exists()
 
 
