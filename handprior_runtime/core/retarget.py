@@ -92,6 +92,7 @@ from handprior_runtime.core.kinematics import (Motion, depth_levels, forward_kin
                                                joint_position)
 from handprior_runtime.core.skeleton import (
     FINGERS,
+    SIDES,
     TEMPLATE,
     TEMPLATE_FOREARM_CM,
     Skeleton,
@@ -197,7 +198,7 @@ def _axes(name: str, key: str, raw: object, valid) -> dict[str, tuple[float, flo
 
 
 def _held_twist(name: str, raw: object) -> dict[str, float]:
-    wrists = ("left_wrist", "right_wrist")
+    wrists = tuple(f"{side}_wrist" for side in SIDES)
     bad = RetargetError(f"rig map {name!r}: 'held_twist' must be an object of {' or '.join(wrists)} -> "
                         "degrees between -90 and 90")
     if not isinstance(raw, dict):
