@@ -51,6 +51,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from handprior_runtime.core import skeleton as sk
 from handprior_runtime.data.dataset import HandWindowDataset, batch_indices
 from handprior_runtime.dataclass_cli import add_fields, given
 from handprior_runtime.engine import samplers
@@ -94,6 +95,12 @@ class DistillConfig:
     # against the target's): a plain MSE leaves a few-step student's error white,
     # which the third differences (jerk) amplify 20x; measured in README.
     derivative_weight: float = 0.0
+    # Weight of an MSE term from the student's wrists to the window's captured
+    # wrists (the training data's, not the teacher's): its minimiser is the
+    # conditional mean of the wrist given the body and history, so the student's
+    # wrist moves from the teacher's sample toward a regressor's, where the body
+    # says most of what the wrist does (measured in README, "The distilled sampler").
+    wrist_data_weight: float = 0.0
     init: str = ""  # start from this student checkpoint (same teacher and architecture) instead of the teacher
     # With init: a student of an earlier version of the teacher (the teacher since
     # fine-tuned) takes the teacher's condition encoder and settings in place of its
@@ -126,8 +133,9 @@ class DistillConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0 <= self.guidance_lo <= self.guidance_hi:
             raise ValueError(f"need 0 <= guidance_lo <= guidance_hi, got {self.guidance_lo}, {self.guidance_hi}")
-        if self.derivative_weight < 0:
-            raise ValueError(f"derivative_weight must be >= 0, got {self.derivative_weight}")
+        for name in ("derivative_weight", "wrist_data_weight"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 <= self.own_history <= 1:
             raise ValueError(f"own_history must be in [0, 1], got {self.own_history}")
         if not self.lr > 0 or not 0 <= self.ema_decay < 1:
@@ -255,6 +263,12 @@ def distillation_loss(x0: torch.Tensor, target: torch.Tensor, derivative_weight:
             a, b = a.diff(dim=1), b.diff(dim=1)
             loss = loss + derivative_weight * torch.nn.functional.mse_loss(a, b)
     return loss
+
+
+def wrist_mse(x0: torch.Tensor, hands: torch.Tensor) -> torch.Tensor:
+    """MSE over the two wrists' 6D entries of (B, L, 192) hand windows."""
+    wrists = list(sk.HAND_WRISTS)
+    return torch.nn.functional.mse_loss(x0.unflatten(-1, (-1, 6))[:, :, wrists], hands.unflatten(-1, (-1, 6))[:, :, wrists])
 
 
 # --------------------------------------------------------------------------- the student
@@ -461,6 +475,8 @@ def train_student(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | 
                 target = teacher_targets(teacher, cond, null, x_t, entry, w, c.steps)
             x0 = student.denoise(x_t, sched.timesteps[teacher_entry], cond, guidance=w)
             loss = distillation_loss(x0, target, c.derivative_weight)
+            if c.wrist_data_weight > 0:
+                loss = loss + c.wrist_data_weight * wrist_mse(x0, b["hands"])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(trainable, 1.0)

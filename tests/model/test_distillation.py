@@ -196,3 +196,23 @@ def test_own_history_feeds_the_students_own_prediction(tiny_checkpoint, data_dir
         ds.DistillConfig(own_history=1.5)
     with pytest.raises(ValueError, match="history_windows"):
         ds.DistillConfig(history_windows=0)
+
+
+def test_the_wrist_data_term_sees_the_wrists_alone_and_pulls_toward_the_capture(tiny_checkpoint, data_dir, tmp_path,
+                                                                               one_thread):
+    from handprior_runtime.core import skeleton as sk
+
+    hands = torch.zeros(2, 45, 192)
+    fingers_off = hands.clone()
+    fingers_off.unflatten(-1, (-1, 6))[:, :, 1:16] += 1.0  # every left finger joint moved, no wrist
+    assert float(ds.wrist_mse(fingers_off, hands)) == 0.0
+    wrist_off = hands.clone()
+    wrist_off.unflatten(-1, (-1, 6))[:, :, sk.HAND_WRISTS[1]] += 0.2  # the right wrist: half of the wrists' entries
+    assert float(ds.wrist_mse(wrist_off, hands)) == pytest.approx(0.5 * 0.04)
+    runs = {w: ds.train_student(tiny_checkpoint, data_dir, tmp_path / f"w{w}", ds.DistillConfig(
+        **{**CFG.__dict__, "train_steps": 2, "log_every": 1, "wrist_data_weight": w}), progress=False) for w in (0.0, 1.0)}
+    losses = {w: [json.loads(line)["loss"] for line in (r.out_dir / ds.LOG_FILE).read_text().splitlines()
+                  if json.loads(line)["kind"] == "train"] for w, r in runs.items()}
+    assert all(a > b for a, b in zip(losses[1.0], losses[0.0]))  # the same windows, one more term
+    with pytest.raises(ValueError, match="wrist_data_weight"):
+        ds.DistillConfig(wrist_data_weight=-1.0)
