@@ -34,6 +34,12 @@ def _cond(model, B: int, seed: int = 0) -> tuple[Condition, Condition]:
     return model.encode_condition(body, hist), model.null_condition(B)
 
 
+def _train_losses(run: ds.DistillResult) -> list[float]:
+    """The logged training losses of a distillation run, in step order."""
+    records = [json.loads(line) for line in (run.out_dir / ds.LOG_FILE).read_text().splitlines()]
+    return [r["loss"] for r in records if r["kind"] == "train"]
+
+
 def test_a_new_student_is_its_teachers_conditional_branch(tiny_checkpoint):
     teacher = load_checkpoint(tiny_checkpoint).model
     student = ds.make_student(teacher).eval()
@@ -188,8 +194,7 @@ def test_own_history_feeds_the_students_own_prediction(tiny_checkpoint, data_dir
     runs = {name: ds.train_student(tiny_checkpoint, data_dir, tmp_path / name, ds.DistillConfig(
         **{**CFG.__dict__, "train_steps": 2, "log_every": 1, "own_history": x, "history_windows": n}), progress=False)
         for name, x, n in (("plain", 0.0, 1), ("own", 1.0, 1), ("again", 1.0, 1), ("streams", 1.0, 3))}
-    losses = {n: [json.loads(line)["loss"] for line in (r.out_dir / ds.LOG_FILE).read_text().splitlines()
-                  if json.loads(line)["kind"] == "train"] for n, r in runs.items()}
+    losses = {n: _train_losses(r) for n, r in runs.items()}
     assert losses["own"] == losses["again"] and losses["own"] != losses["plain"]
     assert losses["streams"] not in (losses["own"], losses["plain"])  # streams of several windows (rollout_history)
     with pytest.raises(ValueError, match="own_history"):
@@ -211,8 +216,7 @@ def test_the_wrist_data_term_sees_the_wrists_alone_and_pulls_toward_the_capture(
     assert float(ds.wrist_mse(wrist_off, hands)) == pytest.approx(0.5 * 0.04)
     runs = {w: ds.train_student(tiny_checkpoint, data_dir, tmp_path / f"w{w}", ds.DistillConfig(
         **{**CFG.__dict__, "train_steps": 2, "log_every": 1, "wrist_data_weight": w}), progress=False) for w in (0.0, 1.0)}
-    losses = {w: [json.loads(line)["loss"] for line in (r.out_dir / ds.LOG_FILE).read_text().splitlines()
-                  if json.loads(line)["kind"] == "train"] for w, r in runs.items()}
+    losses = {w: _train_losses(r) for w, r in runs.items()}
     assert all(a > b for a, b in zip(losses[1.0], losses[0.0]))  # the same windows, one more term
     with pytest.raises(ValueError, match="wrist_data_weight"):
         ds.DistillConfig(wrist_data_weight=-1.0)
