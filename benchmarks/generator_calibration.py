@@ -27,7 +27,8 @@ sys.path.insert(0, str(REPO))
 
 from handprior_runtime.data import anatomy as ha  # noqa: E402
 from handprior_runtime.data.synthetic_hands import synthesize_hands  # noqa: E402
-from handprior_runtime.eval.captured import MOVING_STD_DEG, find_captured_clips, hand_flexion, on_template  # noqa: E402
+from handprior_runtime.eval.captured import (  # noqa: E402
+    MOVING_STD_DEG, find_captured_clips, flexion_corr, hand_flexion, on_template)
 from handprior_runtime.eval.hand_stats import hand_statistics, pooled, stats_table  # noqa: E402
 
 
@@ -38,7 +39,7 @@ def flexion_correlations(captured: dict[str, np.ndarray], generated: list[dict[s
     for side, real in captured.items():
         if real.std() <= MOVING_STD_DEG:
             continue
-        out[side] = [float(np.corrcoef(real, g[side])[0, 1]) if g[side].std() > 1e-6 else 0.0 for g in generated]
+        out[side] = [flexion_corr(real, g[side]) for g in generated]
     return out
 
 
@@ -53,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         ha.check_fist_curl(args.fist_curl)
         if args.seeds < 1:
             raise ValueError(f"--seeds must be at least 1, got {args.seeds}")
-        clips, skipped = find_captured_clips(args.captured)
+        clips, _ = find_captured_clips(args.captured)
         if not clips:
             raise ValueError(f"{args.captured}: no clips with captured fingers")
     except (ValueError, OSError) as exc:

@@ -176,6 +176,12 @@ def compare_hands(clip: CapturedClip, rotations: np.ndarray) -> dict:
     return out
 
 
+def flexion_corr(real: np.ndarray, gen: np.ndarray) -> float:
+    """Correlation over time of a generated hand's (T,) total flexion with the
+    captured one; 0 for a generated hand held perfectly still."""
+    return float(np.corrcoef(real, gen)[0, 1]) if gen.std() > 1e-6 else 0.0
+
+
 def flexion_agreement(clip: CapturedClip, rotations: np.ndarray) -> dict:
     """Per hand: the captured and generated total flexion's spread over time and,
     where the capture moves, their correlation."""
@@ -187,7 +193,7 @@ def flexion_agreement(clip: CapturedClip, rotations: np.ndarray) -> dict:
                  "real_mean_deg": float(real.mean()), "gen_mean_deg": float(gen.mean()),
                  "moving": bool(real.std() > MOVING_STD_DEG)}
         if entry["moving"]:
-            entry["corr"] = float(np.corrcoef(real, gen)[0, 1]) if gen.std() > 1e-6 else 0.0
+            entry["corr"] = flexion_corr(real, gen)
         out[side] = entry
     return out
 
