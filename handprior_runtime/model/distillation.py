@@ -101,6 +101,12 @@ class DistillConfig:
     # wrist moves from the teacher's sample toward a regressor's, where the body
     # says most of what the wrist does (measured in README, "The distilled sampler").
     wrist_data_weight: float = 0.0
+    # A second prior (or student) of the same sampler whose samples are the wrists'
+    # targets, the teacher's staying the fingers' (``with_wrists``): a teacher trained
+    # with squared error on the fingers follows the captured flexion but turns the
+    # wrists away (README, "Fingers from one teacher, wrists from another"), where
+    # the L1 prior's wrists are below the straight wrist on the captured clips.
+    wrist_teacher: str = ""
     init: str = ""  # start from this student checkpoint (same teacher and architecture) instead of the teacher
     # With init: a student of an earlier version of the teacher (the teacher since
     # fine-tuned) takes the teacher's condition encoder and settings in place of its
@@ -200,6 +206,15 @@ def load_teacher(directory: str | Path, teacher_steps: int, device: torch.device
     return Teacher(model, timesteps, loaded.meta["checksum"], loaded.meta["checksum"]), loaded
 
 
+def check_guidance_range(teacher: Teacher, config: DistillConfig, what: str) -> None:
+    """ValueError if a student ``teacher`` was not trained for the run's guidance range."""
+    if teacher.guidance_range is not None:
+        lo, hi = teacher.guidance_range
+        if config.guidance_lo < lo or config.guidance_hi > hi:
+            raise ValueError(f"{what} was trained for guidance in [{lo}, {hi}]; "
+                             f"the range [{config.guidance_lo}, {config.guidance_hi}] leaves it")
+
+
 def student_timesteps(teacher_timesteps: list[int], steps: int) -> list[int]:
     """The model steps of the student's entries: every r-th entry of the teacher's
     (r = len / steps), ending on its noisiest."""
@@ -265,6 +280,28 @@ def distillation_loss(x0: torch.Tensor, target: torch.Tensor, derivative_weight:
     return loss
 
 
+@torch.no_grad()
+def wrist_targets(wrist_teacher: Teacher, cond: Condition, x_t: torch.Tensor, entry: torch.Tensor,
+                  guidance: torch.Tensor, student_entries: list[int], steps: int) -> torch.Tensor:
+    """A wrist teacher's x0 targets for x_t at the student's entries: a teacher of the
+    teacher's sampler runs its steps (``teacher_targets``); an earlier student of the
+    student's own entries is one pass of it, its x0 from x_t (its single step lands
+    where it says, so that x0 is the target)."""
+    null = cond if wrist_teacher.model.config.guidance_input else wrist_teacher.model.null_like(cond)
+    if wrist_teacher.timesteps == student_entries:
+        t = torch.as_tensor(student_entries, device=x_t.device)[entry]
+        return wrist_teacher.x0(x_t, t, cond, null, guidance)
+    return teacher_targets(wrist_teacher, cond, null, x_t, entry, guidance, steps)
+
+
+def with_wrists(target: torch.Tensor, wrists_from: torch.Tensor) -> torch.Tensor:
+    """``target`` (B, L, 192) with its two wrists' 6D entries taken from ``wrists_from``."""
+    out = target.unflatten(-1, (-1, 6)).clone()
+    wrists = list(sk.HAND_WRISTS)
+    out[:, :, wrists] = wrists_from.unflatten(-1, (-1, 6))[:, :, wrists]
+    return out.flatten(-2)
+
+
 def wrist_mse(x0: torch.Tensor, hands: torch.Tensor) -> torch.Tensor:
     """MSE over the two wrists' 6D entries of (B, L, 192) hand windows."""
     wrists = list(sk.HAND_WRISTS)
@@ -312,7 +349,7 @@ def take_teacher_encoder(student: HandPrior, teacher: HandPrior) -> None:
 
 
 def distillation_meta(teacher: Teacher, loaded: LoadedModel, config: DistillConfig, step: int,
-                      val: dict | None) -> dict:
+                      val: dict | None, wrist_teacher: Teacher | None = None) -> dict:
     """What the student's checkpoint says about itself (``meta``)."""
     return {
         META_KEY: {
@@ -321,6 +358,7 @@ def distillation_meta(teacher: Teacher, loaded: LoadedModel, config: DistillConf
             "teacher_timesteps": teacher.timesteps,
             "timesteps": student_timesteps(teacher.timesteps, config.steps),
             "guidance_range": [config.guidance_lo, config.guidance_hi],
+            **({"wrists_from": wrist_teacher.checksum} if wrist_teacher is not None else {}),
             "method": "progressive distillation (one stage per run) with guidance distillation; frozen condition encoder",
             "train": asdict(config),
             "step": step,
@@ -386,11 +424,18 @@ def train_student(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | 
         n_teacher = len(teacher.timesteps)
         if n_teacher % c.steps or n_teacher == c.steps:
             raise ValueError(f"the student's steps ({c.steps}) must divide the teacher's {n_teacher} entries, and be fewer")
-        if teacher.guidance_range is not None:
-            lo, hi = teacher.guidance_range
-            if c.guidance_lo < lo or c.guidance_hi > hi:
-                raise ValueError(f"the teacher student was trained for guidance in [{lo}, {hi}]; "
-                                 f"the range [{c.guidance_lo}, {c.guidance_hi}] leaves it")
+        check_guidance_range(teacher, c, "the teacher student")
+        wrist_teacher = None
+        if c.wrist_teacher:
+            wrist_teacher, wloaded = load_teacher(c.wrist_teacher, c.teacher_steps, dev)
+            w_cfg, t_cfg = wloaded.config, loaded.config
+            own_entries = student_timesteps(teacher.timesteps, c.steps)
+            if wrist_teacher.timesteps not in (teacher.timesteps, own_entries) or (
+                    w_cfg.window_frames, w_cfg.history_frames) != (t_cfg.window_frames, t_cfg.history_frames):
+                raise ValueError(f"{c.wrist_teacher}: the wrist teacher's sampler entries must be the teacher's "
+                                 f"{teacher.timesteps} or the student's {own_entries}, and its window and history "
+                                 f"lengths the teacher's")
+            check_guidance_range(wrist_teacher, c, f"{c.wrist_teacher}: the wrist teacher")
         pcfg = loaded.config
         train_ds = HandWindowDataset(data_dir, "train", pcfg.history_frames, pcfg.window_frames)
         test_ds = HandWindowDataset(data_dir, "test", pcfg.history_frames, pcfg.window_frames)
@@ -430,7 +475,8 @@ def train_student(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | 
         last_val: dict | None = None
 
         def save(step: int) -> None:
-            save_checkpoint(out_dir / STUDENT_DIR, ema, train_ds.stats, distillation_meta(teacher, loaded, c, step, last_val))
+            save_checkpoint(out_dir / STUDENT_DIR, ema, train_ds.stats, distillation_meta(teacher, loaded, c, step, last_val,
+                                                                                      wrist_teacher))
             save_train_state(out_dir / STATE_DIR, "state", {"student": student, "ema": ema}, opt, {"step": step})
             plot_loss_curve(records, out_dir / CURVE_FILE)
 
@@ -473,6 +519,11 @@ def train_student(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | 
                 teacher_entry = (entry + 1) * r - 1
                 x_t = sched.q_sample(b["hands"], teacher_entry, noise)
                 target = teacher_targets(teacher, cond, null, x_t, entry, w, c.steps)
+                if wrist_teacher is not None:  # its own encoder on the same window
+                    wcond = wrist_teacher.model.encode_condition(hold_future(b["body"], known), b["history"],
+                                                                 keep_history=keep_hist)
+                    target = with_wrists(target, wrist_targets(wrist_teacher, wcond, x_t, entry, w,
+                                                               student_sampler.timesteps, c.steps))
             x0 = student.denoise(x_t, sched.timesteps[teacher_entry], cond, guidance=w)
             loss = distillation_loss(x0, target, c.derivative_weight)
             if c.wrist_data_weight > 0:

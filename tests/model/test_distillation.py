@@ -220,3 +220,36 @@ def test_the_wrist_data_term_sees_the_wrists_alone_and_pulls_toward_the_capture(
     assert all(a > b for a, b in zip(losses[1.0], losses[0.0]))  # the same windows, one more term
     with pytest.raises(ValueError, match="wrist_data_weight"):
         ds.DistillConfig(wrist_data_weight=-1.0)
+
+
+def test_a_wrist_teacher_gives_the_wrists_targets_and_the_teacher_the_fingers(tiny_checkpoint, data_dir, tmp_path,
+                                                                               one_thread):
+    from handprior_runtime.core import skeleton as sk
+    from handprior_runtime.model.checkpoint import save_checkpoint
+    from handprior_runtime.model.network import HandPrior
+
+    fingers, wrists = torch.zeros(2, 45, 192), torch.ones(2, 45, 192)
+    mixed = ds.with_wrists(fingers, wrists).unflatten(-1, (-1, 6))
+    is_wrist = torch.zeros(32, dtype=torch.bool)
+    is_wrist[list(sk.HAND_WRISTS)] = True
+    assert bool((mixed[:, :, is_wrist] == 1).all()) and bool((mixed[:, :, ~is_wrist] == 0).all())
+
+    torch.manual_seed(1)  # another prior of the same sampler: its wrists differ from the teacher's
+    other = tmp_path / "other"
+    loaded = load_checkpoint(tiny_checkpoint)
+    save_checkpoint(other, HandPrior("tiny"), loaded.stats, {"licence": "test only", "attribution": "random weights"})
+    cfg = {**CFG.__dict__, "train_steps": 2, "log_every": 1}
+    runs = {name: ds.train_student(tiny_checkpoint, data_dir, tmp_path / name, ds.DistillConfig(**{**cfg, "wrist_teacher": w}),
+                                   progress=False) for name, w in (("one", ""), ("two", str(other)))}
+    assert _train_losses(runs["one"]) != _train_losses(runs["two"])
+    meta = load_checkpoint(runs["two"].student_dir).meta[ds.META_KEY]
+    assert meta["wrists_from"] == load_checkpoint(other).meta["checksum"]
+    assert meta["teacher"] == loaded.meta["checksum"]  # the engine still serves it beside its teacher
+    assert "wrists_from" not in load_checkpoint(runs["one"].student_dir).meta[ds.META_KEY]
+    # An earlier student of the student's own entries gives its one pass; other entries are refused.
+    from_student = ds.train_student(tiny_checkpoint, data_dir, tmp_path / "from-student", ds.DistillConfig(
+        **{**cfg, "wrist_teacher": str(runs["one"].student_dir)}), progress=False)
+    assert _train_losses(from_student) != _train_losses(runs["one"])
+    with pytest.raises(ValueError, match="sampler entries"):
+        ds.train_student(tiny_checkpoint, data_dir, tmp_path / "bad", ds.DistillConfig(
+            **{**cfg, "steps": 1, "wrist_teacher": str(runs["one"].student_dir)}), progress=False)
