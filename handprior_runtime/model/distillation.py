@@ -104,8 +104,9 @@ class DistillConfig:
     # A second prior (or student) of the same sampler whose samples are the wrists'
     # targets, the teacher's staying the fingers' (``with_wrists``): a teacher trained
     # with squared error on the fingers follows the captured flexion but turns the
-    # wrists away (README, "Fingers from one teacher, wrists from another"), where
-    # the L1 prior's wrists are below the straight wrist on the captured clips.
+    # wrists away, where the L1 student's wrists are below the straight wrist on the
+    # captured clips. Measured (README, "Fingers from one teacher, wrists from
+    # another"): the opener fingers still turn the student's wrists.
     wrist_teacher: str = ""
     init: str = ""  # start from this student checkpoint (same teacher and architecture) instead of the teacher
     # With init: a student of an earlier version of the teacher (the teacher since
