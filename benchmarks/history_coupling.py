@@ -32,38 +32,35 @@ from handprior_runtime.data.dataset import HandWindowDataset  # noqa: E402
 from handprior_runtime.engine.options import DEFAULTS  # noqa: E402
 from handprior_runtime.eval.metrics import geodesic_deg  # noqa: E402
 from handprior_runtime.model.checkpoint import CheckpointError  # noqa: E402
-from handprior_runtime.model.distillation import load_teacher, sample_with  # noqa: E402
+from handprior_runtime.model.distillation import load_teacher, sample_with, with_wrists  # noqa: E402
 from handprior_runtime.model.training import window_batch  # noqa: E402
 
 WRISTS = list(sk.HAND_WRISTS)
-FINGERS = [j for j in range(len(sk.HAND_JOINTS)) if j not in WRISTS]
+FINGERS = [sk.HAND_JOINTS.index(n) for n in sk.FINGER_JOINTS]
 CANDIDATES = 2000  # training windows searched for the fist and the open hand
 
 
-def angle_between_deg(a: torch.Tensor, b: torch.Tensor) -> float:
-    """Mean geodesic angle (deg) between two sets of 6D rotations (..., 6)."""
+def angles_between_deg(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
+    """Geodesic angles (deg, (...)) between two sets of 6D rotations (..., 6)."""
     Ra, Rb = (rot.r6d_to_matrix(x.double().numpy()) for x in (a, b))
-    return float(geodesic_deg(Ra, Rb).mean())
+    return geodesic_deg(Ra, Rb)
 
 
-def joint_angle_deg(r6d: torch.Tensor) -> float:
-    """Mean rotation angle (deg) of 6D rotations (..., 6): their angle from rest."""
-    return angle_between_deg(r6d, torch.as_tensor(rot.identity_r6d(tuple(r6d.shape[:-1]))))
+def joint_angles_deg(r6d: torch.Tensor) -> np.ndarray:
+    """Rotation angles (deg, (...)) of 6D rotations (..., 6): their angle from rest."""
+    return angles_between_deg(r6d, torch.as_tensor(rot.identity_r6d(tuple(r6d.shape[:-1]))))
 
 
 def with_history_fingers(history: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
     """Histories (B, P, 192) whose fingers are ``pose``'s (P, 192), their wrists their own."""
-    h = history.unflatten(-1, (-1, 6)).clone()
-    h[:, :, FINGERS] = pose.unflatten(-1, (-1, 6))[None, :, FINGERS]
-    return h.flatten(-2)
+    return with_wrists(pose.expand_as(history), history)
 
 
 def fist_and_open(ds: HandWindowDataset) -> tuple[torch.Tensor, torch.Tensor]:
     """The histories (P, 192) among the split's windows whose fingers bend most and least."""
     idx = np.linspace(0, len(ds) - 1, min(CANDIDATES, len(ds))).round().astype(np.int64)
     hist = window_batch(ds, idx, torch.device("cpu"))["history"]
-    fingers = rot.r6d_to_matrix(hist.unflatten(-1, (-1, 6))[:, :, FINGERS].double().numpy())
-    closure = geodesic_deg(rot.identity(fingers.shape[:-2]), fingers).mean((1, 2))
+    closure = joint_angles_deg(hist.unflatten(-1, (-1, 6))[:, :, FINGERS]).mean((1, 2))
     return hist[int(closure.argmax())], hist[int(closure.argmin())]
 
 
@@ -90,11 +87,12 @@ def coupling(model_dir: str, data_dir: str, windows: int, seed: int) -> dict[str
     own = [sample(b["history"], x) for x in noise]
     return {
         "windows": float(len(idx)),
-        "wrist_history_deg": angle_between_deg(closed[:, :, WRISTS], opened[:, :, WRISTS]),
-        "wrist_noise_deg": angle_between_deg(own[0][:, :, WRISTS], own[1][:, :, WRISTS]),
-        "fingers_follow_deg": joint_angle_deg(closed[:, :, FINGERS]) - joint_angle_deg(opened[:, :, FINGERS]),
-        "history_fist_deg": joint_angle_deg(fist.unflatten(-1, (-1, 6))[:, FINGERS]),
-        "history_open_deg": joint_angle_deg(open_hand.unflatten(-1, (-1, 6))[:, FINGERS]),
+        "wrist_history_deg": float(angles_between_deg(closed[:, :, WRISTS], opened[:, :, WRISTS]).mean()),
+        "wrist_noise_deg": float(angles_between_deg(own[0][:, :, WRISTS], own[1][:, :, WRISTS]).mean()),
+        "fingers_follow_deg": float(joint_angles_deg(closed[:, :, FINGERS]).mean()
+                                    - joint_angles_deg(opened[:, :, FINGERS]).mean()),
+        "history_fist_deg": float(joint_angles_deg(fist.unflatten(-1, (-1, 6))[:, FINGERS]).mean()),
+        "history_open_deg": float(joint_angles_deg(open_hand.unflatten(-1, (-1, 6))[:, FINGERS]).mean()),
     }
 
 

@@ -288,7 +288,7 @@ def wrist_targets(wrist_teacher: Teacher, cond: Condition, x_t: torch.Tensor, en
     teacher's sampler runs its steps (``teacher_targets``); an earlier student of the
     student's own entries is one pass of it, its x0 from x_t (its single step lands
     where it says, so that x0 is the target)."""
-    null = cond if wrist_teacher.model.config.guidance_input else wrist_teacher.model.null_like(cond)
+    null = wrist_teacher.model.null_like(cond)  # a student's x0 leaves it out
     if wrist_teacher.timesteps == student_entries:
         t = torch.as_tensor(student_entries, device=x_t.device)[entry]
         return wrist_teacher.x0(x_t, t, cond, null, guidance)
@@ -514,15 +514,14 @@ def train_student(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | 
                 b["history"] = rollout_history(own, train_ds, idx, b["history"], c.own_history, c.history_windows,
                                                gen, dev)
             with torch.no_grad():
-                cond = teacher.model.encode_condition(hold_future(b["body"], known), b["history"],
-                                                      keep_history=keep_hist)
+                body = hold_future(b["body"], known)
+                cond = teacher.model.encode_condition(body, b["history"], keep_history=keep_hist)
                 null = teacher.model.null_like(cond)
                 teacher_entry = (entry + 1) * r - 1
                 x_t = sched.q_sample(b["hands"], teacher_entry, noise)
                 target = teacher_targets(teacher, cond, null, x_t, entry, w, c.steps)
                 if wrist_teacher is not None:  # its own encoder on the same window
-                    wcond = wrist_teacher.model.encode_condition(hold_future(b["body"], known), b["history"],
-                                                                 keep_history=keep_hist)
+                    wcond = wrist_teacher.model.encode_condition(body, b["history"], keep_history=keep_hist)
                     target = with_wrists(target, wrist_targets(wrist_teacher, wcond, x_t, entry, w,
                                                                student_sampler.timesteps, c.steps))
             x0 = student.denoise(x_t, sched.timesteps[teacher_entry], cond, guidance=w)
