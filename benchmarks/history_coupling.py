@@ -32,7 +32,8 @@ from handprior_runtime.data.dataset import HandWindowDataset  # noqa: E402
 from handprior_runtime.engine.options import DEFAULTS  # noqa: E402
 from handprior_runtime.eval.metrics import geodesic_deg  # noqa: E402
 from handprior_runtime.model.checkpoint import CheckpointError  # noqa: E402
-from handprior_runtime.model.distillation import load_teacher, sample_with, with_wrists  # noqa: E402
+from handprior_runtime.model.distillation import load_teacher, sample_with  # noqa: E402
+from handprior_runtime.model.network import with_wrists  # noqa: E402
 from handprior_runtime.model.training import window_batch  # noqa: E402
 
 WRISTS = list(sk.HAND_WRISTS)

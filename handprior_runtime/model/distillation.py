@@ -59,7 +59,7 @@ from handprior_runtime.engine.options import DEFAULTS, SessionOptions
 from handprior_runtime.engine.samplers import schedule_over
 from handprior_runtime.model.checkpoint import LoadedModel, load_checkpoint, save_checkpoint
 from handprior_runtime.model.diffusion import CosineSchedule
-from handprior_runtime.model.network import Condition, HandPrior, hold_future, sample_condition_masks
+from handprior_runtime.model.network import Condition, HandPrior, hold_future, sample_condition_masks, with_wrists
 from handprior_runtime.model.train_state import check_run_dir, load_train_state, save_train_state
 from handprior_runtime.model.training import (
     HistoryPredictor,
@@ -293,14 +293,6 @@ def wrist_targets(wrist_teacher: Teacher, cond: Condition, x_t: torch.Tensor, en
         t = torch.as_tensor(student_entries, device=x_t.device)[entry]
         return wrist_teacher.x0(x_t, t, cond, null, guidance)
     return teacher_targets(wrist_teacher, cond, null, x_t, entry, guidance, steps)
-
-
-def with_wrists(target: torch.Tensor, wrists_from: torch.Tensor) -> torch.Tensor:
-    """``target`` (B, L, 192) with its two wrists' 6D entries taken from ``wrists_from``."""
-    out = target.unflatten(-1, (-1, 6)).clone()
-    wrists = list(sk.HAND_WRISTS)
-    out[:, :, wrists] = wrists_from.unflatten(-1, (-1, 6))[:, :, wrists]
-    return out.flatten(-2)
 
 
 def wrist_mse(x0: torch.Tensor, hands: torch.Tensor) -> torch.Tensor:

@@ -390,6 +390,14 @@ def hide_wrists(hands: torch.Tensor) -> torch.Tensor:
     return (hands.reshape(B, T, -1, ROT6D) * keep).reshape(hands.shape)
 
 
+def with_wrists(target: torch.Tensor, wrists_from: torch.Tensor) -> torch.Tensor:
+    """``target`` (B, T, 192) with its two wrists' 6D entries taken from ``wrists_from``."""
+    out = target.unflatten(-1, (-1, ROT6D)).clone()
+    wrists = list(sk.HAND_WRISTS)
+    out[:, :, wrists] = wrists_from.unflatten(-1, (-1, ROT6D))[:, :, wrists]
+    return out.flatten(-2)
+
+
 # --------------------------------------------------------------------------- blocks
 
 

@@ -15,7 +15,7 @@ from safetensors.torch import load_file
 from handprior_runtime.data.dataset import HandWindowDataset, make_synthetic_dataset
 from handprior_runtime.model import distillation as ds
 from handprior_runtime.model.checkpoint import load_checkpoint
-from handprior_runtime.model.network import Condition
+from handprior_runtime.model.network import Condition, with_wrists
 from handprior_runtime.model.training import window_batch
 
 CFG = ds.DistillConfig(steps=2, teacher_steps=4, train_steps=6, batch_size=4, log_every=2, ckpt_every=3, val_every=3,
@@ -229,7 +229,7 @@ def test_a_wrist_teacher_gives_the_wrists_targets_and_the_teacher_the_fingers(ti
     from handprior_runtime.model.network import HandPrior
 
     fingers, wrists = torch.zeros(2, 45, 192), torch.ones(2, 45, 192)
-    mixed = ds.with_wrists(fingers, wrists).unflatten(-1, (-1, 6))
+    mixed = with_wrists(fingers, wrists).unflatten(-1, (-1, 6))
     is_wrist = torch.zeros(32, dtype=torch.bool)
     is_wrist[list(sk.HAND_WRISTS)] = True
     assert bool((mixed[:, :, is_wrist] == 1).all()) and bool((mixed[:, :, ~is_wrist] == 0).all())
