@@ -3,14 +3,12 @@ real `websockets` client (and the handprior_client library and CLI)."""
 
 from __future__ import annotations
 
-import asyncio
 import importlib.util
 import json
 import math
 import signal
 
 import httpx
-import msgpack
 import numpy as np
 import pytest
 import websockets
