@@ -55,6 +55,7 @@ from handprior_runtime.model.network import (
     get_config,
     hold_future,
     sample_condition_masks,
+    with_wrists,
 )
 from handprior_runtime.model.train_state import check_run_dir, load_train_state, save_train_state
 
@@ -112,6 +113,11 @@ class TrainConfig:
     history_windows: int = _knob(1, "windows of the model's own stream behind an --own-history window's "
                                     "history (more than 1: the history after 1 to this many windows of its "
                                     "own, rollout_history; 1: one window)")
+    finger_swap: float = _knob(0.0, "fraction of windows that take another window's fingers, history and window "
+                                    "alike, and keep their own body and wrists: the fingers are generated apart "
+                                    "from the captured wrists, so a history's fingers tell nothing of the wrist, "
+                                    "yet a prior trained without this turns its wrists with them (README, 'Wrists "
+                                    "apart from the fingers')")
     wrist_weight: float = _knob(1.0, "weight of the wrists' rotations in L_rec against each finger joint's (1: "
                                       "the paper's plain mean; the wrists are 2 of the 32 rotations)")
     rec_norm: str = _knob("l1", "norm of L_rec: l1 (the paper's; the denoiser learns the conditional median, "
@@ -159,8 +165,9 @@ class TrainConfig:
         for name in ("val_batches", "sample_eval_windows", "weight_decay", "grad_clip", "history_noise", "wrist_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not 0 <= self.own_history <= 1:
-            raise ValueError(f"own_history must be in [0, 1], got {self.own_history}")
+        for name in ("own_history", "finger_swap"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.history_windows < 1:
             raise ValueError(f"history_windows must be >= 1, got {self.history_windows}")
         if self.warmup_steps is not None and self.warmup_steps < 0:
@@ -403,6 +410,28 @@ def rollout_history(predict: HistoryPredictor, ds: HandWindowDataset, idx: np.nd
     out = history.clone()
     out[torch.as_tensor(rows, device=device)] = carried
     return out
+
+
+def swap_fingers(history: torch.Tensor, hands: torch.Tensor, fraction: float,
+                 g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """``history`` (B, P, D) and ``hands`` (B, L, D) with a ``fraction`` of the rows'
+    fingers taken from another row of the batch, its history's and its window's
+    together (so the window still continues its history), the row keeping its own
+    wrists. The data's fingers are drawn apart from its captured wrists, but a
+    frame is one token, and a prior trained on whole rows moved its wrists 1.7-2.1x
+    the noise's spread when only its history's fingers changed (README, "Wrists
+    apart from the fingers"); rows whose fingers are another body's show it that
+    the wrist comes from the body."""
+    B = hands.shape[0]
+    rows = torch.nonzero(torch.rand(B, generator=g) < fraction).flatten()
+    partner = torch.randperm(B, generator=g)
+    if rows.numel() == 0:
+        return history, hands
+    src, dst = partner[rows].to(hands.device), rows.to(hands.device)
+    history, hands = history.clone(), hands.clone()
+    history[dst] = with_wrists(history[src], history[dst])
+    hands[dst] = with_wrists(hands[src], hands[dst])
+    return history, hands
 
 
 # ---- resume state (safetensors for tensors, JSON for scalars; no pickle)
@@ -729,6 +758,7 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
             "wrist_weight": c.wrist_weight,
             "own_history": c.own_history,
             "history_windows": c.history_windows,
+            "finger_swap": c.finger_swap,
             "rec_norm": c.rec_norm,
             "init": c.init,
             "parameters": count_parameters(model),
@@ -797,6 +827,8 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
             if c.own_history > 0:  # drawn after the others too
                 b["history"] = rollout_history(one_pass(model), train_ds, idx, b["history"], c.own_history,
                                                c.history_windows, g, dev)
+            if c.finger_swap > 0:  # drawn last, so runs without it keep their trajectory
+                b["history"], b["hands"] = swap_fingers(b["history"], b["hands"], c.finger_swap, g)
             body = hold_future(b["body"], known)
             x_t = schedule.q_sample(b["hands"], t, noise)
             with autocast():

@@ -24,7 +24,7 @@ from handprior_runtime.data.dataset import (
 )
 from handprior_runtime.model.checkpoint import load_checkpoint
 from handprior_runtime.model.network import CONFIGS
-from handprior_runtime.model.training import TrainConfig, load_train_config, lr_at, train_prior
+from handprior_runtime.model.training import TrainConfig, load_train_config, lr_at, swap_fingers, train_prior
 
 REPO = Path(__file__).resolve().parents[2]
 FAST = dict(config="tiny", val_batches=1, sample_eval_windows=0, log_every=1)
@@ -358,6 +358,25 @@ def test_own_history_changes_the_run_and_keeps_it_reproducible(data_dir, tmp_pat
     assert rollout == rollout_again and rollout != own
     with pytest.raises(ValueError, match="history_windows"):
         TrainConfig(history_windows=0)
+
+
+def test_swap_fingers_moves_history_and_window_fingers_together_and_keeps_the_wrists():
+    B, P, L, D = 16, 3, 5, len(sk.HAND_JOINTS) * 6
+    history, hands = torch.randn(B, P, D), torch.randn(B, L, D)
+    same_h, same_w = swap_fingers(history, hands, 0.0, torch.Generator().manual_seed(0))
+    assert torch.equal(same_h, history) and torch.equal(same_w, hands)  # a fraction of 0 swaps nothing
+    new_h, new_w = swap_fingers(history, hands, 1.0, torch.Generator().manual_seed(0))
+    wrists = [j * 6 + k for j in sk.HAND_WRISTS for k in range(6)]
+    fingers = [i for i in range(D) if i not in wrists]
+    assert torch.equal(new_h[..., wrists], history[..., wrists]) and torch.equal(new_w[..., wrists], hands[..., wrists])
+    for row in range(B):  # each row's history and window fingers are one other row's, the same one
+        src = [r for r in range(B) if torch.equal(new_h[row][..., fingers], history[r][..., fingers])]
+        assert len(src) == 1 and torch.equal(new_w[row][..., fingers], hands[src[0]][..., fingers])
+    assert not torch.equal(new_h, history)
+    again = swap_fingers(history, hands, 1.0, torch.Generator().manual_seed(0))
+    assert torch.equal(again[0], new_h) and torch.equal(again[1], new_w)
+    with pytest.raises(ValueError, match="finger_swap"):
+        TrainConfig(finger_swap=-0.1)
 
 
 def test_training_the_null_alone_keeps_the_conditional_branch(data_dir, tmp_path):
