@@ -114,10 +114,9 @@ class TrainConfig:
                                     "history (more than 1: the history after 1 to this many windows of its "
                                     "own, rollout_history; 1: one window)")
     finger_swap: float = _knob(0.0, "fraction of windows that take another window's fingers, history and window "
-                                    "alike, and keep their own body and wrists: the fingers are generated apart "
-                                    "from the captured wrists, so a history's fingers tell nothing of the wrist, "
-                                    "yet a prior trained without this turns its wrists with them (README, 'Wrists "
-                                    "apart from the fingers')")
+                                    "alike, and keep their own body and wrists, so that a history's fingers stop "
+                                    "turning the wrist; it also weakens how the fingers follow the body (README, "
+                                    "'Wrists apart from the fingers')")
     wrist_weight: float = _knob(1.0, "weight of the wrists' rotations in L_rec against each finger joint's (1: "
                                       "the paper's plain mean; the wrists are 2 of the 32 rotations)")
     rec_norm: str = _knob("l1", "norm of L_rec: l1 (the paper's; the denoiser learns the conditional median, "
@@ -417,11 +416,11 @@ def swap_fingers(history: torch.Tensor, hands: torch.Tensor, fraction: float,
     """``history`` (B, P, D) and ``hands`` (B, L, D) with a ``fraction`` of the rows'
     fingers taken from another row of the batch, its history's and its window's
     together (so the window still continues its history), the row keeping its own
-    wrists. The data's fingers are drawn apart from its captured wrists, but a
-    frame is one token, and a prior trained on whole rows moved its wrists 1.7-2.1x
-    the noise's spread when only its history's fingers changed (README, "Wrists
-    apart from the fingers"); rows whose fingers are another body's show it that
-    the wrist comes from the body."""
+    wrists. A prior trained on whole rows moved its wrists 1.7-2.1x the noise's
+    spread when only its history's fingers changed; rows whose fingers are another
+    body's show it that the wrist comes from the body (1.3x at a fraction of 0.5),
+    and also that the fingers follow the body less (README, "Wrists apart from the
+    fingers")."""
     B = hands.shape[0]
     rows = torch.nonzero(torch.rand(B, generator=g) < fraction).flatten()
     partner = torch.randperm(B, generator=g)
