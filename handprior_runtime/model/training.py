@@ -67,6 +67,7 @@ CURVE_FILE = "loss_curve.png"
 CONFIG_FILE = "train_config.json"
 AMP_MODES = ("auto", "bf16", "fp16", "off")
 TRAIN_PARAMS = ("all", "null")  # TrainConfig.train_params
+FINGER_SWAP_LOSSES = ("all", "wrists")  # TrainConfig.finger_swap_loss
 # The null (CFG) embeddings: what train_params="null" trains.
 NULL_PARAMS = frozenset({"null_body", "null_history"})
 
@@ -117,6 +118,10 @@ class TrainConfig:
                                     "alike, and keep their own body and wrists, so that a history's fingers stop "
                                     "turning the wrist; it also weakens how the fingers follow the body (README, "
                                     "'Wrists apart from the fingers')")
+    finger_swap_loss: str = _knob("all", "what of a --finger-swap window is trained: all (its wrists and the other "
+                                         "body's fingers) or wrists (its fingers, made for another body, are left "
+                                         "out of the loss, so the fingers keep following their own body)",
+                                  choices=FINGER_SWAP_LOSSES)
     wrist_weight: float = _knob(1.0, "weight of the wrists' rotations in L_rec against each finger joint's (1: "
                                       "the paper's plain mean; the wrists are 2 of the 32 rotations)")
     rec_norm: str = _knob("l1", "norm of L_rec: l1 (the paper's; the denoiser learns the conditional median, "
@@ -167,6 +172,9 @@ class TrainConfig:
         for name in ("own_history", "finger_swap"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.finger_swap_loss not in FINGER_SWAP_LOSSES:
+            raise ValueError(f"finger_swap_loss must be one of {', '.join(FINGER_SWAP_LOSSES)}, "
+                             f"got {self.finger_swap_loss!r}")
         if self.history_windows < 1:
             raise ValueError(f"history_windows must be >= 1, got {self.history_windows}")
         if self.warmup_steps is not None and self.warmup_steps < 0:
@@ -412,9 +420,9 @@ def rollout_history(predict: HistoryPredictor, ds: HandWindowDataset, idx: np.nd
 
 
 def swap_fingers(history: torch.Tensor, hands: torch.Tensor, fraction: float,
-                 g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+                 g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``history`` (B, P, D) and ``hands`` (B, L, D) with a ``fraction`` of the rows'
-    fingers taken from another row of the batch, its history's and its window's
+    fingers taken from another row of the batch (and a (B,) mask of those rows), its history's and its window's
     together (so the window still continues its history), the row keeping its own
     wrists. A prior trained on whole rows moved its wrists 1.7-2.1x the noise's
     spread when only its history's fingers changed; rows whose fingers are another
@@ -422,15 +430,25 @@ def swap_fingers(history: torch.Tensor, hands: torch.Tensor, fraction: float,
     and also that the fingers follow the body less (README, "Wrists apart from the
     fingers")."""
     B = hands.shape[0]
-    rows = torch.nonzero(torch.rand(B, generator=g) < fraction).flatten()
+    swapped = torch.rand(B, generator=g) < fraction
+    rows = torch.nonzero(swapped).flatten()
     partner = torch.randperm(B, generator=g)
     if rows.numel() == 0:
-        return history, hands
+        return history, hands, swapped.to(hands.device)
     src, dst = partner[rows].to(hands.device), rows.to(hands.device)
     history, hands = history.clone(), hands.clone()
     history[dst] = with_wrists(history[src], history[dst])
     hands[dst] = with_wrists(hands[src], hands[dst])
-    return history, hands
+    return history, hands, swapped.to(hands.device)
+
+
+def wrists_only(pred: torch.Tensor, target: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """``pred`` (B, L, D) with the fingers of the ``rows`` (a (B,) mask) replaced by
+    ``target``'s, so that a loss on the result trains only those rows' wrists
+    (TrainConfig.finger_swap_loss 'wrists'): a swapped row's fingers were made for
+    another body, and training them teaches the fingers not to follow their own
+    (README, "Wrists apart from the fingers")."""
+    return torch.where(rows.view(-1, 1, 1), with_wrists(target, pred), pred)
 
 
 # ---- resume state (safetensors for tensors, JSON for scalars; no pickle)
@@ -758,6 +776,7 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
             "own_history": c.own_history,
             "history_windows": c.history_windows,
             "finger_swap": c.finger_swap,
+            "finger_swap_loss": c.finger_swap_loss,
             "rec_norm": c.rec_norm,
             "init": c.init,
             "parameters": count_parameters(model),
@@ -826,13 +845,17 @@ def _train(data_dir: Path, out_dir: Path, c: TrainConfig, run: _Run, *, resume: 
             if c.own_history > 0:  # drawn after the others too
                 b["history"] = rollout_history(one_pass(model), train_ds, idx, b["history"], c.own_history,
                                                c.history_windows, g, dev)
+            swapped = None
             if c.finger_swap > 0:  # drawn last, so runs without it keep their trajectory
-                b["history"], b["hands"] = swap_fingers(b["history"], b["hands"], c.finger_swap, g)
+                b["history"], b["hands"], swapped = swap_fingers(b["history"], b["hands"], c.finger_swap, g)
             body = hold_future(b["body"], known)
             x_t = schedule.q_sample(b["hands"], t, noise)
             with autocast():
                 x0_hat = train_model(x_t, t, body, b["history"], keep, keep_hist)
-            loss, terms = prior_loss(x0_hat.float(), b["hands"], b["wrist"], wrist_weight=c.wrist_weight, rec_norm=c.rec_norm)
+            x0_hat = x0_hat.float()
+            if swapped is not None and c.finger_swap_loss == "wrists":
+                x0_hat = wrists_only(x0_hat, b["hands"], swapped)
+            loss, terms = prior_loss(x0_hat, b["hands"], b["wrist"], wrist_weight=c.wrist_weight, rec_norm=c.rec_norm)
             opt.zero_grad(set_to_none=True)
             if scaler is not None and scaler.is_enabled():
                 scaler.scale(loss).backward()

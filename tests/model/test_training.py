@@ -24,7 +24,14 @@ from handprior_runtime.data.dataset import (
 )
 from handprior_runtime.model.checkpoint import load_checkpoint
 from handprior_runtime.model.network import CONFIGS
-from handprior_runtime.model.training import TrainConfig, load_train_config, lr_at, swap_fingers, train_prior
+from handprior_runtime.model.training import (
+    TrainConfig,
+    load_train_config,
+    lr_at,
+    swap_fingers,
+    train_prior,
+    wrists_only,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 FAST = dict(config="tiny", val_batches=1, sample_eval_windows=0, log_every=1)
@@ -363,9 +370,11 @@ def test_own_history_changes_the_run_and_keeps_it_reproducible(data_dir, tmp_pat
 def test_swap_fingers_moves_history_and_window_fingers_together_and_keeps_the_wrists():
     B, P, L, D = 16, 3, 5, len(sk.HAND_JOINTS) * 6
     history, hands = torch.randn(B, P, D), torch.randn(B, L, D)
-    same_h, same_w = swap_fingers(history, hands, 0.0, torch.Generator().manual_seed(0))
+    same_h, same_w, none = swap_fingers(history, hands, 0.0, torch.Generator().manual_seed(0))
     assert torch.equal(same_h, history) and torch.equal(same_w, hands)  # a fraction of 0 swaps nothing
-    new_h, new_w = swap_fingers(history, hands, 1.0, torch.Generator().manual_seed(0))
+    assert not none.any()
+    new_h, new_w, every = swap_fingers(history, hands, 1.0, torch.Generator().manual_seed(0))
+    assert every.all()
     wrists = [j * 6 + k for j in sk.HAND_WRISTS for k in range(6)]
     fingers = [i for i in range(D) if i not in wrists]
     assert torch.equal(new_h[..., wrists], history[..., wrists]) and torch.equal(new_w[..., wrists], hands[..., wrists])
@@ -377,6 +386,20 @@ def test_swap_fingers_moves_history_and_window_fingers_together_and_keeps_the_wr
     assert torch.equal(again[0], new_h) and torch.equal(again[1], new_w)
     with pytest.raises(ValueError, match="finger_swap"):
         TrainConfig(finger_swap=-0.1)
+    with pytest.raises(ValueError, match="finger_swap_loss"):
+        TrainConfig(finger_swap_loss="fingers")
+
+
+def test_wrists_only_trains_a_swapped_rows_wrists_and_every_other_rows_whole_hand():
+    B, L, D = 4, 5, len(sk.HAND_JOINTS) * 6
+    pred, target = torch.randn(B, L, D, requires_grad=True), torch.randn(B, L, D)
+    rows = torch.tensor([True, False, True, False])
+    (wrists_only(pred, target, rows) - target).abs().sum().backward()
+    grad = pred.grad.unflatten(-1, (-1, 6))
+    wrists = list(sk.HAND_WRISTS)
+    fingers = [j for j in range(len(sk.HAND_JOINTS)) if j not in wrists]
+    assert bool((grad[rows][:, :, fingers] == 0).all())  # another body's fingers teach nothing
+    assert bool((grad[rows][:, :, wrists] != 0).all()) and bool((grad[~rows] != 0).all())
 
 
 def test_training_the_null_alone_keeps_the_conditional_branch(data_dir, tmp_path):
