@@ -45,7 +45,7 @@ import copy
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +66,7 @@ from handprior_runtime.model.training import (
     derived_seed,
     plot_loss_curve,
     rollout_history,
+    swap_fingers,
     truncate_log,
     window_batch,
 )
@@ -76,6 +77,7 @@ LOG_FILE = "train_log.jsonl"
 CURVE_FILE = "loss_curve.png"
 CONFIG_FILE = "distill_config.json"
 META_KEY = "distillation"
+WRIST_HISTORIES = ("stream", "captured")  # DistillConfig.wrist_history
 
 
 @dataclass(frozen=True)
@@ -108,6 +110,18 @@ class DistillConfig:
     # captured clips. Measured (README, "Fingers from one teacher, wrists from
     # another"): the opener fingers still turn the student's wrists.
     wrist_teacher: str = ""
+    # The history the wrist teacher sees: the student's ("stream"), or the window's
+    # captured history's fingers with the stream's wrists ("captured"), so the
+    # student learns the wrists its wrist teacher gives the data's fingers whatever
+    # fingers its own stream (or --finger-swap) puts in its history: a student's
+    # opener fingers turned the wrist teacher's wrists, and so its own.
+    wrist_history: str = field(default="stream", metadata={"choices": WRIST_HISTORIES})
+    # Fraction of windows whose history's (and window's) fingers are another
+    # window's, each keeping its own body and wrists (training.swap_fingers), for
+    # the student and the teacher; with wrist_history "captured" the wrist teacher
+    # still sees the window's own fingers, so the student's wrists learn not to
+    # follow its history's fingers.
+    finger_swap: float = 0.0
     init: str = ""  # start from this student checkpoint (same teacher and architecture) instead of the teacher
     # With init: a student of an earlier version of the teacher (the teacher since
     # fine-tuned) takes the teacher's condition encoder and settings in place of its
@@ -143,8 +157,13 @@ class DistillConfig:
         for name in ("derivative_weight", "wrist_data_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not 0 <= self.own_history <= 1:
-            raise ValueError(f"own_history must be in [0, 1], got {self.own_history}")
+        for name in ("own_history", "finger_swap"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.wrist_history not in WRIST_HISTORIES:
+            raise ValueError(f"wrist_history must be one of {', '.join(WRIST_HISTORIES)}, got {self.wrist_history!r}")
+        if self.wrist_history != "stream" and not self.wrist_teacher:
+            raise ValueError("wrist_history 'captured' needs a wrist_teacher")
         if not self.lr > 0 or not 0 <= self.ema_decay < 1:
             raise ValueError(f"need lr > 0 and ema_decay in [0, 1), got {self.lr}, {self.ema_decay}")
 
@@ -502,9 +521,12 @@ def train_student(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | 
             entry = torch.randint(0, c.steps, (B,), generator=gen).to(dev)
             w = (c.guidance_lo + (c.guidance_hi - c.guidance_lo) * torch.rand(B, generator=gen)).to(dev)
             noise = torch.randn(b["hands"].shape, generator=gen).to(dev)
+            captured = b["history"]
             if c.own_history > 0:  # drawn after the others, so runs without it keep their trajectory
                 b["history"] = rollout_history(own, train_ds, idx, b["history"], c.own_history, c.history_windows,
                                                gen, dev)
+            if c.finger_swap > 0:  # drawn last, as the prior's
+                b["history"], b["hands"], _ = swap_fingers(b["history"], b["hands"], c.finger_swap, gen)
             with torch.no_grad():
                 body = hold_future(b["body"], known)
                 cond = teacher.model.encode_condition(body, b["history"], keep_history=keep_hist)
@@ -513,7 +535,8 @@ def train_student(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | 
                 x_t = sched.q_sample(b["hands"], teacher_entry, noise)
                 target = teacher_targets(teacher, cond, null, x_t, entry, w, c.steps)
                 if wrist_teacher is not None:  # its own encoder on the same window
-                    wcond = wrist_teacher.model.encode_condition(body, b["history"], keep_history=keep_hist)
+                    whist = with_wrists(captured, b["history"]) if c.wrist_history == "captured" else b["history"]
+                    wcond = wrist_teacher.model.encode_condition(body, whist, keep_history=keep_hist)
                     target = with_wrists(target, wrist_targets(wrist_teacher, wcond, x_t, entry, w,
                                                                student_sampler.timesteps, c.steps))
             x0 = student.denoise(x_t, sched.timesteps[teacher_entry], cond, guidance=w)

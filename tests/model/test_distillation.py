@@ -253,3 +253,33 @@ def test_a_wrist_teacher_gives_the_wrists_targets_and_the_teacher_the_fingers(ti
     with pytest.raises(ValueError, match="sampler entries"):
         ds.train_student(tiny_checkpoint, data_dir, tmp_path / "bad", ds.DistillConfig(
             **{**cfg, "steps": 1, "wrist_teacher": str(runs["one"].student_dir)}), progress=False)
+
+
+def test_the_wrist_teacher_can_see_the_captured_fingers_whatever_the_students_history_holds(tiny_checkpoint, data_dir,
+                                                                                           tmp_path, one_thread):
+    from handprior_runtime.model.checkpoint import save_checkpoint
+    from handprior_runtime.model.network import HandPrior
+
+    torch.manual_seed(1)
+    other = tmp_path / "other"
+    save_checkpoint(other, HandPrior("tiny"), load_checkpoint(tiny_checkpoint).stats,
+                    {"licence": "test only", "attribution": "random weights"})
+    cfg = {**CFG.__dict__, "train_steps": 2, "log_every": 1, "wrist_teacher": str(other)}
+
+    def losses(name: str, **kw) -> list[float]:
+        return _train_losses(ds.train_student(tiny_checkpoint, data_dir, tmp_path / name,
+                                              ds.DistillConfig(**{**cfg, **kw}), progress=False))
+
+    # With the captured history in every window the two are the same run ...
+    stream = losses("stream")
+    assert stream == losses("captured", wrist_history="captured")
+    # ... and with other fingers in the student's history they part.
+    swapped = losses("swap", finger_swap=1.0)
+    assert swapped != stream
+    assert swapped != losses("swap-captured", finger_swap=1.0, wrist_history="captured")
+    with pytest.raises(ValueError, match="wrist_teacher"):
+        ds.DistillConfig(wrist_history="captured")
+    with pytest.raises(ValueError, match="wrist_history"):
+        ds.DistillConfig(wrist_history="future", wrist_teacher=str(other))
+    with pytest.raises(ValueError, match="finger_swap"):
+        ds.DistillConfig(finger_swap=1.5)
