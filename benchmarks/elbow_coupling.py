@@ -6,9 +6,9 @@ Captured hands close as the elbow bends (3-6 degrees of total flexion per degree
 of elbow on the real-finger clips, README "How the fingers follow the elbow").
 Here, on ``--windows`` test windows of a data build, the total finger flexion
 of each hand (its 15 joints' angles from flat, summed) is regressed on the
-elbow's bend, for the data's own hands and for the prior's DDIM 8 samples
-(guidance as given) with the window's captured history and with none (the cold
-start):
+elbow's bend, for the data's own hands and for the model's samples (a prior's
+DDIM 8, a distilled student's own passes; guidance as given) with the window's
+captured history and with none (the cold start):
 
 * between windows: each window's mean flexion against its mean bend (does a
   window with a bent arm get a more closed hand?);
@@ -17,7 +17,8 @@ start):
   1.5 s?).
 
 A prior that learned the data's coupling has the data's slopes; one that
-learned it weaker has smaller ones.
+learned it weaker has smaller ones; a student that kept its teacher's has its
+teacher's.
 """
 
 from __future__ import annotations
@@ -40,7 +41,8 @@ from handprior_runtime.engine.core import BUNDLED_MODEL  # noqa: E402
 from handprior_runtime.engine.options import SessionOptions  # noqa: E402
 from handprior_runtime.eval.captured import total_flexion  # noqa: E402
 from handprior_runtime.eval.hand_stats import elbow_bend_deg  # noqa: E402
-from handprior_runtime.model.checkpoint import load_checkpoint  # noqa: E402
+from handprior_runtime.model.checkpoint import CheckpointError  # noqa: E402
+from handprior_runtime.model.distillation import Teacher, load_teacher, sample_with  # noqa: E402
 
 # Each side's 15 finger joints in the (32, 6) hand state: its wrist, then its fingers.
 FINGERS = {side: list(range(w + 1, w + 16)) for side, w in zip(SIDES, HAND_WRISTS)}
@@ -61,18 +63,23 @@ def coupling(bend: np.ndarray, flex: np.ndarray) -> dict[str, float]:
             "within_corr": float(np.corrcoef(db, df)[0, 1]), "within_slope": float((db * df).sum() / (db * db).sum())}
 
 
-def samples(model, batch: dict, guidance: float, seed: int) -> dict[str, np.ndarray]:
-    """DDIM 8 samples of the windows of ``batch``, with their captured history and with none."""
+def samples(teacher: Teacher, batch: dict, guidance: float, seed: int) -> dict[str, np.ndarray]:
+    """Samples of the windows of ``batch``, with their captured history and with none:
+    a prior's DDIM 8, a student's own passes."""
+    model = teacher.model
     B, L = batch["hands"].shape[:2]
     history = batch["history"].reshape(B, batch["history"].shape[1], -1)
     out = {}
     with torch.no_grad():
         for name, keep in (("with history", True), ("cold start", False)):
             cond = model.encode_condition(batch["body"], history, keep_history=torch.full((B,), keep))
+            x_T = torch.randn(B, L, history.shape[-1], generator=torch.Generator().manual_seed(seed + 1))
+            if model.config.guidance_input:  # a student (its x0 leaves the null out)
+                out[name] = sample_with(teacher, cond, cond, x_T, torch.full((B,), guidance)).numpy().reshape(B, L, 32, 6)
+                continue
             both = type(cond).cat([cond, model.null_like(cond)])
             fn = samplers.guided(lambda x, t: model.denoise(x, t, both), guidance)
             opts = SessionOptions(sampler="ddim", steps=8, guidance=guidance)
-            x_T = torch.randn(B, L, history.shape[-1], generator=torch.Generator().manual_seed(seed + 1))
             x0 = samplers.sample(fn, x_T, opts, torch.Generator().manual_seed(seed + 2), schedule=samplers.schedule_for(8))
             out[name] = x0.numpy().reshape(B, L, 32, 6)
     return out
@@ -90,8 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     try:
         ds = HandWindowDataset(args.data, "test")
-        model = load_checkpoint(args.model).model.eval()
-    except (OSError, ValueError) as exc:
+        teacher, _ = load_teacher(args.model, 8, torch.device("cpu"))
+    except (OSError, ValueError, CheckpointError) as exc:
         print(f"elbow_coupling: error: {exc}", file=sys.stderr)
         return 2
     idx = np.random.default_rng(args.seed).choice(len(ds), min(args.windows, len(ds)), replace=False)
@@ -99,8 +106,9 @@ def main(argv: list[str] | None = None) -> int:
     body = np.load(Path(args.data) / "body.npy", mmap_mode="r", allow_pickle=False)
     frames = (ds.starts[idx] + ds.P)[:, None] + np.arange(ds.L)
     positions = np.asarray(body[frames.reshape(-1)][:, :, 0:3]).reshape(len(idx), ds.L, -1, 3)  # raw cm
-    hands = {"data": batch["hands"].numpy(), **samples(model, batch, args.guidance, args.seed)}
-    print(f"{len(idx)} test windows of {args.data}; prior {args.model}, DDIM 8, guidance {args.guidance:g}")
+    hands = {"data": batch["hands"].numpy(), **samples(teacher, batch, args.guidance, args.seed)}
+    sampler = f"a student, {len(teacher.timesteps)} pass(es)" if teacher.model.config.guidance_input else "DDIM 8"
+    print(f"{len(idx)} test windows of {args.data}; {args.model}, {sampler}, guidance {args.guidance:g}")
     print("| hand | hands | between windows: corr / slope | within windows: corr / slope |")
     print("|---|---|---:|---:|")
     for side in SIDES:

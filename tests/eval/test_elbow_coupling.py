@@ -48,3 +48,28 @@ def test_the_slopes_between_and_within_windows_are_measured_apart(ec):
     assert c["between_slope"] == pytest.approx(3.0, abs=0.15)
     assert c["within_slope"] == pytest.approx(0.5, abs=1e-6)
     assert c["within_corr"] == pytest.approx(1.0, abs=1e-6)
+
+
+def test_a_student_is_sampled_by_its_own_pass_and_a_prior_by_ddim_8(ec, tiny_checkpoint):
+    import torch
+
+    from handprior_runtime.model import distillation as ds
+
+    prior, _ = ds.load_teacher(tiny_checkpoint, 8, torch.device("cpu"))
+    m = prior.model
+    g = torch.Generator().manual_seed(0)
+    batch = {"body": torch.randn(2, m.L, 22, 12, generator=g), "hands": torch.zeros(2, m.L, 192),
+             "history": torch.randn(2, m.P, 192, generator=g) * 0.3}
+    # A new student is its teacher's conditional branch, so at guidance 1 its one
+    # pass from the noise is the prior's x0 from it at the top entry, not DDIM 8's.
+    student = ds.Teacher(ds.make_student(m).eval(), ds.student_timesteps(prior.timesteps, 1), prior.checksum, "")
+    got = {name: ec.samples(t, batch, 1.0, seed=0) for name, t in (("prior", prior), ("student", student))}
+    for out in got.values():
+        assert set(out) == {"with history", "cold start"}
+        assert all(x.shape == (2, m.L, 32, 6) and np.isfinite(x).all() for x in out.values())
+    assert not np.allclose(got["prior"]["with history"], got["student"]["with history"])
+    with torch.no_grad():
+        cond = m.encode_condition(batch["body"], batch["history"], keep_history=torch.full((2,), True))
+        x_T = torch.randn(2, m.L, 192, generator=torch.Generator().manual_seed(1))
+        one = m.denoise(x_T, torch.full((2,), student.timesteps[0]), cond)
+    np.testing.assert_allclose(got["student"]["with history"], one.numpy().reshape(2, m.L, 32, 6), atol=1e-5)
