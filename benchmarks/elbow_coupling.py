@@ -36,7 +36,6 @@ sys.path.insert(0, str(REPO))
 from handprior_runtime.core import rotations as rot  # noqa: E402
 from handprior_runtime.core.skeleton import HAND_WRISTS, SIDES  # noqa: E402
 from handprior_runtime.data.dataset import HandWindowDataset  # noqa: E402
-from handprior_runtime.engine import samplers  # noqa: E402
 from handprior_runtime.engine.core import BUNDLED_MODEL  # noqa: E402
 from handprior_runtime.engine.options import SessionOptions  # noqa: E402
 from handprior_runtime.eval.captured import total_flexion  # noqa: E402
@@ -65,23 +64,17 @@ def coupling(bend: np.ndarray, flex: np.ndarray) -> dict[str, float]:
 
 def samples(teacher: Teacher, batch: dict, guidance: float, seed: int) -> dict[str, np.ndarray]:
     """Samples of the windows of ``batch``, with their captured history and with none:
-    a prior's DDIM 8, a student's own passes."""
+    a prior's DDIM 8, a student's own passes (``distillation.sample_with``)."""
     model = teacher.model
     B, L = batch["hands"].shape[:2]
     history = batch["history"].reshape(B, batch["history"].shape[1], -1)
+    w = torch.full((B,), guidance)
     out = {}
     with torch.no_grad():
         for name, keep in (("with history", True), ("cold start", False)):
             cond = model.encode_condition(batch["body"], history, keep_history=torch.full((B,), keep))
             x_T = torch.randn(B, L, history.shape[-1], generator=torch.Generator().manual_seed(seed + 1))
-            if model.config.guidance_input:  # a student (its x0 leaves the null out)
-                out[name] = sample_with(teacher, cond, cond, x_T, torch.full((B,), guidance)).numpy().reshape(B, L, 32, 6)
-                continue
-            both = type(cond).cat([cond, model.null_like(cond)])
-            fn = samplers.guided(lambda x, t: model.denoise(x, t, both), guidance)
-            opts = SessionOptions(sampler="ddim", steps=8, guidance=guidance)
-            x0 = samplers.sample(fn, x_T, opts, torch.Generator().manual_seed(seed + 2), schedule=samplers.schedule_for(8))
-            out[name] = x0.numpy().reshape(B, L, 32, 6)
+            out[name] = sample_with(teacher, cond, model.null_like(cond), x_T, w).numpy().reshape(B, L, 32, 6)
     return out
 
 
