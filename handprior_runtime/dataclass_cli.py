@@ -46,6 +46,13 @@ def add_fields(parser: argparse.ArgumentParser, cls: type, *, skip: tuple[str, .
                             metavar=metavar, help=text)
 
 
+def check_choice(name: str, value: Any, choices: tuple) -> None:
+    """ValueError naming the field ``name`` unless ``value`` is one of ``choices``
+    (a config's own check, for configs built without the command line)."""
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
+
+
 def given(args: argparse.Namespace, cls: type) -> dict[str, Any]:
     """The fields of ``cls`` that the command line set (see :func:`add_fields`)."""
     return {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if hasattr(args, f.name)}

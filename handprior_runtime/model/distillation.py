@@ -53,7 +53,7 @@ import torch
 
 from handprior_runtime.core import skeleton as sk
 from handprior_runtime.data.dataset import HandWindowDataset, batch_indices
-from handprior_runtime.dataclass_cli import add_fields, given
+from handprior_runtime.dataclass_cli import add_fields, check_choice, given
 from handprior_runtime.engine import samplers
 from handprior_runtime.engine.options import DEFAULTS, SessionOptions
 from handprior_runtime.engine.samplers import schedule_over
@@ -160,8 +160,7 @@ class DistillConfig:
         for name in ("own_history", "finger_swap"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
-        if self.wrist_history not in WRIST_HISTORIES:
-            raise ValueError(f"wrist_history must be one of {', '.join(WRIST_HISTORIES)}, got {self.wrist_history!r}")
+        check_choice("wrist_history", self.wrist_history, WRIST_HISTORIES)
         if self.wrist_history != "stream" and not self.wrist_teacher:
             raise ValueError("wrist_history 'captured' needs a wrist_teacher")
         if not self.lr > 0 or not 0 <= self.ema_decay < 1:

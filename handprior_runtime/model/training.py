@@ -40,6 +40,7 @@ import numpy as np
 import torch
 
 from handprior_runtime.data.dataset import HandWindowDataset, batch_indices
+from handprior_runtime.dataclass_cli import check_choice
 from handprior_runtime.engine import samplers
 from handprior_runtime.engine.options import SessionOptions
 from handprior_runtime.model.checkpoint import load_checkpoint, save_checkpoint
@@ -172,9 +173,6 @@ class TrainConfig:
         for name in ("own_history", "finger_swap"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
-        if self.finger_swap_loss not in FINGER_SWAP_LOSSES:
-            raise ValueError(f"finger_swap_loss must be one of {', '.join(FINGER_SWAP_LOSSES)}, "
-                             f"got {self.finger_swap_loss!r}")
         if self.history_windows < 1:
             raise ValueError(f"history_windows must be >= 1, got {self.history_windows}")
         if self.warmup_steps is not None and self.warmup_steps < 0:
@@ -184,12 +182,9 @@ class TrainConfig:
         if not self.lr > 0 or not 0 <= self.min_lr_ratio <= 1 or not 0 <= self.ema_decay < 1:
             raise ValueError(f"need lr > 0, min_lr_ratio in [0, 1] and ema_decay in [0, 1); got {self.lr}, "
                              f"{self.min_lr_ratio}, {self.ema_decay}")
-        if self.amp not in AMP_MODES:
-            raise ValueError(f"amp must be one of {', '.join(AMP_MODES)}, got {self.amp!r}")
-        if self.train_params not in TRAIN_PARAMS:
-            raise ValueError(f"train_params must be one of {', '.join(TRAIN_PARAMS)}, got {self.train_params!r}")
-        if self.rec_norm not in REC_NORMS:
-            raise ValueError(f"rec_norm must be one of {', '.join(REC_NORMS)}, got {self.rec_norm!r}")
+        for name, choices in (("amp", AMP_MODES), ("train_params", TRAIN_PARAMS), ("rec_norm", REC_NORMS),
+                              ("finger_swap_loss", FINGER_SWAP_LOSSES)):
+            check_choice(name, getattr(self, name), choices)
 
     @property
     def prior_config(self) -> PriorConfig:
