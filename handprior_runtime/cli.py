@@ -81,11 +81,13 @@ def _train_prior(args: argparse.Namespace) -> int:
     from handprior_runtime.model.licence import model_metadata
     from handprior_runtime.model.training import TrainConfig, load_train_config, train_prior
 
+    if args.stop_at is not None and args.stop_at < 1:
+        raise ValueError(f"--stop-at must be a step of 1 or more, got {args.stop_at}")
     flags = given(args, TrainConfig)
     saved = load_train_config(args.out) if args.resume else None
     config = replace(saved, **flags) if saved else TrainConfig(**flags)
     result = train_prior(args.data, args.out, config, resume=args.resume, overwrite=args.overwrite,
-                         extra=model_metadata(args.data), progress=_progress())
+                         stop_at=args.stop_at, extra=model_metadata(args.data), progress=_progress())
     print(f"trained to step {result.step}; checkpoint {result.checkpoint}")
     return 0
 
@@ -294,6 +296,9 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--resume", action="store_true",
                     help="continue the run in --out with its saved train_config.json (flags given here change it)")
     tp.add_argument("--overwrite", action="store_true", help="start over in an --out that holds a run")
+    tp.add_argument("--stop-at", type=int, default=None, metavar="STEP",
+                    help="stop after this step as if interrupted, the learning-rate schedule still that of "
+                         "--steps (a time-boxed run; --resume continues it)")
     tp.set_defaults(func=_train_prior)
     # `handprior train adapter` (model/adapter_training.py register_adapter), its flags deferred
     # until it is chosen: building them imports torch.

@@ -140,6 +140,27 @@ def test_resume_follows_the_uninterrupted_trajectory(data_dir, tmp_path):
     assert longer.step == 9 and load_train_config(tmp_path / "part").steps == 9
 
 
+def test_cli_stop_at_keeps_the_schedule_of_steps_and_resumes(data_dir, tmp_path, capsys):
+    from handprior_runtime.cli import main
+
+    run = tmp_path / "run"
+    argv = ["train", "prior", "--data", str(data_dir), "--out", str(run), "--config", "tiny", "--steps", "6",
+            "--batch-size", "4", "--val-every", "100", "--ckpt-every", "100", "--val-batches", "1",
+            "--sample-eval-windows", "0", "--log-every", "1", "--threads", "1"]
+    assert main([*argv, "--stop-at", "3"]) == 0
+    assert "trained to step 3" in capsys.readouterr().out
+    assert [r["step"] for r in _log(run)] == [1, 2, 3]
+    assert load_train_config(run).steps == 6
+    assert main(["train", "prior", "--data", str(data_dir), "--out", str(run), "--resume"]) == 0
+    assert [r["step"] for r in _log(run)] == list(range(1, 7))
+    full = tmp_path / "full"  # the same run uninterrupted: the same learning rates, the 6-step schedule's
+    assert main([*argv[:5], str(full), *argv[6:]]) == 0
+    assert [r["lr"] for r in _log(run)] == pytest.approx([r["lr"] for r in _log(full)])
+    assert main([*argv[:5], str(tmp_path / "other"), *argv[6:], "--stop-at", "0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--stop-at must be a step of 1 or more, got 0" in err and len(err.splitlines()) == 1
+
+
 def test_ddp_two_gloo_processes(data_dir, tmp_path):
     run = tmp_path / "ddp"
     code = (
