@@ -94,9 +94,18 @@ GRAVITY = np.array([0.0, -981.0, 0.0])  # cm/s^2, template world (Y up)
 # moving hand's total flexion (15 joints) follows its elbow's bend, correlation
 # 0.56-0.74 per hand, 2.9-6.2 (mean 5) degrees per degree of elbow, which is
 # about 0.4 curl over a 100-degree bend; it does not follow the arm's speed
-# (correlation -0.17..0.15). The gain is that slope divided by a relaxed hand's
-# headroom (1 - 0.3 curl) below the tightest curl the poses may hold.
-ELBOW_CURL_GAIN = 0.55  # curl added at a fully bent elbow, times the pose's give
+# (correlation -0.17..0.15). Pooled over both clips the captured coupling is
+# 0.67 at 5.2 degrees per degree. The gain was chosen by measuring the
+# generator on the captured bodies (5 seeds, hand_stats' "total flexion vs
+# elbow bend"): 0.55 gave 0.26 at 1.6 deg/deg, because the everyday poses'
+# loose fists have no headroom to curl into; with those left out of idle and
+# walk (below), 1.1 gives 0.56 at 4.1 and 2.0 with the curl starting at a
+# 40-degree elbow (ELBOW_STRAIGHT_DEG) gives 0.64 at 5.2, with the total
+# flexion's spread over time at the capture's (225 against 221 deg) and the
+# relaxed MCP / PIP at 45 / 57 deg (captured 39 / 57; starting at 25 degrees:
+# 54 / 68, half-clenched). `python benchmarks/generator_calibration.py
+# --captured ../shared/data/real-fingers --seeds 6` prints these.
+ELBOW_CURL_GAIN = 2.0  # curl added at a fully bent elbow, times the pose's give
 
 
 def elbow_curl_gain(fist_curl: float = ha.FIST_CURL) -> float:
@@ -105,7 +114,9 @@ def elbow_curl_gain(fist_curl: float = ha.FIST_CURL) -> float:
     if fist_curl == 1.0:
         return ELBOW_CURL_GAIN
     return ELBOW_CURL_GAIN * (1.0 - ha.RELAXED_CURL) / (fist_curl - ha.RELAXED_CURL)
-ELBOW_STRAIGHT_DEG = 25.0  # a hanging arm's elbow (captured: 20-30 degrees): no added curl below this
+# No added curl below this elbow bend: a hanging arm's elbow (captured: 20-30
+# degrees) and its sway as the body moves.
+ELBOW_STRAIGHT_DEG = 40.0
 # The inertial finger lag, scaled so the fingers are as busy as captured ones
 # on the same bodies (mean flexion speed 21 deg/s fingers, 9.5 thumb; finger
 # speed against wrist speed correlated 0.13).
@@ -181,10 +192,12 @@ def _content_priors(content: str) -> dict[str, dict[str, float]]:
     return {"left": {**both, **left}, "right": {**both, **right}}
 
 
-# Pose choices per gesture: {pose: weight}.
+# Pose choices per gesture: {pose: weight}. Everyday hands (idle, walk) hold no
+# loose fist: a captured hand closes because its elbow bends (ELBOW_CURL_GAIN),
+# and opens again as the arm hangs, where a held loose fist would not follow.
 _POSE_SETS: dict[str, dict[str, float]] = {
-    "idle": {"relaxed": 0.5, "neutral": 0.15, "cupped": 0.12, "loose_fist": 0.13, "open": 0.05, "flat": 0.05},
-    "walk": {"relaxed": 0.55, "loose_fist": 0.2, "cupped": 0.15, "neutral": 0.1},
+    "idle": {"relaxed": 0.63, "neutral": 0.15, "cupped": 0.12, "open": 0.05, "flat": 0.05},
+    "walk": {"relaxed": 0.75, "cupped": 0.15, "neutral": 0.1},
     "run": {"loose_fist": 0.6, "relaxed": 0.15, "fist": 0.15, "flat": 0.1},
     "wave": {"splayed": 0.35, "open": 0.35, "flat": 0.15, "relaxed": 0.15},
     "raise": {"open": 0.35, "flat": 0.25, "splayed": 0.2, "point": 0.1, "fist": 0.1},
