@@ -45,7 +45,7 @@ import copy
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -423,8 +423,8 @@ def train_student(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | 
     saved_path = out_dir / CONFIG_FILE
     has_state = check_run_dir(out_dir, out_dir / STATE_DIR / "state.json", "a distillation run",
                               resume=resume, overwrite=overwrite)
-    if resume and saved_path.is_file():
-        config = DistillConfig(**json.loads(saved_path.read_text())["config"])
+    if resume and config is None and saved_path.is_file():
+        config = saved_config(out_dir)
     c = config or DistillConfig()
 
     prev_threads = torch.get_num_threads()
@@ -600,12 +600,20 @@ def add_student_arguments(p) -> None:
     add_fields(p, DistillConfig)
 
 
+def saved_config(out_dir: Path) -> DistillConfig:
+    """The DistillConfig a run in ``out_dir`` was started (or last resumed) with."""
+    return DistillConfig(**json.loads((Path(out_dir) / CONFIG_FILE).read_text())["config"])
+
+
 def run_student_command(args) -> int:
     import sys
 
     flags = given(args, DistillConfig)
     try:
-        config = None if (args.resume and not flags) else DistillConfig(**flags)
+        # --resume continues with the run's saved config; flags given with it change it, as
+        # `handprior train prior --resume` does (e.g. a larger --train-steps).
+        saved = saved_config(Path(args.out)) if args.resume and (Path(args.out) / CONFIG_FILE).is_file() else None
+        config = replace(saved, **flags) if saved else (None if args.resume and not flags else DistillConfig(**flags))
         res = train_student(args.teacher, args.data, args.out, config, resume=args.resume, overwrite=args.overwrite,
                             progress=not args.quiet)
     except (ValueError, FileNotFoundError, FileExistsError, RuntimeError) as e:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -107,6 +108,21 @@ def test_distillation_freezes_the_encoder_records_its_teacher_and_resumes(tiny_c
     b = load_file(str(resumed.student_dir / "model.safetensors"))
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-5)
+
+
+def test_resume_with_more_train_steps_extends_the_run_keeping_its_config(tiny_checkpoint, data_dir, tmp_path, one_thread):
+    from handprior_runtime.cli import main
+
+    run = tmp_path / "run"
+    ds.train_student(tiny_checkpoint, data_dir, run, CFG, progress=False)
+    argv = ["train", "student", "--teacher", str(tiny_checkpoint), "--data", str(data_dir), "--out", str(run),
+            "--resume", "--quiet"]
+    assert main([*argv, "--train-steps", "8"]) == 0
+    log = [json.loads(line) for line in (run / ds.LOG_FILE).read_text().splitlines()]
+    assert [r["step"] for r in log if r["kind"] == "train"] == [2, 4, 6, 8]
+    assert ds.saved_config(run) == replace(CFG, train_steps=8)  # the rest of the run's config kept
+    assert main(argv) == 0  # nothing given: the saved config, already finished
+    assert ds.saved_config(run) == replace(CFG, train_steps=8)
 
 
 def test_a_second_stage_distils_the_student_and_names_the_prior(tiny_checkpoint, data_dir, tmp_path, one_thread):
