@@ -96,8 +96,8 @@ GRAVITY = np.array([0.0, -981.0, 0.0])  # cm/s^2, template world (Y up)
 # about 0.4 curl over a 100-degree bend; it does not follow the arm's speed
 # (correlation -0.17..0.15). Pooled over both clips the captured coupling is
 # 0.67 at 5.2 degrees per degree. The gain was chosen by measuring the
-# generator on the captured bodies (5 seeds, hand_stats' "total flexion vs
-# elbow bend"): 0.55 gave 0.26 at 1.6 deg/deg, because the everyday poses'
+# generator on the captured bodies (6 seeds, hand_stats' "total flexion vs
+# elbow bend"): 0.55 gave 0.33 at 1.9 deg/deg, because the everyday poses'
 # loose fists have no headroom to curl into; with those left out of idle and
 # walk (below), 1.1 gives 0.56 at 4.1 and 2.0 with the curl starting at a
 # 40-degree elbow (ELBOW_STRAIGHT_DEG) gives 0.64 at 5.2, with the total

@@ -423,7 +423,7 @@ def train_student(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | 
     saved_path = out_dir / CONFIG_FILE
     has_state = check_run_dir(out_dir, out_dir / STATE_DIR / "state.json", "a distillation run",
                               resume=resume, overwrite=overwrite)
-    if resume and config is None and saved_path.is_file():
+    if resume and config is None:
         config = saved_config(out_dir)
     c = config or DistillConfig()
 
@@ -600,9 +600,11 @@ def add_student_arguments(p) -> None:
     add_fields(p, DistillConfig)
 
 
-def saved_config(out_dir: Path) -> DistillConfig:
-    """The DistillConfig a run in ``out_dir`` was started (or last resumed) with."""
-    return DistillConfig(**json.loads((Path(out_dir) / CONFIG_FILE).read_text())["config"])
+def saved_config(out_dir: str | Path) -> DistillConfig | None:
+    """The DistillConfig a run in ``out_dir`` was started (or last resumed) with
+    (None where it saved none), as ``training.load_train_config``."""
+    path = Path(out_dir) / CONFIG_FILE
+    return DistillConfig(**json.loads(path.read_text())["config"]) if path.is_file() else None
 
 
 def run_student_command(args) -> int:
@@ -612,8 +614,8 @@ def run_student_command(args) -> int:
     try:
         # --resume continues with the run's saved config; flags given with it change it, as
         # `handprior train prior --resume` does (e.g. a larger --train-steps).
-        saved = saved_config(Path(args.out)) if args.resume and (Path(args.out) / CONFIG_FILE).is_file() else None
-        config = replace(saved, **flags) if saved else (None if args.resume and not flags else DistillConfig(**flags))
+        saved = saved_config(args.out) if args.resume else None
+        config = replace(saved, **flags) if saved else DistillConfig(**flags)
         res = train_student(args.teacher, args.data, args.out, config, resume=args.resume, overwrite=args.overwrite,
                             progress=not args.quiet)
     except (ValueError, FileNotFoundError, FileExistsError, RuntimeError) as e:
